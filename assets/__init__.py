@@ -1,0 +1,1 @@
+"""Data shipped with warpgs: camera rigs, object meshes, presets (read with importlib.resources)."""

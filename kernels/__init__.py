@@ -1,0 +1,5 @@
+"""Warp kernels of warpgs (installed as ``warpgs.kernels``).
+
+Kernels know nothing about training; ``warpgs`` composes them through the
+torch bridge. ``reference.py`` holds the pure-torch twins the tests compare to.
+"""

@@ -1,0 +1,54 @@
+"""Shared test fixtures: the paper-layout fixture scene, random scenes, and per-device runs."""
+
+from pathlib import Path
+
+import pytest
+import torch
+
+FIXTURE_ROOT = Path(__file__).resolve().parents[2] / "shared" / "fixtures" / "paper_layout"
+FIXTURE_SCENE = FIXTURE_ROOT / "bowling" / "test" / "scene_00000"
+
+
+def _cuda_available() -> bool:
+    try:
+        import warp as wp
+
+        wp.config.quiet = True
+        wp.init()
+        return torch.cuda.is_available() and wp.is_cuda_available()
+    except Exception:
+        return False
+
+
+# Tests written once and run per device: CPU always, CUDA under the gpu marker.
+DEVICES = ["cpu", pytest.param("cuda", marks=[pytest.mark.gpu, pytest.mark.skipif(not _cuda_available(), reason="no CUDA device")])]
+
+
+@pytest.fixture
+def fixture_scene() -> Path:
+    if not FIXTURE_SCENE.is_dir():
+        pytest.skip(f"fixture scene not found at {FIXTURE_SCENE}")
+    return FIXTURE_SCENE
+
+
+def random_gaussians(n: int = 50, sh_degree: int = 3, seed: int = 0, dtype=torch.float32, object_ids=None,
+                     device="cpu"):
+    """A random, valid scene of ``n`` Gaussians."""
+    import warpgs as wg
+
+    gen = torch.Generator().manual_seed(seed)
+    k = (sh_degree + 1) ** 2
+    ids = None
+    if object_ids == "hard":
+        ids = torch.randint(0, 3, (n,), generator=gen)
+    elif object_ids == "soft":
+        ids = torch.softmax(torch.randn(n, 3, generator=gen, dtype=dtype), dim=1)
+    g = wg.Gaussians(
+        means=torch.rand(n, 3, generator=gen, dtype=dtype) * 0.4 - 0.2,
+        quats=torch.randn(n, 4, generator=gen, dtype=dtype) + torch.tensor([2.0, 0, 0, 0], dtype=dtype),
+        log_scales=torch.rand(n, 3, generator=gen, dtype=dtype) * 2 - 5,
+        logit_opacities=torch.randn(n, generator=gen, dtype=dtype),
+        sh=torch.randn(n, k, 3, generator=gen, dtype=dtype) * 0.5,
+        object_ids=ids,
+    )
+    return g.to(device)

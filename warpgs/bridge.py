@@ -1,0 +1,90 @@
+"""The Warp <-> PyTorch bridge every kernel wrapper uses.
+
+- :func:`warp_device` maps a torch device to the Warp device of the same memory.
+- :func:`to_warp` wraps a torch tensor as a ``wp.array`` without copying,
+  after checking it is contiguous and of the expected dtype.
+- :func:`torch_stream` makes Warp launch on the CUDA stream torch is using,
+  so neither side reads memory the other has not finished writing.
+- :func:`wxyz_to_xyzw` / :func:`xyzw_to_wxyz`: warpgs stores quaternions
+  w, x, y, z (3DGS, gsplat, the paper's files); ``wp.quat`` is x, y, z, w.
+  Convert only where a tensor becomes a ``wp.quat`` array and back.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+from typing import Iterator
+
+import numpy as np
+import torch
+import warp as wp
+
+__all__ = ["init_warp", "warp_device", "to_warp", "torch_stream", "wxyz_to_xyzw", "xyzw_to_wxyz"]
+
+
+@functools.cache
+def init_warp() -> None:
+    """Initialise Warp once, quietly (kernel compile messages stay off)."""
+    wp.config.quiet = True
+    wp.init()
+
+
+def warp_device(device: torch.device | str) -> wp.context.Device:
+    """The Warp device for a torch device (``cpu`` or ``cuda:i``)."""
+    init_warp()
+    device = torch.device(device)
+    if device.type == "cpu":
+        return wp.get_device("cpu")
+    if device.type == "cuda":
+        index = torch.cuda.current_device() if device.index is None else device.index
+        if not wp.is_cuda_available():
+            raise ValueError(f"device: torch tensor is on {device}, but Warp finds no CUDA device")
+        return wp.get_device(f"cuda:{index}")
+    raise ValueError(f"device: {device} is not supported by Warp (expected cpu or cuda)")
+
+
+def to_warp(t: torch.Tensor, dtype=None, name: str = "tensor", requires_grad: bool = False) -> wp.array:
+    """Wrap ``t`` as a ``wp.array`` sharing its memory.
+
+    ``dtype`` is a Warp dtype (e.g. ``wp.vec3``, ``wp.float32``); vector types
+    consume the trailing dimension. ``t`` must be contiguous so Warp's strides
+    are torch's strides.
+    """
+    if not isinstance(t, torch.Tensor):
+        raise TypeError(f"{name}: expected a torch.Tensor, got {type(t).__name__}")
+    if not t.is_contiguous():
+        raise ValueError(f"{name}: expected a contiguous tensor (call .contiguous())")
+    warp_device(t.device)
+    return wp.from_torch(t, dtype=dtype, requires_grad=requires_grad)
+
+
+@contextlib.contextmanager
+def torch_stream(device: torch.device | str) -> Iterator[wp.context.Device]:
+    """Run the Warp launches inside on torch's current stream of ``device``; yields the Warp device."""
+    wd = warp_device(device)
+    if wd.is_cuda:
+        with wp.ScopedDevice(wd), wp.ScopedStream(wp.stream_from_torch(torch.device(device))):
+            yield wd
+    else:
+        with wp.ScopedDevice(wd):
+            yield wd
+
+
+def wxyz_to_xyzw(q):
+    """Quaternions w, x, y, z -> x, y, z, w (torch tensor or numpy array, last axis)."""
+    _check_quat(q)
+    return q[..., [1, 2, 3, 0]]
+
+
+def xyzw_to_wxyz(q):
+    """Quaternions x, y, z, w -> w, x, y, z (torch tensor or numpy array, last axis)."""
+    _check_quat(q)
+    return q[..., [3, 0, 1, 2]]
+
+
+def _check_quat(q) -> None:
+    if not isinstance(q, (torch.Tensor, np.ndarray)):
+        raise TypeError(f"q: expected a torch.Tensor or numpy.ndarray, got {type(q).__name__}")
+    if q.ndim < 1 or q.shape[-1] != 4:
+        raise ValueError(f"q: expected quaternions with a last axis of 4, got shape {tuple(q.shape)}")

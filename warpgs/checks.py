@@ -1,0 +1,35 @@
+"""Argument checks shared by every public entry point: clear errors that name the argument."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+__all__ = ["as_tensor", "check_tensor"]
+
+
+def as_tensor(name: str, value) -> torch.Tensor:
+    """``value`` as a torch tensor (numpy arrays are wrapped without a copy)."""
+    if isinstance(value, torch.Tensor):
+        return value
+    if isinstance(value, np.ndarray):
+        if value.dtype == object:
+            raise TypeError(f"{name}: object arrays are not accepted")
+        return torch.from_numpy(np.ascontiguousarray(value))
+    raise TypeError(f"{name}: expected a torch.Tensor or numpy.ndarray, got {type(value).__name__}")
+
+
+def check_tensor(name: str, value, shape: tuple, dtypes: tuple = (torch.float32, torch.float64),
+                 device: torch.device | None = None, finite: bool = True) -> torch.Tensor:
+    """Check ``value`` is a tensor of ``shape`` (``None`` entries match any size) and one of ``dtypes``."""
+    t = as_tensor(name, value)
+    if t.dtype not in dtypes:
+        raise TypeError(f"{name}: expected dtype {' or '.join(str(d) for d in dtypes)}, got {t.dtype}")
+    if t.ndim != len(shape) or any(s is not None and s != d for s, d in zip(shape, t.shape)):
+        want = "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
+        raise ValueError(f"{name}: expected shape {want}, got {tuple(t.shape)}")
+    if device is not None and t.device != torch.device(device):
+        raise ValueError(f"{name}: on device {t.device}, expected {device}")
+    if finite and t.is_floating_point() and not bool(torch.isfinite(t).all()):
+        raise ValueError(f"{name}: contains NaN or Inf")
+    return t
