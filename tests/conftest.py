@@ -13,7 +13,8 @@ def _cuda_available() -> bool:
     try:
         import warp as wp
 
-        wp.config.quiet = True
+        import warpgs.bridge  # noqa: F401  (quiets Warp before init)
+
         wp.init()
         return torch.cuda.is_available() and wp.is_cuda_available()
     except Exception:

@@ -4,8 +4,9 @@ The whole public API is re-exported here.
 """
 
 from .cameras import Cameras
+from . import ops
 from .gaussians import Gaussians
 
 __version__ = "0.1.0"
 
-__all__ = ["Cameras", "Gaussians", "__version__"]
+__all__ = ["Cameras", "Gaussians", "ops", "__version__"]

@@ -20,13 +20,17 @@ import numpy as np
 import torch
 import warp as wp
 
+# No start-up banner or per-module compile messages from a library;
+# set wp.config.log_level = wp.LOG_INFO to see them.
+if wp.config.log_level < wp.LOG_WARNING:
+    wp.config.log_level = wp.LOG_WARNING
+
 __all__ = ["init_warp", "warp_device", "to_warp", "torch_stream", "wxyz_to_xyzw", "xyzw_to_wxyz"]
 
 
 @functools.cache
 def init_warp() -> None:
-    """Initialise Warp once, quietly (kernel compile messages stay off)."""
-    wp.config.quiet = True
+    """Initialise Warp once."""
     wp.init()
 
 

@@ -1,0 +1,263 @@
+"""Point kernels against their torch twins, scipy, and float64 finite differences."""
+
+import numpy as np
+import pytest
+import torch
+from conftest import DEVICES
+from scipy.spatial import cKDTree
+
+import warpgs as wg
+from warpgs.kernels import reference as ref
+
+ops = wg.ops
+
+
+def _point_sets():
+    gen = torch.Generator().manual_seed(1)
+    uniform = torch.rand(400, 3, generator=gen) * 0.5
+    centres = torch.rand(5, 3, generator=gen)
+    clustered = (centres[torch.randint(0, 5, (400,), generator=gen)] + 0.02 * torch.randn(400, 3, generator=gen))
+    duplicated = torch.cat([uniform[:100]] * 3)
+    return {"uniform": uniform, "clustered": clustered, "duplicated": duplicated}
+
+
+def _assert_same_neighbour_sets(idx, d2, points, queries, k, radius):
+    """Compare with cKDTree: distances must agree; index sets may differ only among equal distances."""
+    tree = cKDTree(points.cpu().double().numpy())
+    dd, ii = tree.query(queries.cpu().double().numpy(), k=k, distance_upper_bound=radius)
+    dd, ii = np.atleast_2d(dd), np.atleast_2d(ii)
+    ours_d = np.sqrt(d2.cpu().double().numpy())
+    assert np.array_equal(np.isinf(dd), np.isinf(ours_d))
+    fin = np.isfinite(dd)
+    assert np.allclose(ours_d[fin], dd[fin], atol=1e-6)
+    idx = idx.cpu().numpy()
+    assert np.all((idx == -1) == ~fin)
+    for q in range(len(idx)):
+        a, b = set(idx[q][fin[q]]), set(ii[q][fin[q]])
+        if a != b:  # allowed only for ties at the k-th distance
+            kth = ours_d[q][fin[q]].max()
+            for j in a ^ b:
+                assert abs(np.linalg.norm(points[j].cpu().double().numpy() - queries[q].cpu().double().numpy()) - kth) < 1e-6
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("kind", ["uniform", "clustered", "duplicated"])
+def test_knn_matches_kdtree(device, kind):
+    points = _point_sets()[kind].to(device)
+    for k, radius in [(16, 0.08), (4, 0.03), (32, 10.0)]:
+        idx, d2 = ops.knn(points, k, radius)
+        assert idx.shape == (len(points), k) and idx.dtype == torch.int64
+        _assert_same_neighbour_sets(idx, d2, points, points, k, radius)
+        assert bool((d2.diff(dim=1)[torch.isfinite(d2[:, 1:])] >= 0).all())  # sorted
+        ridx, rd2 = ref.knn(points, k, radius)
+        assert torch.allclose(d2, rd2, atol=1e-6, equal_nan=True) or torch.equal(torch.isinf(d2), torch.isinf(rd2))
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_knn_keeps_packed_scenes_apart_and_takes_queries(device):
+    a = torch.rand(100, 3) * 0.2
+    points = torch.cat([a, a + 0.001]).to(device)  # scene 1 overlaps scene 0 in space
+    offsets = torch.tensor([0, 100, 200], device=device)
+    idx, d2 = ops.knn(points, 8, 0.1, offsets=offsets)
+    scene = torch.arange(200, device=device) // 100
+    valid = idx >= 0
+    assert bool((scene[idx.clamp_min(0)][valid] == scene[:, None].expand_as(idx)[valid]).all())
+    ridx, rd2 = ref.knn(points, 8, 0.1, offsets=offsets)
+    assert torch.equal(torch.isinf(d2), torch.isinf(rd2)) and torch.allclose(d2[valid], rd2[valid], atol=1e-6)
+    # Coarse queries against dense sources, per scene.
+    queries = torch.rand(30, 3, device=device) * 0.2
+    qoff = torch.tensor([0, 10, 30], device=device)
+    idx, d2 = ops.knn(points, 5, 0.05, offsets=offsets, queries=queries, query_offsets=qoff)
+    ridx, rd2 = ref.knn(points, 5, 0.05, offsets=offsets, queries=queries, query_offsets=qoff)
+    assert torch.equal(torch.isinf(d2), torch.isinf(rd2))
+    fin = torch.isfinite(d2)
+    assert torch.allclose(d2[fin], rd2[fin], atol=1e-6)
+    qscene = (torch.arange(30, device=device) >= 10).long()
+    assert bool((scene[idx.clamp_min(0)][idx >= 0] == qscene[:, None].expand_as(idx)[idx >= 0]).all())
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_radius_neighbors_match_reference(device):
+    points = _point_sets()["clustered"].to(device)
+    offsets = torch.tensor([0, 150, 400], device=device)
+    idx, splits = ops.radius_neighbors(points, 0.03, offsets=offsets)
+    ridx, rsplits = ref.radius_neighbors(points, 0.03, offsets=offsets)
+    assert torch.equal(splits, rsplits)
+    for q in range(len(points)):
+        assert sorted(idx[splits[q]:splits[q + 1]].tolist()) == ridx[rsplits[q]:rsplits[q + 1]].tolist()
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_voxel_clusters_pool_and_unpool(device):
+    gen = torch.Generator().manual_seed(2)
+    points = (torch.rand(300, 3, generator=gen, dtype=torch.float64) - 0.5).to(device)
+    groups = torch.randint(0, 3, (300,), generator=gen).to(device)
+    cluster, nc = ops.voxel_clusters(points, 0.05, groups)
+    rcluster, rnc = ref.voxel_clusters(points, 0.05, groups)
+    assert nc == rnc and torch.equal(cluster, rcluster)
+    # Every cluster lies in one group and one cell.
+    cells = torch.floor(points / 0.05).long()
+    for c in range(0, nc, 7):
+        sel = cluster == c
+        assert len(torch.unique(groups[sel])) == 1 and len(torch.unique(cells[sel], dim=0)) == 1
+    values = torch.randn(300, 5, generator=gen, dtype=torch.float64).to(device).requires_grad_()
+    pooled = ops.voxel_pool(values, cluster, nc)
+    rpooled = ref.voxel_pool(values, cluster, nc)
+    assert torch.allclose(pooled, rpooled, atol=1e-12)
+    g = torch.randn_like(pooled)
+    assert torch.allclose(torch.autograd.grad(pooled, values, g)[0], torch.autograd.grad(rpooled, values, g)[0])
+    coarse = torch.randn(nc, 4, dtype=torch.float64, device=device, requires_grad=True)
+    dense = ops.voxel_unpool(coarse, cluster)
+    assert torch.equal(dense, ref.voxel_unpool(coarse, cluster))
+    g = torch.randn_like(dense)
+    assert torch.allclose(torch.autograd.grad(dense, coarse, g)[0], torch.autograd.grad(coarse[cluster], coarse, g)[0])
+    if device == "cpu":
+        small = values[:12].detach().clone().requires_grad_()
+        c12, n12 = ops.voxel_clusters(points[:12], 0.3)
+        assert torch.autograd.gradcheck(lambda v: ops.voxel_pool(v, c12, n12), (small,))
+        cs = torch.randn(n12, 2, dtype=torch.float64, requires_grad=True)
+        assert torch.autograd.gradcheck(lambda v: ops.voxel_unpool(v, c12), (cs,))
+
+
+def _aggregate_inputs(device, dtype=torch.float64, n=60, p=80, k=7, cin=5, cmid=4, seed=3):
+    gen = torch.Generator().manual_seed(seed)
+    x = torch.randn(p, cin, generator=gen, dtype=dtype)
+    w = torch.randn(n, k, cmid, generator=gen, dtype=dtype)
+    idx = torch.randint(0, p, (n, k), generator=gen)
+    idx[torch.rand(n, k, generator=gen) < 0.2] = -1
+    m = torch.rand(n, k, generator=gen, dtype=dtype)
+    m[:3] = 0.0  # rows with an all-zero mask hit the eps floor
+    m[3:6] = (torch.rand(3, k, generator=gen) < 0.5).to(dtype)
+    return [t.to(device) for t in (x, w, idx, m)]
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_masked_aggregate_matches_reference(device, dtype):
+    x, w, idx, m = _aggregate_inputs(device, dtype)
+    xs = [t.clone().requires_grad_() for t in (x, w, m)]
+    rs = [t.clone().requires_grad_() for t in (x, w, m)]
+    out = ops.masked_pointconv_aggregate(xs[0], xs[1], idx, xs[2])
+    rout = ref.masked_pointconv_aggregate(rs[0], rs[1], idx, rs[2])
+    assert out.shape == (60, 20)
+    rel = 1e-4 if dtype == torch.float32 else 1e-10
+    assert (out - rout).abs().max() <= rel * (1 + rout.abs().max())
+    assert bool((out[:3] == 0).all())
+    g = torch.randn_like(out)
+    ga = torch.autograd.grad(out, xs, g)
+    gr = torch.autograd.grad(rout, rs, g)
+    for name, a, b in zip("xwm", ga, gr):
+        assert (a - b).abs().max() <= (1e-3 if dtype == torch.float32 else 1e-8) * (1 + b.abs().max()), name
+
+
+def test_masked_aggregate_gradcheck_float64():
+    x, w, idx, m = _aggregate_inputs("cpu", n=8, p=10, k=4, cin=3, cmid=2)
+    m = m + 0.05  # keep the normaliser away from its eps kink
+    m[0] = 0.0
+    assert torch.autograd.gradcheck(lambda a, b, c: ops.masked_pointconv_aggregate(a, b, idx, c),
+                                    tuple(t.requires_grad_() for t in (x, w, m)))
+
+
+def _random_rotation(gen, dtype):
+    q = torch.randn(4, generator=gen, dtype=dtype)
+    q = q / q.norm()
+    w, x, y, z = q
+    return torch.stack([torch.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)]),
+                        torch.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)]),
+                        torch.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)])])
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_fit_rigid_recovers_rotations_exactly(device, dtype):
+    gen = torch.Generator().manual_seed(4)
+    num = 6
+    seg = torch.randint(0, num, (600,), generator=gen)
+    src = torch.randn(600, 3, generator=gen, dtype=dtype) * 0.05
+    Rs = torch.stack([_random_rotation(gen, dtype) for _ in range(num)])
+    ts = torch.randn(num, 3, generator=gen, dtype=dtype)
+    dst = torch.einsum("nij,nj->ni", Rs[seg], src) + ts[seg]
+    R, t = ops.fit_rigid(src.to(device), dst.to(device), seg.to(device), num)
+    tol = 1e-5 if dtype == torch.float32 else 1e-12
+    assert torch.allclose(R.cpu(), Rs, atol=tol) and torch.allclose(t.cpu(), ts, atol=tol * 10)
+    assert torch.allclose(torch.linalg.det(R.cpu().double()), torch.ones(num, dtype=torch.float64), atol=1e-6)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_fit_rigid_noisy_matches_svd_reference_and_gradients(device):
+    gen = torch.Generator().manual_seed(5)
+    seg = torch.randint(0, 4, (200,), generator=gen)
+    src = torch.randn(200, 3, generator=gen, dtype=torch.float64)
+    R0 = _random_rotation(gen, torch.float64)
+    dst = src @ R0.T + 0.2 + 0.05 * torch.randn(200, 3, generator=gen, dtype=torch.float64)
+    wts = torch.rand(200, generator=gen, dtype=torch.float64)
+    ins = [t.to(device).requires_grad_() for t in (src, dst, wts)]
+    rins = [t.clone().detach().requires_grad_() for t in (src, dst, wts)]
+    R, t = ops.fit_rigid(ins[0], ins[1], seg.to(device), 4, weights=ins[2])
+    Rr, tr = ref.fit_rigid(rins[0], rins[1], seg, 4, weights=rins[2])
+    assert torch.allclose(R.cpu(), Rr, atol=1e-10) and torch.allclose(t.cpu(), tr, atol=1e-10)
+    gR, gt = torch.randn(4, 3, 3, generator=gen, dtype=torch.float64), torch.randn(4, 3, generator=gen, dtype=torch.float64)
+    ga = torch.autograd.grad((R * gR.to(device)).sum() + (t * gt.to(device)).sum(), ins)
+    gr = torch.autograd.grad((Rr * gR).sum() + (tr * gt).sum(), rins)
+    for name, a, b in zip(["src", "dst", "weights"], ga, gr):
+        assert (a.cpu() - b).abs().max() <= 1e-3 * (1 + b.abs().max()), name
+
+
+def test_fit_rigid_gradcheck_float64_and_near_symmetric_spread():
+    gen = torch.Generator().manual_seed(6)
+    seg = torch.tensor([0] * 6 + [1] * 5)
+    src = torch.randn(11, 3, generator=gen, dtype=torch.float64)
+    src[6:] = torch.tensor([[1.0, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 0.3]], dtype=torch.float64)
+    dst = src @ _random_rotation(gen, torch.float64).T + 0.1 * torch.randn(11, 3, generator=gen, dtype=torch.float64)
+    wts = torch.rand(11, generator=gen, dtype=torch.float64) + 0.5
+    fn = lambda a, b, c: torch.cat([x.reshape(-1) for x in ops.fit_rigid(a, b, seg, 2, weights=c)])
+    assert torch.autograd.gradcheck(fn, tuple(t.requires_grad_() for t in (src, dst, wts)))
+
+
+def test_fit_rigid_fallbacks():
+    src = torch.tensor([[0.0, 0, 0], [1, 0, 0], [0.0, 0, 0], [1, 0, 0], [2, 0, 0], [0.5, 0.5, 0.5]])
+    dst = src + torch.tensor([0.5, 0.0, 0.0])
+    seg = torch.tensor([0, 0, 1, 1, 1, 3])
+    R, t = ops.fit_rigid(src, dst, seg, 4)
+    eye = torch.eye(3).expand(4, 3, 3)
+    assert torch.allclose(R, eye)  # < 3 points, collinear, empty, single point
+    assert torch.allclose(t[:2], torch.tensor([[0.5, 0, 0]] * 2)) and torch.equal(t[2], torch.zeros(3))
+    zero_w = ops.fit_rigid(src, dst, seg, 4, weights=torch.zeros(6))
+    assert torch.allclose(zero_w[0], eye) and torch.equal(zero_w[1], torch.zeros(4, 3))
+
+
+@pytest.mark.parametrize("call,err,match", [
+    (lambda: ops.knn(torch.rand(5, 3), 0, 0.1), ValueError, "k: expected an int >= 1"),
+    (lambda: ops.knn(torch.rand(5, 3), 2, -1.0), ValueError, "radius: expected a finite number > 0"),
+    (lambda: ops.knn(torch.rand(5, 3), 2, float("inf")), ValueError, "radius"),
+    (lambda: ops.knn(torch.rand(5, 2), 2, 0.1), ValueError, "points: expected shape"),
+    (lambda: ops.knn(torch.zeros(0, 3), 2, 0.1), ValueError, "points: the point set is empty"),
+    (lambda: ops.knn(torch.tensor([[float("nan"), 0, 0]]), 2, 0.1), ValueError, "points: contains NaN"),
+    (lambda: ops.knn(torch.rand(5, 3), 2, 0.1, offsets=torch.tensor([0, 4])), ValueError, "offsets"),
+    (lambda: ops.knn(torch.rand(5, 3), 2, 0.1, query_offsets=torch.tensor([0, 5])), ValueError, "query_offsets"),
+    (lambda: ops.knn(torch.rand(5, 3), 2, 0.1, offsets=torch.tensor([0, 5]), queries=torch.rand(2, 3)),
+     ValueError, "query_offsets: must give"),
+    (lambda: ops.radius_neighbors(torch.rand(5, 3, dtype=torch.float16), 0.1), TypeError, "points: expected dtype"),
+    (lambda: ops.voxel_clusters(torch.rand(5, 3), 0.0), ValueError, "cell_size"),
+    (lambda: ops.voxel_clusters(torch.rand(5, 3) * 1e6, 0.01), ValueError, "points: span cells"),
+    (lambda: ops.voxel_clusters(torch.rand(5, 3), 0.1, torch.full((5,), 1 << 15)), ValueError, "groups: expected values"),
+    (lambda: ops.voxel_pool(torch.rand(5, 2), torch.tensor([0, 1, 2, 3, 9]), 4), ValueError, "cluster: values must lie"),
+    (lambda: ops.voxel_unpool(torch.rand(3, 2), torch.tensor([0, 3])), ValueError, "cluster: values must lie"),
+    (lambda: ops.masked_pointconv_aggregate(torch.rand(4, 3), torch.rand(2, 2, 4), torch.tensor([[0, 4], [1, 1]]),
+                                            torch.rand(2, 2)), ValueError, "idx: values must be -1"),
+    (lambda: ops.masked_pointconv_aggregate(torch.rand(4, 3), torch.rand(2, 2, 4), torch.tensor([[0, 1], [1, 1]]),
+                                            torch.rand(2, 3)), ValueError, "m: expected shape"),
+    (lambda: ops.masked_pointconv_aggregate(torch.rand(4, 3), torch.rand(2, 2, 4).double(), torch.zeros(2, 2).long(),
+                                            torch.rand(2, 2)), TypeError, "w: expected dtype"),
+    (lambda: ops.masked_pointconv_aggregate(torch.rand(4, 3), torch.rand(2, 2, 4), torch.zeros(2, 2, dtype=torch.int32),
+                                            torch.rand(2, 2)), TypeError, "idx: expected dtype"),
+    (lambda: ops.masked_pointconv_aggregate(torch.full((4, 3), float("nan")), torch.rand(2, 2, 4), torch.zeros(2, 2).long(),
+                                            torch.rand(2, 2)), ValueError, "x: contains NaN"),
+    (lambda: ops.fit_rigid(torch.rand(5, 3), torch.rand(4, 3), torch.zeros(5).long(), 1), ValueError, "dst: expected shape"),
+    (lambda: ops.fit_rigid(torch.rand(5, 3), torch.rand(5, 3), torch.zeros(5).long(), 0), ValueError, "num_segments"),
+    (lambda: ops.fit_rigid(torch.rand(5, 3), torch.rand(5, 3), torch.full((5,), 2), 2), ValueError, "segment_ids: values"),
+    (lambda: ops.fit_rigid(torch.rand(5, 3), torch.rand(5, 3), torch.zeros(5).long(), 1, -torch.ones(5)), ValueError, "weights: must be >= 0"),
+])
+def test_bad_inputs_get_clear_errors(call, err, match):
+    with pytest.raises(err, match=match):
+        call()

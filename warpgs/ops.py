@@ -1,0 +1,393 @@
+"""Torch-facing point operations over the Warp kernels in ``warpgs.kernels``.
+
+Each op validates its inputs, launches on torch's stream, and (where it has
+a gradient) is a ``torch.autograd.Function`` whose backward runs the
+hand-written adjoint kernels. ``warpgs.kernels.reference`` holds the
+pure-torch twins with the same signatures.
+
+- :func:`knn`, :func:`radius_neighbors`: grouped hash-grid neighbour search.
+- :func:`voxel_clusters`, :func:`voxel_pool`, :func:`voxel_unpool`: grid pooling.
+- :func:`masked_pointconv_aggregate`: the fused masked PointConv sum (paper eq. 11).
+- :func:`fit_rigid`: batched weighted Kabsch with a polar-factor gradient.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import warp as wp
+
+from .bridge import to_warp, torch_stream
+from .checks import check_tensor
+from .kernels import neighbors, pointconv, umeyama, voxel
+
+__all__ = ["knn", "radius_neighbors", "voxel_clusters", "voxel_pool", "voxel_unpool",
+           "masked_pointconv_aggregate", "fit_rigid"]
+
+_FLOATS = (torch.float32, torch.float64)
+_GRID_DIM = 128  # hash-grid buckets per axis; cells hash into them, so any extent works
+_grids: dict[str, wp.HashGrid] = {}
+
+
+def _hash_grid(device: wp.context.Device) -> wp.HashGrid:
+    """One reusable hash grid per device (its buffers grow on demand and are kept)."""
+    key = str(device)
+    if key not in _grids:
+        _grids[key] = wp.HashGrid(_GRID_DIM, _GRID_DIM, _GRID_DIM, device=device)
+    return _grids[key]
+
+
+def _check_offsets(name: str, offsets, n: int, device) -> torch.Tensor | None:
+    if offsets is None:
+        return None
+    off = check_tensor(name, offsets, (None,), dtypes=(torch.int64,), device=device)
+    if off.shape[0] < 2 or int(off[0]) != 0 or int(off[-1]) != n or bool((off.diff() < 0).any()):
+        raise ValueError(f"{name}: expected (B+1,) int64 starting at 0, ending at {n}, never decreasing")
+    return off
+
+
+def _group_ids(offsets: torch.Tensor | None, n: int, device) -> torch.Tensor:
+    if offsets is None:
+        return torch.zeros(n, dtype=torch.int32, device=device)
+    return torch.repeat_interleave(torch.arange(len(offsets) - 1, dtype=torch.int32, device=device), offsets.diff())
+
+
+def _prepare_search(points, radius, offsets, queries, query_offsets):
+    points = check_tensor("points", points, (None, 3), dtypes=_FLOATS)
+    if points.shape[0] == 0:
+        raise ValueError("points: the point set is empty")
+    if not (isinstance(radius, (int, float)) and math.isfinite(radius) and radius > 0):
+        raise ValueError(f"radius: expected a finite number > 0, got {radius!r}")
+    offsets = _check_offsets("offsets", offsets, len(points), points.device)
+    if queries is None:
+        if query_offsets is not None:
+            raise ValueError("query_offsets: given without queries")
+        queries, query_offsets = points, offsets
+    else:
+        queries = check_tensor("queries", queries, (None, 3), dtypes=_FLOATS, device=points.device)
+        query_offsets = _check_offsets("query_offsets", query_offsets, len(queries), points.device)
+        if (offsets is None) != (query_offsets is None) or (
+                offsets is not None and len(offsets) != len(query_offsets)):
+            raise ValueError("query_offsets: must give as many scenes as offsets (both or neither)")
+    pts = points.detach().float().contiguous()
+    qs = queries.detach().float().contiguous()
+    groups = _group_ids(offsets, len(pts), pts.device)
+    qgroups = _group_ids(query_offsets, len(qs), pts.device)
+    return pts, qs, groups, qgroups
+
+
+def _built_grid(pts, groups, radius, wd):
+    grid = _hash_grid(wd)
+    grid.build(to_warp(pts, wp.vec3, "points"), float(radius), groups=to_warp(groups, wp.int32, "groups"))
+    return grid
+
+
+def knn(points, k: int, radius: float, offsets=None, queries=None, query_offsets=None):
+    """Exact k nearest neighbours within ``radius``, object-agnostic, scenes kept apart.
+
+    Args:
+        points: source points [m], (N, 3) float.
+        k: neighbours per query, >= 1.
+        radius: search radius [m], > 0.
+        offsets: (B+1,) int64 scene boundaries of ``points`` for packed batches.
+        queries: query points (Q, 3); defaults to ``points`` (a point is its own nearest neighbour).
+        query_offsets: (B+1,) scene boundaries of ``queries``.
+
+    Returns:
+        idx: (Q, k) int64 indices into ``points``, sorted by distance (ties by index), -1 padded.
+        d2: (Q, k) float32 squared distances [m^2], inf where padded.
+
+    Distances are computed in float32.
+    """
+    if isinstance(k, bool) or not isinstance(k, int) or k <= 0:
+        raise ValueError(f"k: expected an int >= 1, got {k!r}")
+    pts, qs, groups, qgroups = _prepare_search(points, radius, offsets, queries, query_offsets)
+    idx = torch.empty(len(qs), k, dtype=torch.int64, device=pts.device)
+    d2 = torch.empty(len(qs), k, dtype=torch.float32, device=pts.device)
+    with torch_stream(pts.device) as wd:
+        grid = _built_grid(pts, groups, radius, wd)
+        wp.launch(neighbors.knn_kernel, dim=len(qs),
+                  inputs=[grid.id, to_warp(pts, wp.vec3), to_warp(qs, wp.vec3), to_warp(qgroups, wp.int32),
+                          float(radius), k],
+                  outputs=[to_warp(idx), to_warp(d2)], device=wd)
+    return idx, d2
+
+
+def radius_neighbors(points, radius: float, offsets=None, queries=None, query_offsets=None):
+    """All neighbours within ``radius`` (the epsilon-ball graph), as CSR.
+
+    Returns ``idx`` (E,) int64 indices into ``points`` and ``row_splits`` (Q+1,)
+    int64: the neighbours of query q are ``idx[row_splits[q]:row_splits[q+1]]``
+    (in no particular order). Arguments as in :func:`knn`.
+    """
+    pts, qs, groups, qgroups = _prepare_search(points, radius, offsets, queries, query_offsets)
+    counts = torch.empty(len(qs), dtype=torch.int64, device=pts.device)
+    with torch_stream(pts.device) as wd:
+        grid = _built_grid(pts, groups, radius, wd)
+        args = [grid.id, to_warp(pts, wp.vec3), to_warp(qs, wp.vec3), to_warp(qgroups, wp.int32), float(radius)]
+        wp.launch(neighbors.radius_count_kernel, dim=len(qs), inputs=args, outputs=[to_warp(counts)], device=wd)
+        row_splits = torch.zeros(len(qs) + 1, dtype=torch.int64, device=pts.device)
+        torch.cumsum(counts, 0, out=row_splits[1:])
+        idx = torch.empty(int(row_splits[-1]), dtype=torch.int64, device=pts.device)
+        wp.launch(neighbors.radius_fill_kernel, dim=len(qs), inputs=[*args, to_warp(row_splits)],
+                  outputs=[to_warp(idx)], device=wd)
+    return idx, row_splits
+
+
+# -- voxel pooling ------------------------------------------------------------------------
+def voxel_clusters(points, cell_size: float, groups=None):
+    """Assign every point to its occupied voxel cell, one cluster per (group, cell).
+
+    Args:
+        points: (N, 3) float [m].
+        cell_size: voxel edge [m], > 0 (the U-Net uses 0.02 and 0.05).
+        groups: optional (N,) int64 in [0, 2^15), e.g. ``scene * M + object`` so
+            cells never mix scenes or objects.
+
+    Returns:
+        cluster: (N,) int64 cluster of every point, clusters ordered by (group, cell).
+        num_clusters: int.
+    """
+    points = check_tensor("points", points, (None, 3), dtypes=_FLOATS)
+    if not (isinstance(cell_size, (int, float)) and math.isfinite(cell_size) and cell_size > 0):
+        raise ValueError(f"cell_size: expected a finite number > 0, got {cell_size!r}")
+    n = len(points)
+    if groups is None:
+        groups = torch.zeros(n, dtype=torch.int64, device=points.device)
+    groups = check_tensor("groups", groups, (n,), dtypes=(torch.int64,), device=points.device)
+    if n == 0:
+        return torch.zeros(0, dtype=torch.int64, device=points.device), 0
+    half = 1 << (voxel.CELL_BITS - 1)
+    lo = math.floor(float(points.detach().min()) / cell_size)
+    hi = math.floor(float(points.detach().max()) / cell_size)
+    if lo < -half or hi >= half:
+        raise ValueError(f"points: span cells {lo}..{hi} at cell_size {cell_size}, more than the {2 * half} "
+                         f"cells per axis a voxel key holds")
+    if int(groups.min()) < 0 or int(groups.max()) >= half:
+        raise ValueError(f"groups: expected values in [0, {half}), got {int(groups.min())}..{int(groups.max())}")
+    keys = torch.empty(n, dtype=torch.int64, device=points.device)
+    pts = points.detach().contiguous()
+    with torch_stream(points.device) as wd:
+        wp.launch(voxel.voxel_keys_kernel, dim=n, inputs=[to_warp(pts), to_warp(groups.contiguous()), float(cell_size)],
+                  outputs=[to_warp(keys)], device=wd)
+    uniq, cluster = torch.unique(keys, return_inverse=True)
+    return cluster, len(uniq)
+
+
+def _scatter_add(values: torch.Tensor, segment: torch.Tensor, num_segments: int) -> torch.Tensor:
+    out = torch.zeros(num_segments, values.shape[1], dtype=values.dtype, device=values.device)
+    if values.numel():
+        with torch_stream(values.device) as wd:
+            wp.launch(voxel.scatter_add_kernel, dim=values.shape, inputs=[to_warp(values), to_warp(segment)],
+                      outputs=[to_warp(out)], device=wd)
+    return out
+
+
+def _gather_rows(values: torch.Tensor, segment: torch.Tensor) -> torch.Tensor:
+    out = torch.empty(len(segment), values.shape[1], dtype=values.dtype, device=values.device)
+    if out.numel():
+        with torch_stream(values.device) as wd:
+            wp.launch(voxel.gather_rows_kernel, dim=out.shape, inputs=[to_warp(values), to_warp(segment)],
+                      outputs=[to_warp(out)], device=wd)
+    return out
+
+
+class _VoxelPool(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, values, cluster, num_clusters):
+        counts = torch.bincount(cluster, minlength=num_clusters).clamp_min(1).to(values.dtype)
+        ctx.save_for_backward(cluster, counts)
+        return _scatter_add(values.contiguous(), cluster, num_clusters) / counts[:, None]
+
+    @staticmethod
+    def backward(ctx, grad):
+        cluster, counts = ctx.saved_tensors
+        return _gather_rows((grad / counts[:, None]).contiguous(), cluster), None, None
+
+
+class _VoxelUnpool(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, coarse, cluster):
+        ctx.save_for_backward(cluster)
+        ctx.num_clusters = len(coarse)
+        return _gather_rows(coarse.contiguous(), cluster)
+
+    @staticmethod
+    def backward(ctx, grad):
+        (cluster,) = ctx.saved_tensors
+        return _scatter_add(grad.contiguous(), cluster, ctx.num_clusters), None
+
+
+def _check_cluster(cluster, n: int, num_clusters: int, device) -> torch.Tensor:
+    cluster = check_tensor("cluster", cluster, (n,), dtypes=(torch.int64,), device=device)
+    if n and (int(cluster.min()) < 0 or int(cluster.max()) >= num_clusters):
+        raise ValueError(f"cluster: values must lie in [0, num_clusters={num_clusters})")
+    return cluster.contiguous()
+
+
+def voxel_pool(values, cluster, num_clusters: int) -> torch.Tensor:
+    """Mean of ``values`` (N, C) over each cluster -> (num_clusters, C); differentiable."""
+    values = check_tensor("values", values, (None, None), dtypes=_FLOATS)
+    cluster = _check_cluster(cluster, len(values), num_clusters, values.device)
+    return _VoxelPool.apply(values, cluster, int(num_clusters))
+
+
+def voxel_unpool(coarse, cluster) -> torch.Tensor:
+    """Copy each cluster's row of ``coarse`` (S, C) back to its points -> (N, C); differentiable."""
+    coarse = check_tensor("coarse", coarse, (None, None), dtypes=_FLOATS)
+    cluster = check_tensor("cluster", cluster, (None,), dtypes=(torch.int64,), device=coarse.device)
+    cluster = _check_cluster(cluster, len(cluster), len(coarse), coarse.device)
+    return _VoxelUnpool.apply(coarse, cluster)
+
+
+# -- masked PointConv aggregation -----------------------------------------------------------
+class _MaskedAggregate(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x, w, idx, m, eps):
+        n, k, cmid = w.shape
+        out = torch.empty(n, x.shape[1] * cmid, dtype=x.dtype, device=x.device)
+        denom = torch.empty(n, dtype=x.dtype, device=x.device)
+        if n:
+            with torch_stream(x.device) as wd:
+                wp.launch(pointconv.aggregate_forward_kernel, dim=(n, x.shape[1], cmid),
+                          inputs=[to_warp(x), to_warp(w), to_warp(idx), to_warp(m), eps],
+                          outputs=[to_warp(out), to_warp(denom)], device=wd)
+        ctx.save_for_backward(x, w, idx, m, out, denom)
+        ctx.eps = eps
+        return out
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        x, w, idx, m, out, denom = ctx.saved_tensors
+        grad_out = grad_out.contiguous()
+        n, k, cmid = w.shape
+        grad_x = torch.zeros_like(x)
+        grad_w = torch.empty_like(w)
+        grad_m = torch.empty_like(m)
+        if n:
+            grad_dot_out = (grad_out * out).sum(1)
+            with torch_stream(x.device) as wd:
+                wp.launch(pointconv.aggregate_backward_x_kernel, dim=(n, k, x.shape[1]),
+                          inputs=[to_warp(grad_out), to_warp(w), to_warp(idx), to_warp(m), to_warp(denom)],
+                          outputs=[to_warp(grad_x)], device=wd)
+                wp.launch(pointconv.aggregate_backward_wm_kernel, dim=(n, k),
+                          inputs=[to_warp(grad_out), to_warp(grad_dot_out), to_warp(x), to_warp(w), to_warp(idx),
+                                  to_warp(m), to_warp(denom), ctx.eps],
+                          outputs=[to_warp(grad_w), to_warp(grad_m)], device=wd)
+        return grad_x, grad_w, None, grad_m, None
+
+
+def masked_pointconv_aggregate(x, w, idx, m, eps: float = 1e-6) -> torch.Tensor:
+    """Masked, normalised PointConv neighbourhood sum (paper eq. 11), fused.
+
+    ``out[n, c*Cmid + j] = sum_k m[n,k] x[idx[n,k], c] w[n,k,j] / max(sum_k m[n,k], eps)``
+
+    Args:
+        x: input features (P, Cin) of the source points.
+        w: kernel-MLP weights (N, K, Cmid) for each query's neighbours.
+        idx: (N, K) int64 indices into ``x``, -1 for padding (ignored).
+        m: (N, K) masks, ``w_i . w_0`` (object conv) or ``1 - w_i . w_0`` (relational conv).
+        eps: floor of the normaliser, so an all-zero mask row gives zeros.
+
+    Returns:
+        (N, Cin * Cmid), differentiable in x, w and m. Never materialises (N, K, Cin).
+    """
+    x = check_tensor("x", x, (None, None), dtypes=_FLOATS)
+    w = check_tensor("w", w, (None, None, None), dtypes=(x.dtype,), device=x.device)
+    n, k, _ = w.shape
+    idx = check_tensor("idx", idx, (n, k), dtypes=(torch.int64,), device=x.device)
+    m = check_tensor("m", m, (n, k), dtypes=(x.dtype,), device=x.device)
+    if idx.numel() and (int(idx.min()) < -1 or int(idx.max()) >= len(x)):
+        raise ValueError(f"idx: values must be -1 (padding) or lie in [0, {len(x)}) (rows of x), "
+                         f"got {int(idx.min())}..{int(idx.max())}")
+    if not (isinstance(eps, float) and eps > 0):
+        raise ValueError(f"eps: expected a float > 0, got {eps!r}")
+    return _MaskedAggregate.apply(x.contiguous(), w.contiguous(), idx.contiguous(), m.contiguous(), eps)
+
+
+# -- rigid fitting ---------------------------------------------------------------------------
+class _FitRigid(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, src, dst, weights, segment_ids, num_segments):
+        dev, dt = src.device, src.dtype
+        f64 = dict(dtype=torch.float64, device=dev)
+        wsum = torch.zeros(num_segments, **f64)
+        src_sum = torch.zeros(num_segments, 3, **f64)
+        dst_sum = torch.zeros(num_segments, 3, **f64)
+        count = torch.zeros(num_segments, dtype=torch.int32, device=dev)
+        cov = torch.zeros(num_segments, 3, 3, **f64)
+        R = torch.empty(num_segments, 3, 3, dtype=dt, device=dev)
+        t = torch.empty(num_segments, 3, dtype=dt, device=dev)
+        svd_u, svd_v = torch.empty(num_segments, 3, 3, **f64), torch.empty(num_segments, 3, 3, **f64)
+        svd_s = torch.empty(num_segments, 3, **f64)
+        valid = torch.empty(num_segments, dtype=torch.int32, device=dev)
+        point_args = [to_warp(src), to_warp(dst), to_warp(weights), to_warp(segment_ids)]
+        sums = [to_warp(wsum), to_warp(src_sum, wp.vec3d), to_warp(dst_sum, wp.vec3d)]
+        with torch_stream(dev) as wd:
+            if len(src):
+                wp.launch(umeyama.rigid_moments_kernel, dim=len(src), inputs=point_args,
+                          outputs=[*sums, to_warp(count)], device=wd)
+                wp.launch(umeyama.rigid_covariance_kernel, dim=len(src), inputs=[*point_args, *sums],
+                          outputs=[to_warp(cov, wp.mat33d)], device=wd)
+            wp.launch(umeyama.rigid_solve_kernel, dim=num_segments,
+                      inputs=[to_warp(cov, wp.mat33d), *sums, to_warp(count)],
+                      outputs=[to_warp(R), to_warp(t), to_warp(svd_u, wp.mat33d), to_warp(svd_s, wp.vec3d),
+                               to_warp(svd_v, wp.mat33d), to_warp(valid)], device=wd)
+        ctx.save_for_backward(src, dst, weights, segment_ids, wsum, src_sum, dst_sum, svd_u, svd_s, svd_v, valid)
+        return R, t
+
+    @staticmethod
+    def backward(ctx, grad_R, grad_t):
+        src, dst, weights, segment_ids, wsum, src_sum, dst_sum, svd_u, svd_s, svd_v, valid = ctx.saved_tensors
+        s = len(wsum)
+        grad_R = torch.zeros(s, 3, 3, dtype=src.dtype, device=src.device) if grad_R is None else grad_R.contiguous()
+        grad_t = torch.zeros(s, 3, dtype=src.dtype, device=src.device) if grad_t is None else grad_t.contiguous()
+        f64 = dict(dtype=torch.float64, device=src.device)
+        grad_cov, grad_cs, grad_cd = torch.empty(s, 3, 3, **f64), torch.empty(s, 3, **f64), torch.empty(s, 3, **f64)
+        grad_src, grad_dst, grad_w = torch.empty_like(src), torch.empty_like(dst), torch.empty_like(weights)
+        seg_grads = [to_warp(grad_cov, wp.mat33d), to_warp(grad_cs, wp.vec3d), to_warp(grad_cd, wp.vec3d)]
+        with torch_stream(src.device) as wd:
+            wp.launch(umeyama.rigid_backward_segment_kernel, dim=s,
+                      inputs=[to_warp(grad_R), to_warp(grad_t), to_warp(wsum), to_warp(src_sum, wp.vec3d),
+                              to_warp(svd_u, wp.mat33d), to_warp(svd_s, wp.vec3d), to_warp(svd_v, wp.mat33d),
+                              to_warp(valid)],
+                      outputs=seg_grads, device=wd)
+            if len(src):
+                wp.launch(umeyama.rigid_backward_point_kernel, dim=len(src),
+                          inputs=[to_warp(src), to_warp(dst), to_warp(weights), to_warp(segment_ids), to_warp(wsum),
+                                  to_warp(src_sum, wp.vec3d), to_warp(dst_sum, wp.vec3d), *seg_grads],
+                          outputs=[to_warp(grad_src), to_warp(grad_dst), to_warp(grad_w)], device=wd)
+        return grad_src, grad_dst, grad_w, None, None
+
+
+def fit_rigid(src, dst, segment_ids, num_segments: int, weights=None):
+    """Weighted rigid fit (Kabsch / Umeyama, no scale) for every segment in one launch.
+
+    Args:
+        src, dst: corresponding points (N, 3) [m]; the fit maps src onto dst.
+        segment_ids: (N,) int64 in [0, num_segments), e.g. the object of each point.
+        num_segments: S >= 1.
+        weights: optional (N,) >= 0 (e.g. soft object membership); 1 by default.
+
+    Returns:
+        R: (S, 3, 3) rotations (det +1) and t: (S, 3) with dst ~ R src + t.
+        Segments with < 3 points of positive weight or a degenerate (collinear)
+        spread get R = I and t = centroid difference (t = 0 without weight).
+        Differentiable in src, dst and weights (hand-written polar-factor gradient).
+    """
+    src = check_tensor("src", src, (None, 3), dtypes=_FLOATS)
+    n = len(src)
+    dst = check_tensor("dst", dst, (n, 3), dtypes=(src.dtype,), device=src.device)
+    segment_ids = check_tensor("segment_ids", segment_ids, (n,), dtypes=(torch.int64,), device=src.device)
+    if isinstance(num_segments, bool) or not isinstance(num_segments, int) or num_segments < 1:
+        raise ValueError(f"num_segments: expected an int >= 1, got {num_segments!r}")
+    if n and (int(segment_ids.min()) < 0 or int(segment_ids.max()) >= num_segments):
+        raise ValueError(f"segment_ids: values must lie in [0, num_segments={num_segments})")
+    if weights is None:
+        weights = torch.ones(n, dtype=src.dtype, device=src.device)
+    weights = check_tensor("weights", weights, (n,), dtypes=(src.dtype,), device=src.device)
+    if n and float(weights.detach().min()) < 0:
+        raise ValueError("weights: must be >= 0")
+    return _FitRigid.apply(src.contiguous(), dst.contiguous(), weights.contiguous(), segment_ids.contiguous(),
+                           num_segments)
