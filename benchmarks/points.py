@@ -7,9 +7,8 @@ Prints one markdown table of median time and peak memory:
   vs gather + einsum (forward and forward+backward).
 
 Peak memory on CUDA is torch's peak allocation during the call (Warp's hash grid
-buffers are reported separately); on CPU it is the rise of the peak resident
-memory of a fresh process running the call once, meaningful only where the op
-needs more than the start-up transients of importing torch (N >= 100k).
+buffers are reported separately); on CPU it is the rise of resident memory, sampled
+every millisecond, in a fresh process running the call once.
 
     python benchmarks/points.py --device cuda --sizes 100000 1000000
 """
@@ -20,6 +19,7 @@ import argparse
 import multiprocessing as mp
 import resource
 import statistics
+import threading
 import time
 
 import numpy as np
@@ -113,20 +113,32 @@ def time_call(call, args, device: str, repeats: int) -> float:
     return statistics.median(times)
 
 
+def _rss() -> int:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * resource.getpagesize()
+
+
 def _cpu_peak_child(n, device, op, impl, queue):
     # A tiny run first loads libraries and kernel modules, so they do not count as the op's memory.
-    for o, i, setup, call in cases(64, device):
-        if (o, i) == (op, impl):
-            call(*setup())
-    for o, i, setup, call in cases(n, device):
-        if (o, i) == (op, impl):
-            args = setup()
-            with open("/proc/self/statm") as f:
-                before = int(f.read().split()[1]) * resource.getpagesize()
-            call(*args)
-            peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
-            queue.put(max(peak - before, 0))
-            return
+    chosen = [(setup, call) for o, i, setup, call in cases(64, device) if (o, i) == (op, impl)]
+    chosen[0][1](*chosen[0][0]())
+    setup, call = [(s, c) for o, i, s, c in cases(n, device) if (o, i) == (op, impl)][0]
+    args = setup()
+    before = _rss()
+    peak = [before]
+    done = threading.Event()
+
+    def sample():  # resident memory sampled every millisecond while the op runs
+        while not done.is_set():
+            peak[0] = max(peak[0], _rss())
+            time.sleep(1e-3)
+
+    sampler = threading.Thread(target=sample)
+    sampler.start()
+    call(*args)
+    done.set()
+    sampler.join()
+    queue.put(max(peak[0], _rss()) - before)
 
 
 def peak_memory(call, setup, device: str, n: int, op: str, impl: str) -> int:

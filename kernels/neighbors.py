@@ -19,11 +19,18 @@ def knn_kernel(
     query_groups: wp.array(dtype=wp.int32),
     radius: float,
     k: int,
+    queries_are_points: int,
     out_idx: wp.array2d(dtype=wp.int64),
     out_d2: wp.array2d(dtype=float),
 ):
-    """Row q of ``out_idx``/``out_d2``: the k nearest points within ``radius``, by (distance, index); -1 / inf padded."""
+    """Row q of ``out_idx``/``out_d2``: the k nearest points within ``radius``, by (distance, index); -1 / inf padded.
+
+    When the queries are the grid's own points, thread t takes the t-th point in
+    cell order, so neighbouring threads read neighbouring cells (memory coherence).
+    """
     q = wp.tid()
+    if queries_are_points != 0:
+        q = wp.hash_grid_point_id(grid, q)
     p = queries[q]
     r2 = radius * radius
     for j in range(k):

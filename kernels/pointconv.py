@@ -15,7 +15,11 @@ from typing import Any
 
 import warp as wp
 
-__all__ = ["aggregate_forward_kernel", "aggregate_backward_x_kernel", "aggregate_backward_wm_kernel"]
+__all__ = ["MAX_CMID", "aggregate_forward_kernel", "aggregate_backward_x_kernel", "aggregate_backward_wm_kernel"]
+
+
+MAX_CMID = 8  # kernel-MLP width limit: one thread keeps all Cmid sums in registers
+_sums_t = wp.types.vector(length=MAX_CMID, dtype=wp.float64)
 
 
 @wp.kernel(enable_backward=False)
@@ -28,22 +32,28 @@ def aggregate_forward_kernel(
     out: wp.array2d(dtype=Any),
     denom: wp.array(dtype=Any),
 ):
-    """One thread per (n, c, j); thread (n, 0, 0) also stores max(sum_k m[n,k], eps) for the backward."""
-    n, c, j = wp.tid()
+    """One thread per (n, c) computes all Cmid outputs, reading each neighbour's idx, m and x once.
+
+    Sums run in float64; thread (n, 0) also stores max(sum_k m[n,k], eps) for the backward.
+    """
+    n, c = wp.tid()
     num_k = idx.shape[1]
     cmid = w.shape[2]
-    acc = type(out[0, 0])(0.0)
-    s = type(out[0, 0])(0.0)
+    sums = _sums_t()
+    s = wp.float64(0.0)
     for kk in range(num_k):
         i = idx[n, kk]
         if i >= wp.int64(0):
-            mk = m[n, kk]
+            mk = wp.float64(m[n, kk])
             s += mk
-            acc += mk * x[i, c] * w[n, kk, j]
-    d = wp.max(s, type(s)(eps))
-    out[n, c * cmid + j] = acc / d
-    if c == 0 and j == 0:
-        denom[n] = d
+            xm = mk * wp.float64(x[i, c])
+            for j in range(cmid):
+                sums[j] += xm * wp.float64(w[n, kk, j])
+    d = wp.max(s, wp.float64(eps))
+    for j in range(cmid):
+        out[n, c * cmid + j] = type(out[0, 0])(sums[j] / d)
+    if c == 0:
+        denom[n] = type(denom[0])(d)
 
 
 @wp.kernel(enable_backward=False)

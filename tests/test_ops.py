@@ -253,6 +253,8 @@ def test_fit_rigid_fallbacks():
                                             torch.rand(2, 2)), TypeError, "idx: expected dtype"),
     (lambda: ops.masked_pointconv_aggregate(torch.full((4, 3), float("nan")), torch.rand(2, 2, 4), torch.zeros(2, 2).long(),
                                             torch.rand(2, 2)), ValueError, "x: contains NaN"),
+    (lambda: ops.masked_pointconv_aggregate(torch.rand(4, 3), torch.rand(2, 2, 9), torch.zeros(2, 2).long(),
+                                            torch.rand(2, 2)), ValueError, "at most 8"),
     (lambda: ops.fit_rigid(torch.rand(5, 3), torch.rand(4, 3), torch.zeros(5).long(), 1), ValueError, "dst: expected shape"),
     (lambda: ops.fit_rigid(torch.rand(5, 3), torch.rand(5, 3), torch.zeros(5).long(), 0), ValueError, "num_segments"),
     (lambda: ops.fit_rigid(torch.rand(5, 3), torch.rand(5, 3), torch.full((5,), 2), 2), ValueError, "segment_ids: values"),

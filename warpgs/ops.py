@@ -109,7 +109,7 @@ def knn(points, k: int, radius: float, offsets=None, queries=None, query_offsets
         grid = _built_grid(pts, groups, radius, wd)
         wp.launch(neighbors.knn_kernel, dim=len(qs),
                   inputs=[grid.id, to_warp(pts, wp.vec3), to_warp(qs, wp.vec3), to_warp(qgroups, wp.int32),
-                          float(radius), k],
+                          float(radius), k, int(queries is None)],
                   outputs=[to_warp(idx), to_warp(d2)], device=wd)
     return idx, d2
 
@@ -250,7 +250,7 @@ class _MaskedAggregate(torch.autograd.Function):
         denom = torch.empty(n, dtype=x.dtype, device=x.device)
         if n:
             with torch_stream(x.device) as wd:
-                wp.launch(pointconv.aggregate_forward_kernel, dim=(n, x.shape[1], cmid),
+                wp.launch(pointconv.aggregate_forward_kernel, dim=(n, x.shape[1]),
                           inputs=[to_warp(x), to_warp(w), to_warp(idx), to_warp(m), eps],
                           outputs=[to_warp(out), to_warp(denom)], device=wd)
         ctx.save_for_backward(x, w, idx, m, out, denom)
@@ -295,7 +295,9 @@ def masked_pointconv_aggregate(x, w, idx, m, eps: float = 1e-6) -> torch.Tensor:
     """
     x = check_tensor("x", x, (None, None), dtypes=_FLOATS)
     w = check_tensor("w", w, (None, None, None), dtypes=(x.dtype,), device=x.device)
-    n, k, _ = w.shape
+    n, k, cmid = w.shape
+    if cmid > pointconv.MAX_CMID:
+        raise ValueError(f"w: Cmid = {cmid} kernel weights per neighbour, at most {pointconv.MAX_CMID} are supported")
     idx = check_tensor("idx", idx, (n, k), dtypes=(torch.int64,), device=x.device)
     m = check_tensor("m", m, (n, k), dtypes=(x.dtype,), device=x.device)
     if idx.numel() and (int(idx.min()) < -1 or int(idx.max()) >= len(x)):
