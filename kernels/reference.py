@@ -10,7 +10,8 @@ from __future__ import annotations
 import torch
 
 __all__ = ["knn", "radius_neighbors", "voxel_clusters", "voxel_pool", "voxel_unpool",
-           "masked_pointconv_aggregate", "fit_rigid"]
+           "masked_pointconv_aggregate", "fit_rigid", "sh_to_rgb", "quat_to_matrix", "render",
+           "rendering_contributions"]
 
 
 def _groups(n: int, offsets: torch.Tensor | None, device) -> torch.Tensor:
@@ -109,3 +110,111 @@ def fit_rigid(src, dst, segment_ids, num_segments, weights=None):
         Rs.append(R)
         ts.append(cd - R @ cs)
     return torch.stack(Rs), torch.stack(ts)
+
+
+_SH_C = (0.28209479177387814, 0.4886025119029199,
+         (1.0925484305920792, -1.0925484305920792, 0.31539156525252005, -1.0925484305920792, 0.5462742152960396),
+         (-0.5900435899266435, 2.890611442640554, -0.4570457994644658, 0.3731763325901154, -0.4570457994644658,
+          1.445305721320277, -0.5900435899266435))
+
+
+def sh_to_rgb(sh, dirs, degree):
+    """3DGS SH colour: (N, K, 3) coefficients along unit ``dirs`` (N, 3) -> clamp(rgb + 0.5, 0)."""
+    c0, c1, c2, c3 = _SH_C
+    x, y, z = dirs[:, 0:1], dirs[:, 1:2], dirs[:, 2:3]
+    rgb = c0 * sh[:, 0]
+    if degree > 0:
+        rgb = rgb - c1 * y * sh[:, 1] + c1 * z * sh[:, 2] - c1 * x * sh[:, 3]
+    if degree > 1:
+        xx, yy, zz = x * x, y * y, z * z
+        rgb = (rgb + c2[0] * x * y * sh[:, 4] + c2[1] * y * z * sh[:, 5] + c2[2] * (2 * zz - xx - yy) * sh[:, 6]
+               + c2[3] * x * z * sh[:, 7] + c2[4] * (xx - yy) * sh[:, 8])
+    if degree > 2:
+        rgb = (rgb + c3[0] * y * (3 * xx - yy) * sh[:, 9] + c3[1] * x * y * z * sh[:, 10]
+               + c3[2] * y * (4 * zz - xx - yy) * sh[:, 11] + c3[3] * z * (2 * zz - 3 * xx - 3 * yy) * sh[:, 12]
+               + c3[4] * x * (4 * zz - xx - yy) * sh[:, 13] + c3[5] * z * (xx - yy) * sh[:, 14]
+               + c3[6] * x * (xx - 3 * yy) * sh[:, 15])
+    return (rgb + 0.5).clamp_min(0.0)
+
+
+def quat_to_matrix(q):
+    """(N, 4) unnormalised w, x, y, z -> (N, 3, 3)."""
+    q = q / q.norm(dim=1, keepdim=True)
+    w, x, y, z = q.unbind(1)
+    return torch.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+                        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+                        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], 1).reshape(-1, 3, 3)
+
+
+def _composite_weights(means, quats, log_scales, logit_opacities, sh, K, w2c, width, height, sh_degree):
+    """Per camera: (weights (P, n) of the n visible Gaussians at the P pixels, their indices, colours, depths)."""
+    ys, xs = torch.meshgrid(torch.arange(height, dtype=means.dtype) + 0.5,
+                            torch.arange(width, dtype=means.dtype) + 0.5, indexing="ij")
+    pix = torch.stack([xs.reshape(-1), ys.reshape(-1)], 1)  # (P, 2)
+    for c in range(len(K)):
+        R, t = w2c[c, :3, :3].to(means), w2c[c, :3, 3].to(means)
+        fx, fy, cx, cy = K[c, 0, 0].to(means), K[c, 1, 1].to(means), K[c, 0, 2].to(means), K[c, 1, 2].to(means)
+        p = means @ R.T + t
+        z = p[:, 2]
+        zs = torch.where(z > 0.01, z, torch.ones_like(z))
+        lim_x, lim_y = 1.3 * 0.5 * width / fx, 1.3 * 0.5 * height / fy
+        tx = (p[:, 0] / zs).clamp(-lim_x, lim_x)
+        ty = (p[:, 1] / zs).clamp(-lim_y, lim_y)
+        zero = torch.zeros_like(zs)
+        J = torch.stack([fx / zs, zero, -fx * tx / zs, zero, fy / zs, -fy * ty / zs], 1).reshape(-1, 2, 3)
+        M = quat_to_matrix(quats) * log_scales.exp()[:, None, :]
+        JW = J @ R
+        cov = JW @ M @ M.transpose(1, 2) @ JW.transpose(1, 2)
+        a, b, d = cov[:, 0, 0] + 0.3, cov[:, 0, 1], cov[:, 1, 1] + 0.3
+        det = a * d - b * b
+        o = torch.sigmoid(logit_opacities)
+        valid = (z > 0.01) & (det > 0) & (o > 1 / 255)
+        dets = torch.where(valid, det, torch.ones_like(det))
+        conic = torch.stack([d / dets, -b / dets, a / dets], 1)
+        mean2d = torch.stack([fx * p[:, 0] / zs + cx, fy * p[:, 1] / zs + cy], 1)
+        dirs = means + R.T @ t  # means - camera centre
+        col = sh_to_rgb(sh, dirs / dirs.norm(dim=1, keepdim=True), sh_degree)
+        order = torch.sort(torch.where(valid, z, torch.full_like(z, float("inf"))), stable=True).indices
+        order = order[valid[order]]
+        dxy = pix[:, None, :] - mean2d[order][None]  # (P, n, 2)
+        cn = conic[order]
+        power = -0.5 * (cn[:, 0] * dxy[..., 0] ** 2 + cn[:, 2] * dxy[..., 1] ** 2) - cn[:, 1] * dxy[..., 0] * dxy[..., 1]
+        alpha = torch.minimum(o[order] * torch.exp(power), torch.tensor(0.99, dtype=means.dtype))
+        alpha = torch.where((power <= 0) & (alpha >= 1 / 255), alpha, torch.zeros_like(alpha))
+        trans = torch.cumprod(torch.cat([torch.ones_like(alpha[:, :1]), 1 - alpha], 1), 1)
+        # Compositing stops at the first Gaussian that would take T under 1e-4 (it and all behind are dropped).
+        keep = (torch.cumsum((trans[:, 1:] < 1e-4).to(torch.int64), 1) == 0).to(alpha.dtype)
+        yield alpha * trans[:, :-1] * keep, order, col[order], z[order]
+
+
+def render(means, quats, log_scales, logit_opacities, sh, K, w2c, width, height, background=None, sh_degree=None):
+    """Dense reference of ``warpgs.render`` for one scene: every pixel against every Gaussian, depth sorted.
+
+    Returns rgb (C, H, W, 3), alpha (C, H, W), expected depth (C, H, W).
+    """
+    if sh_degree is None:
+        sh_degree = int(round(sh.shape[1] ** 0.5)) - 1
+    bg = torch.zeros(3, dtype=means.dtype) if background is None else background.to(means)
+    rgbs, alphas, depths = [], [], []
+    for wgt, _, col, z in _composite_weights(means, quats, log_scales, logit_opacities, sh, K, w2c, width, height,
+                                             sh_degree):
+        t_final = 1 - wgt.sum(1)  # equals the product of (1 - alpha) over the kept Gaussians
+        acc = 1 - t_final
+        dsum = wgt @ z
+        rgbs.append((wgt @ col + t_final[:, None] * bg).reshape(height, width, 3))
+        alphas.append(acc.reshape(height, width))
+        depths.append(torch.where(acc > 1e-6, dsum / acc.clamp_min(1e-6), torch.zeros_like(dsum)).reshape(height, width))
+    return torch.stack(rgbs), torch.stack(alphas), torch.stack(depths)
+
+
+def rendering_contributions(means, quats, log_scales, logit_opacities, sh, K, w2c, width, height, labels, num_objects):
+    """Dense reference of ``warpgs.rendering_contributions`` for one scene -> (N, C, M)."""
+    gamma = torch.zeros(len(means), len(K), num_objects, dtype=means.dtype)
+    for c, (wgt, order, _, _) in enumerate(_composite_weights(means, quats, log_scales, logit_opacities, sh, K, w2c,
+                                                              width, height, 0)):
+        lab = labels[c].reshape(-1)
+        for m in range(num_objects):
+            sel = lab == m + 1
+            if bool(sel.any()) and len(order):
+                gamma[order, c, m] = wgt[sel].amax(0)
+    return gamma

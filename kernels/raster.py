@@ -1,0 +1,344 @@
+"""Tile-based 3D Gaussian Splatting rasteriser.
+
+Stages (each a kernel, launched in order by ``warpgs.render``):
+
+1. ``project_kernel``: per (camera, Gaussian) pair: 3D covariance from quaternion
+   and scale, EWA projection to a 2D conic with the 0.3 px low-pass dilation,
+   SH colour from the camera centre, depth, and the tiles its opacity-aware
+   footprint (where alpha >= 1/255, at most 3.33 sigma) touches. Plain straight-line
+   code: its adjoint is Warp's generated one (no run-time-length loop in it).
+2. ``tile_keys_kernel``: one (image tile << 32 | depth bits) key per
+   pair-tile intersection, then ``wp.utils.radix_sort_pairs``.
+3. ``tile_ranges_kernel``: each tile's [start, end) in the sorted list.
+4. ``rasterize_forward_kernel``: per pixel, front-to-back alpha compositing over
+   its tile's list (alpha = min(0.99, o G), skipped below 1/255, stop before
+   transmittance falls under 1e-4); optionally the per-object maximum of each
+   Gaussian's contribution alpha T to the label masks (paper Sec. 3.4).
+5. ``rasterize_backward_kernel``: hand-written adjoint of stage 4, walking
+   each pixel's list back to front.
+
+Pixel (u, v) covers [u, u+1) x [v, v+1); its centre is (u + 0.5, v + 0.5).
+"""
+
+import warp as wp
+
+__all__ = ["TILE_SIZE", "NEAR_PLANE", "project_kernel", "tile_keys_kernel", "tile_ranges_kernel",
+           "rasterize_forward_kernel", "rasterize_backward_kernel"]
+
+TILE_SIZE = wp.constant(16)
+NEAR_PLANE = wp.constant(0.01)  # [m] Gaussians closer to (or behind) the camera are culled
+ALPHA_MIN = wp.constant(1.0 / 255.0)
+ALPHA_MAX = wp.constant(0.99)
+T_MIN = wp.constant(1.0e-4)
+LOW_PASS = wp.constant(0.3)  # [px^2] added to the 2D covariance (anti-aliasing dilation)
+FOV_CLAMP = wp.constant(1.3)  # Jacobian evaluated inside 1.3x the field of view, as 3DGS does
+
+SH_C0 = wp.constant(0.28209479177387814)
+SH_C1 = wp.constant(0.4886025119029199)
+
+
+@wp.func
+def sh_to_rgb(sh: wp.array2d(dtype=wp.vec3), g: int, degree: int, d: wp.vec3):
+    """Real SH colour (degree 0..3) along unit direction d, + 0.5 offset, clamped at 0 (3DGS)."""
+    c = SH_C0 * sh[g, 0]
+    if degree > 0:
+        x = d[0]
+        y = d[1]
+        z = d[2]
+        c = c - SH_C1 * y * sh[g, 1] + SH_C1 * z * sh[g, 2] - SH_C1 * x * sh[g, 3]
+        if degree > 1:
+            xx = x * x
+            yy = y * y
+            zz = z * z
+            c = (c + 1.0925484305920792 * x * y * sh[g, 4] - 1.0925484305920792 * y * z * sh[g, 5]
+                 + 0.31539156525252005 * (2.0 * zz - xx - yy) * sh[g, 6]
+                 - 1.0925484305920792 * x * z * sh[g, 7] + 0.5462742152960396 * (xx - yy) * sh[g, 8])
+            if degree > 2:
+                c = (c - 0.5900435899266435 * y * (3.0 * xx - yy) * sh[g, 9]
+                     + 2.890611442640554 * x * y * z * sh[g, 10]
+                     - 0.4570457994644658 * y * (4.0 * zz - xx - yy) * sh[g, 11]
+                     + 0.3731763325901154 * z * (2.0 * zz - 3.0 * xx - 3.0 * yy) * sh[g, 12]
+                     - 0.4570457994644658 * x * (4.0 * zz - xx - yy) * sh[g, 13]
+                     + 1.445305721320277 * z * (xx - yy) * sh[g, 14]
+                     - 0.5900435899266435 * x * (xx - 3.0 * yy) * sh[g, 15])
+    c = c + wp.vec3(0.5, 0.5, 0.5)
+    return wp.vec3(wp.max(c[0], 0.0), wp.max(c[1], 0.0), wp.max(c[2], 0.0))
+
+
+@wp.func
+def quat_wxyz_to_matrix(q: wp.vec4):
+    """Rotation matrix of the (unnormalised) quaternion w, x, y, z."""
+    u = wp.normalize(q)
+    w = u[0]
+    x = u[1]
+    y = u[2]
+    z = u[3]
+    return wp.mat33(1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - w * z), 2.0 * (x * z + w * y),
+                    2.0 * (x * y + w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - w * x),
+                    2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y))
+
+
+@wp.kernel
+def project_kernel(
+    means: wp.array(dtype=wp.vec3),
+    quats: wp.array(dtype=wp.vec4),
+    log_scales: wp.array(dtype=wp.vec3),
+    logit_opacities: wp.array(dtype=float),
+    sh: wp.array2d(dtype=wp.vec3),
+    w2c: wp.array(dtype=wp.mat44),
+    intrinsics: wp.array(dtype=wp.vec4),
+    centers: wp.array(dtype=wp.vec3),
+    scene_start: wp.array(dtype=int),
+    scene_count: wp.array(dtype=int),
+    sh_degree: int,
+    width: int,
+    height: int,
+    mean2d: wp.array2d(dtype=wp.vec2),
+    conic: wp.array2d(dtype=wp.vec3),
+    color: wp.array2d(dtype=wp.vec3),
+    opacity: wp.array2d(dtype=float),
+    depth: wp.array2d(dtype=float),
+    tile_rect: wp.array2d(dtype=wp.vec4i),
+    tile_count: wp.array2d(dtype=int),
+):
+    """Pair (c, j): camera c and Gaussian scene_start[c] + j of the scene camera c renders."""
+    c, j = wp.tid()
+    if j < scene_count[c]:
+        g = scene_start[c] + j
+        T = w2c[c]
+        R = wp.mat33(T[0, 0], T[0, 1], T[0, 2], T[1, 0], T[1, 1], T[1, 2], T[2, 0], T[2, 1], T[2, 2])
+        p = R * means[g] + wp.vec3(T[0, 3], T[1, 3], T[2, 3])
+        if p[2] > NEAR_PLANE:
+            k = intrinsics[c]
+            fx = k[0]
+            fy = k[1]
+            inv_z = 1.0 / p[2]
+            lim_x = FOV_CLAMP * 0.5 * float(width) / fx
+            lim_y = FOV_CLAMP * 0.5 * float(height) / fy
+            tx = wp.clamp(p[0] * inv_z, -lim_x, lim_x)
+            ty = wp.clamp(p[1] * inv_z, -lim_y, lim_y)
+            J = wp.mat33(fx * inv_z, 0.0, -fx * tx * inv_z, 0.0, fy * inv_z, -fy * ty * inv_z, 0.0, 0.0, 0.0)
+            ls = log_scales[g]
+            M = quat_wxyz_to_matrix(quats[g]) * wp.diag(wp.vec3(wp.exp(ls[0]), wp.exp(ls[1]), wp.exp(ls[2])))
+            JW = J * R
+            cov = JW * (M * wp.transpose(M)) * wp.transpose(JW)
+            a = cov[0, 0] + LOW_PASS
+            b = cov[0, 1]
+            d = cov[1, 1] + LOW_PASS
+            det = a * d - b * b
+            o = 1.0 / (1.0 + wp.exp(-logit_opacities[g]))
+            if det > 0.0 and o > ALPHA_MIN:
+                inv_det = 1.0 / det
+                mx = fx * p[0] * inv_z + k[2]
+                my = fy * p[1] * inv_z + k[3]
+                mean2d[c, j] = wp.vec2(mx, my)
+                conic[c, j] = wp.vec3(d * inv_det, -b * inv_det, a * inv_det)
+                opacity[c, j] = o
+                depth[c, j] = p[2]
+                color[c, j] = sh_to_rgb(sh, g, sh_degree, wp.normalize(means[g] - centers[c]))
+                # Bounding box of the ellipse where alpha = o exp(-r^2 / 2) stays >= 1/255.
+                r2 = 2.0 * wp.log(o / ALPHA_MIN)
+                ex = wp.sqrt(a * r2)
+                ey = wp.sqrt(d * r2)
+                tiles_x = (width + TILE_SIZE - 1) // TILE_SIZE
+                tiles_y = (height + TILE_SIZE - 1) // TILE_SIZE
+                fts = float(TILE_SIZE)
+                x0 = int(wp.clamp(wp.floor((mx - ex) / fts), 0.0, float(tiles_x)))
+                x1 = int(wp.clamp(wp.floor((mx + ex) / fts) + 1.0, 0.0, float(tiles_x)))
+                y0 = int(wp.clamp(wp.floor((my - ey) / fts), 0.0, float(tiles_y)))
+                y1 = int(wp.clamp(wp.floor((my + ey) / fts) + 1.0, 0.0, float(tiles_y)))
+                if x1 > x0 and y1 > y0:
+                    tile_rect[c, j] = wp.vec4i(x0, y0, x1, y1)
+                    tile_count[c, j] = (x1 - x0) * (y1 - y0)
+
+
+@wp.kernel(enable_backward=False)
+def tile_keys_kernel(
+    tile_rect: wp.array2d(dtype=wp.vec4i),
+    tile_offset: wp.array2d(dtype=wp.int64),
+    tile_count: wp.array2d(dtype=int),
+    depth_bits: wp.array2d(dtype=wp.int32),
+    tiles_x: int,
+    tiles_per_image: int,
+    keys: wp.array(dtype=wp.int64),
+    values: wp.array(dtype=wp.int32),
+):
+    """Key = image tile << 32 | depth bits (positive floats order as their int32 bits); value = flat pair id."""
+    c, j = wp.tid()
+    n = tile_count[c, j]
+    if n == 0:
+        return
+    r = tile_rect[c, j]
+    slot = tile_offset[c, j]
+    pair = c * tile_count.shape[1] + j
+    dbits = wp.int64(depth_bits[c, j])
+    for ty in range(r[1], r[3]):
+        for tx in range(r[0], r[2]):
+            tile = wp.int64(c * tiles_per_image + ty * tiles_x + tx)
+            keys[slot] = (tile << wp.int64(32)) | dbits
+            values[slot] = pair
+            slot += wp.int64(1)
+
+
+@wp.kernel(enable_backward=False)
+def tile_ranges_kernel(keys: wp.array(dtype=wp.int64), count: int, ranges: wp.array(dtype=wp.vec2i)):
+    """ranges[tile] = [first, last + 1) of the tile's entries in the sorted key list."""
+    i = wp.tid()
+    tile = int(keys[i] >> wp.int64(32))
+    if i == 0:
+        ranges[tile] = wp.vec2i(i, ranges[tile][1])
+    elif int(keys[i - 1] >> wp.int64(32)) != tile:
+        ranges[tile] = wp.vec2i(i, ranges[tile][1])
+    if i == count - 1:
+        ranges[tile] = wp.vec2i(ranges[tile][0], i + 1)
+    elif int(keys[i + 1] >> wp.int64(32)) != tile:
+        ranges[tile] = wp.vec2i(ranges[tile][0], i + 1)
+
+
+@wp.func
+def gaussian_alpha(m2: wp.vec2, cn: wp.vec3, o: float, px: float, py: float):
+    """(alpha, dx, dy, G) at pixel centre (px, py); alpha is 0 where the Gaussian is skipped."""
+    dx = px - m2[0]
+    dy = py - m2[1]
+    power = -0.5 * (cn[0] * dx * dx + cn[2] * dy * dy) - cn[1] * dx * dy
+    alpha = float(0.0)
+    G = float(0.0)
+    if power <= 0.0:
+        G = wp.exp(power)
+        alpha = wp.min(ALPHA_MAX, o * G)
+        if alpha < ALPHA_MIN:
+            alpha = 0.0
+    return wp.vec4(alpha, dx, dy, G)
+
+
+@wp.kernel(enable_backward=False)
+def rasterize_forward_kernel(
+    ranges: wp.array(dtype=wp.vec2i),
+    values: wp.array(dtype=wp.int32),
+    mean2d: wp.array(dtype=wp.vec2),
+    conic: wp.array(dtype=wp.vec3),
+    color: wp.array(dtype=wp.vec3),
+    opacity: wp.array(dtype=float),
+    depth: wp.array(dtype=float),
+    background: wp.vec3,
+    tiles_x: int,
+    tiles_per_image: int,
+    labels: wp.array3d(dtype=wp.int32),
+    pairs_per_camera: int,
+    scene_start: wp.array(dtype=int),
+    rgb: wp.array3d(dtype=wp.vec3),
+    final_t: wp.array3d(dtype=float),
+    depth_sum: wp.array3d(dtype=float),
+    last: wp.array3d(dtype=wp.int32),
+    gamma: wp.array3d(dtype=float),
+):
+    """One thread per pixel (c, v, u). With ``labels`` (C, H, W) non-empty, also
+    gamma[g, c, labels - 1] = max over the label's pixels of alpha T (label 0 = background)."""
+    c, v, u = wp.tid()
+    tile = c * tiles_per_image + (v // TILE_SIZE) * tiles_x + u // TILE_SIZE
+    rng = ranges[tile]
+    px = float(u) + 0.5
+    py = float(v) + 0.5
+    T = float(1.0)
+    acc = wp.vec3(0.0)
+    dsum = float(0.0)
+    end = rng[0]
+    label = int(0)
+    if labels.shape[0] > 0:
+        label = labels[c, v, u]
+    for i in range(rng[0], rng[1]):
+        pair = values[i]
+        a = gaussian_alpha(mean2d[pair], conic[pair], opacity[pair], px, py)[0]
+        if a == 0.0:
+            continue
+        next_t = T * (1.0 - a)
+        if next_t < T_MIN:
+            break
+        wgt = a * T
+        acc = acc + wgt * color[pair]
+        dsum = dsum + wgt * depth[pair]
+        if label > 0:
+            g = scene_start[c] + (int(pair) - c * pairs_per_camera)
+            wp.atomic_max(gamma, g, c, label - 1, wgt)
+        T = next_t
+        end = i + 1
+    rgb[c, v, u] = acc + T * background
+    final_t[c, v, u] = T
+    depth_sum[c, v, u] = dsum
+    last[c, v, u] = end
+
+
+@wp.kernel(enable_backward=False)
+def rasterize_backward_kernel(
+    ranges: wp.array(dtype=wp.vec2i),
+    values: wp.array(dtype=wp.int32),
+    mean2d: wp.array(dtype=wp.vec2),
+    conic: wp.array(dtype=wp.vec3),
+    color: wp.array(dtype=wp.vec3),
+    opacity: wp.array(dtype=float),
+    depth: wp.array(dtype=float),
+    background: wp.vec3,
+    tiles_x: int,
+    tiles_per_image: int,
+    final_t: wp.array3d(dtype=float),
+    last: wp.array3d(dtype=wp.int32),
+    grad_rgb: wp.array3d(dtype=wp.vec3),
+    grad_alpha: wp.array3d(dtype=float),
+    grad_depth_sum: wp.array3d(dtype=float),
+    grad_mean2d: wp.array(dtype=wp.vec2),
+    grad_conic: wp.array(dtype=wp.vec3),
+    grad_color: wp.array(dtype=wp.vec3),
+    grad_opacity: wp.array(dtype=float),
+    grad_depth: wp.array(dtype=float),
+):
+    """Adjoint of the compositing, back to front.
+
+    With w_j = alpha_j T_j, C = sum w_j c_j + T_N bg, D = sum w_j z_j, A = 1 - T_N:
+    dC/dalpha_j = T_j c_j - (S_j + T_N bg) / (1 - alpha_j), S_j = sum_{k>j} w_k c_k,
+    and likewise for D (without background); dA/dalpha_j = T_N / (1 - alpha_j).
+    """
+    c, v, u = wp.tid()
+    tile = c * tiles_per_image + (v // TILE_SIZE) * tiles_x + u // TILE_SIZE
+    start = ranges[tile][0]
+    px = float(u) + 0.5
+    py = float(v) + 0.5
+    t_final = final_t[c, v, u]
+    g_rgb = grad_rgb[c, v, u]
+    g_a = grad_alpha[c, v, u]
+    g_d = grad_depth_sum[c, v, u]
+    T = t_final
+    behind_rgb = wp.vec3(0.0)
+    behind_d = float(0.0)
+    bg_term = t_final * wp.dot(g_rgb, background)
+    i = int(last[c, v, u]) - 1
+    while i >= start:
+        pair = values[i]
+        m2 = mean2d[pair]
+        cn = conic[pair]
+        o = opacity[pair]
+        res = gaussian_alpha(m2, cn, o, px, py)
+        a = res[0]
+        if a > 0.0:
+            one_minus = 1.0 - a
+            T = T / one_minus
+            wgt = a * T
+            col = color[pair]
+            z = depth[pair]
+            wp.atomic_add(grad_color, int(pair), wgt * g_rgb)
+            wp.atomic_add(grad_depth, int(pair), wgt * g_d)
+            g_alpha = (T * wp.dot(col, g_rgb) - (wp.dot(behind_rgb, g_rgb) + bg_term) / one_minus
+                       + g_d * (T * z - behind_d / one_minus) + g_a * t_final / one_minus)
+            behind_rgb = behind_rgb + wgt * col
+            behind_d = behind_d + wgt * z
+            # alpha = o G below the 0.99 clamp; at the clamp it is constant.
+            if o * res[3] < ALPHA_MAX:
+                G = res[3]
+                dx = res[1]
+                dy = res[2]
+                wp.atomic_add(grad_opacity, int(pair), g_alpha * G)
+                g_power = g_alpha * a
+                wp.atomic_add(grad_mean2d, int(pair),
+                              g_power * wp.vec2(cn[0] * dx + cn[1] * dy, cn[1] * dx + cn[2] * dy))
+                wp.atomic_add(grad_conic, int(pair),
+                              g_power * wp.vec3(-0.5 * dx * dx, -dx * dy, -0.5 * dy * dy))
+        i -= 1

@@ -1,0 +1,220 @@
+"""The tile-based Warp rasteriser against the dense torch reference, finite differences, and object IDs."""
+
+import pytest
+import torch
+from conftest import DEVICES, random_gaussians
+
+import warpgs as wg
+from warpgs.kernels import reference as ref
+
+W, H = 40, 30
+
+
+def cameras(num=2, device="cpu"):
+    return wg.Cameras.ring(num_cameras=num, width=W, height=H, radius=0.6, elevation=0.4,
+                           target=(0.0, 0.0, 0.1)).to(device)
+
+
+def scene(kind: str, n=60, sh_degree=3, seed=0):
+    g = random_gaussians(n, sh_degree=sh_degree, seed=seed)
+    means = g.means + torch.tensor([0.0, 0.0, 0.1])
+    log_scales, logits = g.log_scales, g.logit_opacities
+    if kind == "behind_and_off_screen":
+        means = means.clone()
+        means[:10] = torch.tensor([0.9, 0.9, 0.7]) + 0.3 * torch.randn(10, 3)  # behind / beside cameras
+        means[10:20] += torch.tensor([3.0, -3.0, 0.0])  # far off screen
+    elif kind == "tiny_and_huge":
+        log_scales = log_scales.clone()
+        log_scales[:20] = -9.0
+        log_scales[20:25] = torch.log(torch.tensor(0.5))
+    elif kind == "opacity_extremes":
+        logits = logits.clone()
+        logits[:20] = -8.0  # below 1/255 -> culled
+        logits[20:40] = 8.0  # alpha clamps at 0.99
+    return g.replace(means=means, log_scales=log_scales, logit_opacities=logits)
+
+
+def reference(g: wg.Gaussians, cams: wg.Cameras, background=None, sh_degree=None):
+    return ref.render(g.means.cpu(), g.quats.cpu(), g.log_scales.cpu(), g.logit_opacities.cpu(), g.sh.cpu(),
+                      cams.K.cpu(), cams.w2c.cpu(), cams.width, cams.height,
+                      None if background is None else background.cpu(), sh_degree)
+
+
+KINDS = ["plain", "behind_and_off_screen", "tiny_and_huge", "opacity_extremes"]
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("kind", KINDS)
+@pytest.mark.parametrize("sh_degree", [0, 1, 2, 3])
+def test_forward_matches_dense_reference(device, kind, sh_degree):
+    g = scene(kind, sh_degree=sh_degree, seed=sh_degree)
+    cams = cameras(3)
+    bg = torch.tensor([0.1, 0.2, 0.3])
+    out = wg.render(g.to(device), cams.to(device), background=bg.to(device))
+    rgb, alpha, depth = reference(g, cams, background=bg)
+    assert out.rgb.shape == (3, H, W, 3) and out.alpha.shape == (3, H, W) and out.depth.shape == (3, H, W)
+    assert (out.rgb.cpu() - rgb).abs().max() <= 1e-4
+    assert (out.alpha.cpu() - alpha).abs().max() <= 1e-4
+    assert (out.depth.cpu() - depth).abs().max() <= 1e-4
+    assert float(alpha.max()) > 0.5  # the scene is actually visible
+
+
+def test_lower_sh_degree_and_empty_scene():
+    g = scene("plain", sh_degree=3)
+    cams = cameras()
+    out = wg.render(g, cams, sh_degree=1)
+    rgb, _, _ = reference(g, cams, sh_degree=1)
+    assert (out.rgb - rgb).abs().max() <= 1e-4
+    empty = wg.Gaussians(torch.zeros(0, 3), torch.zeros(0, 4), torch.zeros(0, 3), torch.zeros(0), torch.zeros(0, 1, 3))
+    out = wg.render(empty, cams, background=torch.tensor([1.0, 0.5, 0.0]))
+    assert torch.equal(out.rgb, torch.tensor([1.0, 0.5, 0.0]).expand(2, H, W, 3))
+    assert torch.equal(out.alpha, torch.zeros(2, H, W)) and torch.equal(out.depth, torch.zeros(2, H, W))
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_packed_scenes_render_like_separate_scenes(device):
+    a, b = scene("plain", n=40, seed=1), scene("tiny_and_huge", n=30, sh_degree=3, seed=2)
+    cams = cameras(4)
+    packed = wg.Gaussians.pack([a, b]).to(device)
+    out = wg.render(packed, cams.to(device))  # cameras 0, 1 -> scene 0; 2, 3 -> scene 1
+    sep = torch.cat([wg.render(a, cams[:2]).rgb, wg.render(b, cams[2:]).rgb])
+    assert (out.rgb.cpu() - sep).abs().max() <= 1e-5
+    out = wg.render(packed, cams.to(device), camera_scenes=torch.tensor([1, 1, 0, 0], device=device))
+    assert (out.rgb[0].cpu() - wg.render(b, cams[:1]).rgb[0]).abs().max() <= 1e-5
+
+
+def _grads(fn, g: wg.Gaussians, cotangents):
+    fields = [t.detach().clone().requires_grad_() for t in (g.means, g.quats, g.log_scales, g.logit_opacities, g.sh)]
+    outs = fn(fields)
+    loss = sum((o * c).sum() for o, c in zip(outs, cotangents))
+    return torch.autograd.grad(loss, fields)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("kind", KINDS)
+def test_gradients_match_reference_autograd(device, kind):
+    g = scene(kind, n=50, seed=7)
+    cams = cameras(2)
+    gen = torch.Generator().manual_seed(0)
+    cot = [torch.randn(2, H, W, 3, generator=gen), torch.randn(2, H, W, generator=gen), torch.randn(2, H, W, generator=gen)]
+
+    def ours(f):
+        o = wg.render(wg.Gaussians(*[t.to(device) for t in f]), cams.to(device))
+        return [o.rgb.cpu(), o.alpha.cpu(), o.depth.cpu()]
+
+    def theirs(f):
+        return ref.render(*f, cams.K, cams.w2c, W, H)
+
+    for name, a, b in zip(["means", "quats", "log_scales", "logit_opacities", "sh"], _grads(ours, g, cot),
+                          _grads(theirs, g, cot)):
+        rel = (a - b).norm() / b.norm().clamp_min(1e-12)
+        assert rel <= 1e-3, f"{name}: relative error {rel:.2e}"
+
+
+def test_gradients_match_float64_finite_differences():
+    g = scene("plain", n=4, sh_degree=1, seed=11)
+    g = g.replace(log_scales=torch.tensor([[-2.2, -3.0, -3.6]]).repeat(4, 1), logit_opacities=torch.full((4,), -0.5))
+    cams = cameras(1)
+    gen = torch.Generator().manual_seed(1)
+    cot = [torch.randn(1, H, W, 3, generator=gen), torch.randn(1, H, W, generator=gen)]
+    ours = _grads(lambda f: (lambda o: [o.rgb, o.alpha])(wg.render(wg.Gaussians(*f), cams)), g, cot)
+    fields64 = [t.double() for t in (g.means, g.quats, g.log_scales, g.logit_opacities, g.sh)]
+    K64, w2c64 = cams.K.double(), cams.w2c.double()
+
+    def loss64(fs):
+        rgb, alpha, _ = ref.render(*fs, K64, w2c64, W, H)
+        return float((rgb * cot[0].double()).sum() + (alpha * cot[1].double()).sum())
+
+    h = 1e-6
+    for f, (name, grad) in enumerate(zip(["means", "quats", "log_scales", "logit_opacities", "sh"], ours)):
+        flat = fields64[f].reshape(-1)
+        fd = torch.zeros(flat.numel(), dtype=torch.float64)
+        for i in range(flat.numel()):
+            plus = [t.clone() for t in fields64]
+            minus = [t.clone() for t in fields64]
+            plus[f].view(-1)[i] += h
+            minus[f].view(-1)[i] -= h
+            fd[i] = (loss64(plus) - loss64(minus)) / (2 * h)
+        assert fd.norm() > 1e-3, f"{name}: the test scene does not depend on this field"
+        rel = (grad.double().reshape(-1) - fd).norm() / fd.norm()
+        assert rel <= 1e-3, f"{name}: relative error {rel:.2e} against finite differences"
+
+
+def _object_scene(seed=0):
+    """Three compact objects (clusters), each coloured pure red, green or blue."""
+    gen = torch.Generator().manual_seed(seed)
+    centres = torch.tensor([[-0.12, 0.0, 0.06], [0.0, 0.1, 0.06], [0.12, -0.05, 0.06]])
+    ids = torch.arange(3).repeat_interleave(40)
+    means = centres[ids] + 0.02 * torch.randn(120, 3, generator=gen)
+    sh = torch.zeros(120, 1, 3)
+    sh[torch.arange(120), 0, ids] = 0.5 / 0.28209479177387814
+    sh[:, 0, :] -= 0.5 / 0.28209479177387814  # one-hot rgb: 1 in the object's channel, 0 elsewhere
+    g = wg.Gaussians(means, torch.tensor([[1.0, 0, 0, 0]]).repeat(120, 1), torch.full((120, 3), -4.3),
+                     torch.full((120,), 3.0), sh)
+    return g, ids
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_object_ids_recovered_from_four_views(device):
+    g, ids = _object_scene()
+    cams = wg.Cameras.ring(num_cameras=4, width=64, height=48, radius=0.5, elevation=0.35, target=(0, 0, 0.05))
+    out = wg.render(g, cams)
+    labels = torch.where(out.alpha > 0.3, out.rgb.argmax(-1) + 1, torch.zeros_like(out.alpha, dtype=torch.int64))
+    gamma = wg.rendering_contributions(g.to(device), cams.to(device), labels.to(device), 3)
+    assert gamma.shape == (120, 4, 3)
+    rgamma = ref.rendering_contributions(g.means, g.quats, g.log_scales, g.logit_opacities, g.sh, cams.K, cams.w2c,
+                                         64, 48, labels, 3)
+    assert (gamma.cpu() - rgamma).abs().max() <= 1e-5
+    voted = wg.assign_object_ids(gamma, mode="vote").cpu()
+    seen = voted >= 0
+    assert seen.float().mean() > 0.9
+    assert torch.equal(voted[seen], ids[seen])
+    soft = wg.assign_object_ids(gamma, mode="soft").cpu()
+    assert torch.allclose(soft.sum(1), torch.ones(120)) and torch.equal(soft.argmax(1)[seen], ids[seen])
+    g_ids = g.replace(object_ids=voted.clamp_min(0))  # usable as Gaussians.object_ids
+    assert g_ids.num_objects == 3
+
+
+def test_vote_ties_abstention_and_soft():
+    gamma = torch.zeros(3, 4, 2)
+    gamma[0, 0, 0], gamma[0, 1, 1], gamma[0, 2, 1], gamma[0, 3, 0] = 0.9, 0.2, 0.3, 0.4  # 2:2 tie, total 1.3 vs 0.5
+    gamma[1, :, 1] = 0.1  # unanimous for object 1
+    # gaussian 2: never inside any mask -> -1
+    assert wg.assign_object_ids(gamma).tolist() == [0, 1, -1]
+    soft = wg.assign_object_ids(gamma, mode="soft", temperature=0.5)
+    assert torch.allclose(soft[0], torch.softmax(torch.tensor([1.3, 0.5]) / 0.5, 0))
+    with pytest.raises(ValueError, match="mode"):
+        wg.assign_object_ids(gamma, mode="max")
+    with pytest.raises(ValueError, match="gamma: expected shape"):
+        wg.assign_object_ids(torch.zeros(3, 4))
+
+
+def test_bad_inputs():
+    g, cams = scene("plain"), cameras()
+    with pytest.raises(TypeError, match="gaussians: expected warpgs.Gaussians"):
+        wg.render(g.means, cams)
+    with pytest.raises(TypeError, match="cameras: expected warpgs.Cameras"):
+        wg.render(g, cams.K)
+    with pytest.raises(ValueError, match="background: expected shape"):
+        wg.render(g, cams, background=torch.zeros(4))
+    with pytest.raises(ValueError, match="background: contains NaN"):
+        wg.render(g, cams, background=torch.tensor([0.0, float("nan"), 0.0]))
+    with pytest.raises(ValueError, match="sh_degree: expected an int in 0..3"):
+        wg.render(g, cams, sh_degree=4)
+    with pytest.raises(ValueError, match="cannot be split evenly"):
+        wg.render(wg.Gaussians.pack([g, g]), cameras(3))
+    with pytest.raises(ValueError, match="camera_scenes: values"):
+        wg.render(g, cams, camera_scenes=torch.tensor([0, 1]))
+    with pytest.raises(ValueError, match="labels: expected shape"):
+        wg.rendering_contributions(g, cams, torch.zeros(2, H, W + 1, dtype=torch.int64), 2)
+    with pytest.raises(ValueError, match="labels: values must lie"):
+        wg.rendering_contributions(g, cams, torch.full((2, H, W), 3), 2)
+    with pytest.raises(ValueError, match="num_objects"):
+        wg.rendering_contributions(g, cams, torch.zeros(2, H, W, dtype=torch.int64), 0)
+
+
+@pytest.mark.gpu
+@pytest.mark.parametrize("device", DEVICES[1:])
+def test_wrong_device_is_refused(device):
+    with pytest.raises(ValueError, match="cameras: on device"):
+        wg.render(scene("plain").to(device), cameras())

@@ -1,0 +1,281 @@
+"""Differentiable Gaussian rendering, rendering contributions, and object-ID assignment.
+
+``render`` composes the tile-based Warp rasteriser (``warpgs.kernels.raster``)
+into one ``torch.autograd.Function``: forward projects, bins, radix-sorts and
+composites; backward runs the hand-written compositing adjoint, then the
+projection's adjoint. ``warpgs.kernels.reference.render`` is the dense
+pure-torch twin the tests compare against.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import warp as wp
+
+from .bridge import to_warp, torch_stream
+from .cameras import Cameras
+from .checks import check_tensor
+from .gaussians import Gaussians
+from .kernels import raster
+
+__all__ = ["RenderOutput", "render", "rendering_contributions", "assign_object_ids"]
+
+
+@dataclass
+class RenderOutput:
+    """Rendered images of C cameras.
+
+    rgb: colour in [0, 1] (after background), (C, H, W, 3).
+    alpha: accumulated opacity 1 - T, (C, H, W).
+    depth: expected camera depth z [m] of the visible Gaussians
+        (sum_j w_j z_j / alpha), 0 where nothing is drawn, (C, H, W).
+    """
+
+    rgb: torch.Tensor
+    alpha: torch.Tensor
+    depth: torch.Tensor
+
+
+@dataclass
+class _Setup:
+    """Per-call camera-to-scene layout and image sizes, shared by forward and backward."""
+
+    cams: Cameras
+    scene_start: torch.Tensor  # (C,) first Gaussian of the scene camera c renders
+    scene_count: torch.Tensor  # (C,) its number of Gaussians
+    pairs_per_camera: int
+    sh_degree: int
+    background: torch.Tensor  # (3,)
+
+    @property
+    def tiles_x(self) -> int:
+        return -(-self.cams.width // raster.TILE_SIZE)
+
+    @property
+    def tiles_per_image(self) -> int:
+        return self.tiles_x * -(-self.cams.height // raster.TILE_SIZE)
+
+
+def _camera_arrays(cams: Cameras):
+    K = cams.K.float()
+    intr = torch.stack([K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2]], dim=1).contiguous()
+    return (to_warp(cams.w2c.float().contiguous(), wp.mat44), to_warp(intr, wp.vec4),
+            to_warp(cams.centers.float().contiguous(), wp.vec3))
+
+
+def _project(setup: _Setup, means, quats, log_scales, logit_opacities, sh, wd, adjoint=None):
+    """Launch the projection (or, with ``adjoint`` = (pair grads, input grads), its adjoint)."""
+    c, n = len(setup.cams), setup.pairs_per_camera
+    dev = means.device
+    pairs = dict(mean2d=torch.zeros(c, n, 2, device=dev), conic=torch.zeros(c, n, 3, device=dev),
+                 color=torch.zeros(c, n, 3, device=dev), opacity=torch.zeros(c, n, device=dev),
+                 depth=torch.zeros(c, n, device=dev))
+    rect = torch.zeros(c, n, 4, dtype=torch.int32, device=dev)
+    count = torch.zeros(c, n, dtype=torch.int32, device=dev)
+    vec = {"mean2d": wp.vec2, "conic": wp.vec3, "color": wp.vec3, "opacity": None, "depth": None}
+    inputs = [to_warp(means, wp.vec3), to_warp(quats, wp.vec4), to_warp(log_scales, wp.vec3),
+              to_warp(logit_opacities), to_warp(sh, wp.vec3), *_camera_arrays(setup.cams),
+              to_warp(setup.scene_start), to_warp(setup.scene_count), setup.sh_degree,
+              setup.cams.width, setup.cams.height]
+    outputs = [to_warp(pairs[k], vec[k]) for k in pairs] + [to_warp(rect, wp.vec4i), to_warp(count)]
+    if adjoint is None:
+        wp.launch(raster.project_kernel, dim=(c, n), inputs=inputs, outputs=outputs, device=wd)
+        return pairs, rect, count
+    pair_grads, input_grads = adjoint
+    vecs = [wp.vec3, wp.vec4, wp.vec3, None, wp.vec3]
+    adj_inputs = [to_warp(t, v) for t, v in zip(input_grads, vecs)] + [None] * (len(inputs) - 5)
+    adj_outputs = [to_warp(pair_grads[k], vec[k]) for k in pairs] + [None, None]
+    wp.launch(raster.project_kernel, dim=(c, n), inputs=inputs, outputs=outputs, adj_inputs=adj_inputs,
+              adj_outputs=adj_outputs, adjoint=True, device=wd)
+    return None
+
+
+def _bin_and_sort(setup: _Setup, pairs, rect, count, wd):
+    """Pair-tile intersections sorted by (image tile, depth); returns per-tile ranges and pair ids."""
+    dev = rect.device
+    flat = count.reshape(-1).to(torch.int64)
+    offset = torch.cumsum(flat, 0) - flat
+    total = int(flat.sum())
+    keys = torch.empty(max(2 * total, 2), dtype=torch.int64, device=dev)
+    values = torch.empty(max(2 * total, 2), dtype=torch.int32, device=dev)
+    ranges = torch.zeros(len(setup.cams) * setup.tiles_per_image, 2, dtype=torch.int32, device=dev)
+    if total:
+        depth_bits = pairs["depth"].view(torch.int32)  # positive floats sort like their bit patterns
+        wp.launch(raster.tile_keys_kernel, dim=tuple(count.shape),
+                  inputs=[to_warp(rect, wp.vec4i), to_warp(offset.view(count.shape)), to_warp(count),
+                          to_warp(depth_bits), setup.tiles_x, setup.tiles_per_image],
+                  outputs=[to_warp(keys), to_warp(values)], device=wd)
+        wp.utils.radix_sort_pairs(to_warp(keys), to_warp(values), total)
+        wp.launch(raster.tile_ranges_kernel, dim=total, inputs=[to_warp(keys), total],
+                  outputs=[to_warp(ranges, wp.vec2i)], device=wd)
+    return ranges, values[:max(total, 1)]
+
+
+def _flat(t: torch.Tensor, dtype=None):
+    return to_warp(t.reshape(-1, *t.shape[2:]), dtype)
+
+
+def _composite(setup: _Setup, pairs, ranges, values, wd, labels=None, gamma=None):
+    c, h, w = len(setup.cams), setup.cams.height, setup.cams.width
+    dev = ranges.device
+    rgb = torch.empty(c, h, w, 3, device=dev)
+    final_t = torch.empty(c, h, w, device=dev)
+    depth_sum = torch.empty(c, h, w, device=dev)
+    last = torch.empty(c, h, w, dtype=torch.int32, device=dev)
+    if labels is None:
+        labels = torch.zeros(0, 0, 0, dtype=torch.int32, device=dev)
+        gamma = torch.zeros(0, 0, 0, device=dev)
+    wp.launch(raster.rasterize_forward_kernel, dim=(c, h, w),
+              inputs=[to_warp(ranges, wp.vec2i), to_warp(values), _flat(pairs["mean2d"], wp.vec2),
+                      _flat(pairs["conic"], wp.vec3), _flat(pairs["color"], wp.vec3), _flat(pairs["opacity"]),
+                      _flat(pairs["depth"]), wp.vec3(*setup.background.tolist()), setup.tiles_x,
+                      setup.tiles_per_image, to_warp(labels), setup.pairs_per_camera, to_warp(setup.scene_start)],
+              outputs=[to_warp(rgb, wp.vec3), to_warp(final_t), to_warp(depth_sum), to_warp(last), to_warp(gamma)],
+              device=wd)
+    return rgb, final_t, depth_sum, last
+
+
+class _Rasterize(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, setup, means, quats, log_scales, logit_opacities, sh):
+        with torch_stream(means.device) as wd:
+            pairs, rect, count = _project(setup, means, quats, log_scales, logit_opacities, sh, wd)
+            ranges, values = _bin_and_sort(setup, pairs, rect, count, wd)
+            rgb, final_t, depth_sum, last = _composite(setup, pairs, ranges, values, wd)
+        ctx.setup = setup
+        ctx.pairs = pairs
+        ctx.save_for_backward(means, quats, log_scales, logit_opacities, sh, ranges, values, final_t, last)
+        return rgb, 1.0 - final_t, depth_sum
+
+    @staticmethod
+    def backward(ctx, grad_rgb, grad_alpha, grad_depth_sum):
+        means, quats, log_scales, logit_opacities, sh, ranges, values, final_t, last = ctx.saved_tensors
+        setup, pairs = ctx.setup, ctx.pairs
+        c, h, w = final_t.shape
+        grads = {k: torch.zeros_like(v) for k, v in pairs.items()}
+        input_grads = [torch.zeros_like(t) for t in (means, quats, log_scales, logit_opacities, sh)]
+        with torch_stream(means.device) as wd:
+            wp.launch(raster.rasterize_backward_kernel, dim=(c, h, w),
+                      inputs=[to_warp(ranges, wp.vec2i), to_warp(values), _flat(pairs["mean2d"], wp.vec2),
+                              _flat(pairs["conic"], wp.vec3), _flat(pairs["color"], wp.vec3),
+                              _flat(pairs["opacity"]), _flat(pairs["depth"]), wp.vec3(*setup.background.tolist()),
+                              setup.tiles_x, setup.tiles_per_image, to_warp(final_t), to_warp(last),
+                              to_warp(grad_rgb.contiguous(), wp.vec3), to_warp(grad_alpha.contiguous()),
+                              to_warp(grad_depth_sum.contiguous())],
+                      outputs=[_flat(grads["mean2d"], wp.vec2), _flat(grads["conic"], wp.vec3),
+                               _flat(grads["color"], wp.vec3), _flat(grads["opacity"]), _flat(grads["depth"])],
+                      device=wd)
+            _project(setup, means, quats, log_scales, logit_opacities, sh, wd, adjoint=(grads, input_grads))
+        return (None, *input_grads)
+
+
+def _setup(gaussians, cameras, background, sh_degree, camera_scenes) -> tuple[_Setup, Gaussians]:
+    if not isinstance(gaussians, Gaussians):
+        raise TypeError(f"gaussians: expected warpgs.Gaussians, got {type(gaussians).__name__}")
+    if not isinstance(cameras, Cameras):
+        raise TypeError(f"cameras: expected warpgs.Cameras, got {type(cameras).__name__}")
+    if cameras.device != gaussians.device:
+        raise ValueError(f"cameras: on device {cameras.device}, expected {gaussians.device} (the Gaussians' device)")
+    dev = gaussians.device
+    if background is None:
+        background = torch.zeros(3)
+    background = check_tensor("background", background, (3,)).detach().float().cpu()
+    if sh_degree is None:
+        sh_degree = gaussians.sh_degree
+    if not isinstance(sh_degree, int) or not 0 <= sh_degree <= gaussians.sh_degree:
+        raise ValueError(f"sh_degree: expected an int in 0..{gaussians.sh_degree} (the Gaussians' degree), got {sh_degree!r}")
+    b, c = gaussians.num_scenes, len(cameras)
+    if camera_scenes is None:
+        if c % b:
+            raise ValueError(f"cameras: {c} cameras cannot be split evenly over {b} packed scenes; pass camera_scenes")
+        camera_scenes = torch.arange(b, device=dev).repeat_interleave(c // b)
+    camera_scenes = check_tensor("camera_scenes", camera_scenes, (c,), dtypes=(torch.int64,), device=dev)
+    if int(camera_scenes.min()) < 0 or int(camera_scenes.max()) >= b:
+        raise ValueError(f"camera_scenes: values must lie in [0, {b}) (the packed scenes)")
+    off = gaussians.scene_offsets
+    start = off[camera_scenes].to(torch.int32).contiguous()
+    count = (off[camera_scenes + 1] - off[camera_scenes]).to(torch.int32).contiguous()
+    setup = _Setup(cameras, start, count, max(int(count.max()), 1), sh_degree, background)
+    return setup, gaussians.to(dtype=torch.float32)
+
+
+def render(gaussians: Gaussians, cameras: Cameras, background=None, sh_degree: int | None = None,
+           camera_scenes=None) -> RenderOutput:
+    """Render Gaussians into every camera; differentiable in all Gaussian fields.
+
+    Args:
+        gaussians: one scene or a packed batch (computed in float32).
+        cameras: C cameras of one image size, on the Gaussians' device.
+        background: (3,) colour behind the Gaussians; black by default.
+        sh_degree: SH degree to evaluate (<= the Gaussians' degree); all by default.
+        camera_scenes: (C,) int64 scene each camera renders. Default: one scene -> all
+            cameras; B packed scenes -> consecutive groups of C / B cameras.
+
+    Returns:
+        :class:`RenderOutput` with rgb (C, H, W, 3), alpha (C, H, W), depth (C, H, W).
+    """
+    setup, g = _setup(gaussians, cameras, background, sh_degree, camera_scenes)
+    rgb, alpha, depth_sum = _Rasterize.apply(setup, g.means.contiguous(), g.quats.contiguous(),
+                                             g.log_scales.contiguous(), g.logit_opacities.contiguous(),
+                                             g.sh.contiguous())
+    depth = torch.where(alpha > 1e-6, depth_sum / alpha.clamp_min(1e-6), torch.zeros_like(depth_sum))
+    return RenderOutput(rgb, alpha, depth)
+
+
+def rendering_contributions(gaussians: Gaussians, cameras: Cameras, labels, num_objects: int,
+                            camera_scenes=None) -> torch.Tensor:
+    """Gamma (N, C, M): per Gaussian, view and object, the largest contribution alpha T
+    the Gaussian makes to any pixel of that object's mask (paper Sec. 3.4).
+
+    Args:
+        labels: (C, H, W) int label images, 0 = background, 1..M = objects.
+        num_objects: M.
+    Rows of Gaussians a camera does not render (other packed scenes) stay 0.
+    """
+    if isinstance(num_objects, bool) or not isinstance(num_objects, int) or num_objects < 1:
+        raise ValueError(f"num_objects: expected an int >= 1, got {num_objects!r}")
+    setup, g = _setup(gaussians, cameras, None, None, camera_scenes)
+    c, h, w = len(cameras), cameras.height, cameras.width
+    labels = check_tensor("labels", labels, (c, h, w), dtypes=(torch.int32, torch.int64, torch.uint8, torch.int16),
+                          device=g.device)
+    if labels.numel() and (int(labels.min()) < 0 or int(labels.max()) > num_objects):
+        raise ValueError(f"labels: values must lie in 0..num_objects={num_objects}")
+    gamma = torch.zeros(len(g), c, num_objects, device=g.device)
+    with torch.no_grad(), torch_stream(g.device) as wd:
+        fields = [t.contiguous() for t in (g.means, g.quats, g.log_scales, g.logit_opacities, g.sh)]
+        pairs, rect, count = _project(setup, *fields, wd)
+        ranges, values = _bin_and_sort(setup, pairs, rect, count, wd)
+        _composite(setup, pairs, ranges, values, wd, labels.to(torch.int32).contiguous(), gamma)
+    return gamma
+
+
+def assign_object_ids(gamma, mode: str = "vote", temperature: float = 1.0) -> torch.Tensor:
+    """Object IDs from rendering contributions Gamma (N, C, M).
+
+    ``mode="vote"``: each view votes for its argmax object (views where the
+    Gaussian's Gamma is all zero abstain); the majority wins, ties broken by the
+    total score over views. Returns (N,) int64 object index 0..M-1, or -1 for
+    Gaussians no view saw in any mask (background: drop them).
+
+    ``mode="soft"``: softmax over objects of Gamma summed over views, divided by
+    ``temperature``. Returns (N, M).
+    """
+    gamma = check_tensor("gamma", gamma, (None, None, None))
+    if mode == "soft":
+        if not temperature > 0:
+            raise ValueError(f"temperature: expected > 0, got {temperature!r}")
+        return torch.softmax(gamma.sum(1) / temperature, dim=1)
+    if mode != "vote":
+        raise ValueError(f"mode: expected 'vote' or 'soft', got {mode!r}")
+    n, c, m = gamma.shape
+    best = gamma.argmax(dim=2)  # (N, C)
+    seen = gamma.amax(dim=2) > 0
+    votes = torch.zeros(n, m, dtype=gamma.dtype, device=gamma.device)
+    votes.scatter_add_(1, best, seen.to(gamma.dtype))
+    total = gamma.sum(1)
+    # Votes are integers; the total score, scaled into [0, 0.5), only breaks ties.
+    key = votes + 0.5 * total / (total.amax(dim=1, keepdim=True) + 1e-12) * (votes > 0)
+    ids = key.argmax(dim=1)
+    return torch.where(seen.any(dim=1), ids, torch.full_like(ids, -1))
