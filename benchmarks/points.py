@@ -6,9 +6,8 @@ Prints one markdown table of median time and peak memory:
 - masked aggregate, K=16, Cin=64, Cmid=4: ``warpgs.ops.masked_pointconv_aggregate``
   vs gather + einsum (forward and forward+backward).
 
-Peak memory on CUDA is torch's peak allocation during the call (Warp's hash grid
-buffers are reported separately); on CPU it is the rise of resident memory, sampled
-every millisecond, in a fresh process running the call once.
+Peak memory (see common.py) is torch's peak allocation on CUDA (Warp's hash-grid
+buffers are not in it) and the rise of resident memory on CPU.
 
     python benchmarks/points.py --device cuda --sizes 100000 1000000
 """
@@ -16,14 +15,10 @@ every millisecond, in a fresh process running the call once.
 from __future__ import annotations
 
 import argparse
-import multiprocessing as mp
-import resource
-import statistics
-import threading
-import time
 
 import numpy as np
 import torch
+from common import median_time, peak_memory
 
 import warpgs as wg
 from warpgs.kernels import reference as ref
@@ -96,68 +91,6 @@ def cases(n: int, device: str):
     yield "aggregate fwd+bwd", "gather + einsum", both, forward_backward(ref.masked_pointconv_aggregate)
 
 
-def sync(device: str) -> None:
-    if device.startswith("cuda"):
-        torch.cuda.synchronize()
-
-
-def time_call(call, args, device: str, repeats: int) -> float:
-    call(*args)  # warm-up: Warp compiles or loads the kernel module
-    sync(device)
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        call(*args)
-        sync(device)
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
-
-
-def _rss() -> int:
-    with open("/proc/self/statm") as f:
-        return int(f.read().split()[1]) * resource.getpagesize()
-
-
-def _cpu_peak_child(n, device, op, impl, queue):
-    # A tiny run first loads libraries and kernel modules, so they do not count as the op's memory.
-    chosen = [(setup, call) for o, i, setup, call in cases(64, device) if (o, i) == (op, impl)]
-    chosen[0][1](*chosen[0][0]())
-    setup, call = [(s, c) for o, i, s, c in cases(n, device) if (o, i) == (op, impl)][0]
-    args = setup()
-    before = _rss()
-    peak = [before]
-    done = threading.Event()
-
-    def sample():  # resident memory sampled every millisecond while the op runs
-        while not done.is_set():
-            peak[0] = max(peak[0], _rss())
-            time.sleep(1e-3)
-
-    sampler = threading.Thread(target=sample)
-    sampler.start()
-    call(*args)
-    done.set()
-    sampler.join()
-    queue.put(max(peak[0], _rss()) - before)
-
-
-def peak_memory(call, setup, device: str, n: int, op: str, impl: str) -> int:
-    if device.startswith("cuda"):
-        args = setup()
-        sync(device)
-        torch.cuda.reset_peak_memory_stats()
-        base = torch.cuda.memory_allocated()
-        call(*args)
-        sync(device)
-        return torch.cuda.max_memory_allocated() - base
-    ctx = mp.get_context("spawn")  # fork would inherit torch's OpenMP pool and can deadlock
-    queue = ctx.Queue()
-    proc = ctx.Process(target=_cpu_peak_child, args=(n, device, op, impl, queue))
-    proc.start()
-    proc.join()
-    return queue.get() if not queue.empty() else -1
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
@@ -172,11 +105,11 @@ def main() -> None:
         base = {}
         for op, impl, setup, call in cases(n, args.device):
             inputs = setup()
-            t = time_call(call, inputs, args.device, args.repeats)
+            t = median_time(lambda: call(*inputs), args.device, args.repeats)
+            mem = peak_memory(lambda: call(*inputs), args.device)
             del inputs
-            mem = peak_memory(call, setup, args.device, n, op, impl)
             base.setdefault(op, t)
-            print(f"| {op} | {n:,} | {impl} | {t * 1e3:.2f} | {mem / 2**20:.1f} | {t / base[op]:.2f}x |", flush=True)
+            print(f"| {op} | {n:,} | {impl} | {t * 1e3:.2f} | {mem:.1f} | {t / base[op]:.2f}x |", flush=True)
     if args.device.startswith("cuda"):
         print("\nCUDA peak memory excludes Warp's hash-grid buffers (~4 x 4 bytes per point, plus the cell table).")
 
