@@ -138,12 +138,12 @@ def sh_to_rgb(sh, dirs, degree):
 
 
 def quat_to_matrix(q):
-    """(N, 4) unnormalised w, x, y, z -> (N, 3, 3)."""
-    q = q / q.norm(dim=1, keepdim=True)
-    w, x, y, z = q.unbind(1)
+    """(..., 4) unnormalised w, x, y, z -> (..., 3, 3)."""
+    q = q / q.norm(dim=-1, keepdim=True)
+    w, x, y, z = q.unbind(-1)
     return torch.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
                         2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-                        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], 1).reshape(-1, 3, 3)
+                        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1).reshape(*q.shape[:-1], 3, 3)
 
 
 def _composite_weights(means, quats, log_scales, logit_opacities, sh, K, w2c, width, height, sh_degree):

@@ -6,9 +6,10 @@ The whole public API is re-exported here.
 from .cameras import Cameras
 from . import ops
 from .gaussians import Gaussians
+from .model import DynamicsModel, ModelConfig, rollout
 from .render import RenderOutput, assign_object_ids, render, rendering_contributions
 
 __version__ = "0.1.0"
 
-__all__ = ["Cameras", "Gaussians", "RenderOutput", "assign_object_ids", "ops", "render",
-           "rendering_contributions", "__version__"]
+__all__ = ["Cameras", "DynamicsModel", "Gaussians", "ModelConfig", "RenderOutput", "assign_object_ids", "ops", "render",
+           "rendering_contributions", "rollout", "__version__"]

@@ -1,0 +1,168 @@
+"""The dynamics model: shapes, equivariances, rigidity, masking, soft/hard IDs, gradients, checkpoints."""
+
+import pytest
+import torch
+
+import warpgs as wg
+from warpgs.model.hierarchy import build_hierarchy
+from warpgs.model.layers import PointConv
+from warpgs.model.rotations import matrix_to_quat, quat_to_matrix, rotation_6d_to_matrix
+
+
+def touching_objects(n_per=200, seed=0, offset=(0.0, 0.0)):
+    """Three 5 cm cubes of points; the first two touch, so relational neighbourhoods are not empty."""
+    gen = torch.Generator().manual_seed(seed)
+    centres = torch.tensor([[0.0, 0.0, 0.03], [0.05, 0.0, 0.03], [0.0, 0.12, 0.03]]) + torch.tensor([*offset, 0.0])
+    ids = torch.arange(3).repeat_interleave(n_per)
+    x = centres[ids] + (torch.rand(3 * n_per, 3, generator=gen) - 0.5) * 0.05
+    v = (torch.randn(3, 3, generator=gen) * 0.004)[ids]
+    positions = torch.stack([x - 2 * v, x - v, x])
+    quats = torch.nn.functional.normalize(torch.randn(3 * n_per, 4, generator=gen), dim=1)
+    return positions, quats, ids
+
+
+@pytest.fixture(scope="module")
+def model():
+    torch.manual_seed(0)
+    return wg.DynamicsModel().eval()
+
+
+def test_packed_batches_of_different_sizes(model):
+    pa, qa, ia = touching_objects(150, seed=1)
+    pb, qb, ib = touching_objects(90, seed=2)
+    positions = torch.cat([pa, pb], dim=1)
+    quats, ids = torch.cat([qa, qb]), torch.cat([ia, ib])
+    offsets = torch.tensor([0, 450, 720])
+    with torch.no_grad():
+        x, q = model(positions, quats, ids, offsets)
+        xa, qa_ = model(pa, qa, ia)
+    assert x.shape == (720, 3) and q.shape == (720, 4)
+    assert torch.allclose(q.norm(dim=1), torch.ones(720), atol=1e-5)
+    # Packing does not change a scene's prediction.
+    assert torch.allclose(x[:450], xa, atol=1e-5) and torch.allclose(q[:450], qa_, atol=1e-5)
+
+
+def test_translation_and_permutation_equivariance(model):
+    positions, quats, ids = touching_objects()
+    with torch.no_grad():
+        x, q = model(positions, quats, ids)
+        shift = torch.tensor([0.1, -0.2, 0.0])  # a multiple of the shared 2 cm / 5 cm lattice
+        xs, qs = model(positions + shift, quats, ids)
+        perm = torch.randperm(len(ids), generator=torch.Generator().manual_seed(3))
+        xp, qp = model(positions[:, perm], quats[perm], ids[perm])
+    assert torch.allclose(xs - shift, x, atol=1e-5) and torch.allclose(qs, q, atol=1e-5)
+    assert torch.allclose(xp, x[perm], atol=1e-5) and torch.allclose(qp, q[perm], atol=1e-5)
+
+
+def test_pose_fitting_moves_every_object_rigidly(model):
+    positions, quats, ids = touching_objects()
+    with torch.no_grad():
+        x, q = model(positions, quats, ids)
+    for obj in range(3):
+        sel = ids == obj
+        pairwise = lambda p: (p.double()[:, None] - p.double()[None]).norm(dim=-1)  # noqa: E731
+        before, after = pairwise(positions[2, sel]), pairwise(x[sel])
+        assert (before - after).abs().max() <= 1e-5
+        # The Gaussians' rotations turn by the object's rotation: relative rotations are kept.
+        R_before, R_after = quat_to_matrix(quats[sel]), quat_to_matrix(q[sel])
+        rel_before = R_before[0].T @ R_before[1]
+        rel_after = R_after[0].T @ R_after[1]
+        assert torch.allclose(rel_before, rel_after, atol=1e-5)
+
+
+def test_object_conv_ignores_other_objects_and_relational_its_own():
+    positions, _, ids = touching_objects()
+    cfg = wg.ModelConfig()
+    ids_vec = torch.nn.functional.one_hot(ids, 3).float()
+    h = build_hierarchy(positions[2], ids_vec, torch.tensor([0, len(ids)]), cfg)
+    nb = h.neighbours[(0, 0)]
+    assert bool(((nb.same_object < 1) & (nb.idx >= 0)).any()), "the scene must have cross-object neighbours"
+    torch.manual_seed(0)
+    obj_conv, rel_conv = PointConv(5, 7, 4, 8, "object"), PointConv(5, 7, 4, 8, "relational")
+    x = torch.randn(len(ids), 5)
+    x_other = x.clone()
+    x_other[ids != 0] = torch.randn(int((ids != 0).sum()), 5)  # change every point not of object 0
+    x_own = x.clone()
+    x_own[ids == 0] = torch.randn(int((ids == 0).sum()), 5)  # change object 0's points
+    sel = ids == 0
+    with torch.no_grad():
+        assert torch.allclose(obj_conv(x, nb)[sel], obj_conv(x_other, nb)[sel], atol=1e-6)
+        assert not torch.allclose(obj_conv(x, nb)[sel], obj_conv(x_own, nb)[sel], atol=1e-3)
+        assert torch.allclose(rel_conv(x, nb)[sel], rel_conv(x_own, nb)[sel], atol=1e-6)
+        assert not torch.allclose(rel_conv(x, nb)[sel], rel_conv(x_other, nb)[sel], atol=1e-3)
+
+
+def test_one_hot_soft_ids_equal_hard_ids(model):
+    positions, quats, ids = touching_objects()
+    with torch.no_grad():
+        x, q = model(positions, quats, ids)
+        xs, qs = model(positions, quats, torch.nn.functional.one_hot(ids, 3).float())
+    assert torch.allclose(x, xs, atol=1e-6) and torch.allclose(q, qs, atol=1e-6)
+
+
+@pytest.mark.parametrize("cfg", [wg.ModelConfig(), wg.ModelConfig(object_centric=False),
+                                 wg.ModelConfig(pose_fitting=False, parameterisation="acceleration")])
+def test_gradients_reach_every_parameter(cfg):
+    torch.manual_seed(0)
+    model = wg.DynamicsModel(cfg)
+    positions, quats, ids = touching_objects(seed=4)
+    soft = torch.softmax(4 * torch.nn.functional.one_hot(ids, 3).float() + torch.rand(len(ids), 3), 1)
+    x, q = model(positions, quats, soft)
+    target = positions[2] + 0.01
+    loss = torch.nn.functional.huber_loss(x, target, delta=0.05) + (1 - q[:, 0]).mean()
+    loss.backward()
+    missing = [n for n, p in model.named_parameters() if p.grad is None or not bool(p.grad.abs().sum() > 0)]
+    assert not missing, f"no gradient reaches {missing}"
+    assert model.rotation_head == (not model.config.pose_fitting)
+
+
+def test_rollout_and_checkpoint_round_trip(tmp_path, model):
+    positions, quats, ids = touching_objects(80)
+    with torch.no_grad():
+        xs, qs = wg.rollout(model, positions, quats, ids, steps=3)
+    assert xs.shape == (3, 240, 3) and qs.shape == (3, 240, 4)
+    model.save(tmp_path / "m.pt")
+    again = wg.DynamicsModel.load(tmp_path / "m.pt").eval()
+    with torch.no_grad():
+        assert torch.equal(again(positions, quats, ids)[0], model(positions, quats, ids)[0])
+    (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="bad.pt: not a readable warpgs checkpoint"):
+        wg.DynamicsModel.load(tmp_path / "bad.pt")
+    with pytest.raises(ValueError, match="steps"):
+        wg.rollout(model, positions, quats, ids, steps=0)
+
+
+def test_rotation_helpers():
+    gen = torch.Generator().manual_seed(0)
+    q = torch.nn.functional.normalize(torch.randn(100, 4, generator=gen), dim=1)
+    q = q * torch.where(q[:, :1] < 0, -1.0, 1.0)
+    assert torch.allclose(matrix_to_quat(quat_to_matrix(q)), q, atol=1e-5)
+    R = rotation_6d_to_matrix(torch.randn(50, 6, generator=gen))
+    assert torch.allclose(R @ R.transpose(1, 2), torch.eye(3).expand(50, 3, 3), atol=1e-5)
+    assert torch.allclose(torch.linalg.det(R), torch.ones(50), atol=1e-5)
+
+
+@pytest.mark.parametrize("kwargs,match", [
+    (dict(parameterisation="jerk"), "parameterisation"), (dict(k=0), "k: expected"),
+    (dict(widths=(32, 64)), "widths"), (dict(voxel_sizes=(0.05, 0.02)), "voxel_sizes"),
+    (dict(radii=(0.1, -1, 0.2)), "radii"),
+])
+def test_config_validation(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        wg.ModelConfig(**kwargs)
+    with pytest.raises(ValueError, match="unknown ModelConfig fields"):
+        wg.ModelConfig.from_dict({"depth": 3})
+    assert wg.ModelConfig.from_dict(wg.ModelConfig().to_dict()) == wg.ModelConfig()
+    assert not wg.ModelConfig(object_centric=False).pose_fitting
+
+
+def test_bad_model_inputs(model):
+    positions, quats, ids = touching_objects(20)
+    with pytest.raises(ValueError, match="positions: expected shape"):
+        model(positions[:2], quats, ids)
+    with pytest.raises(ValueError, match="quats: expected shape"):
+        model(positions, quats[:5], ids)
+    with pytest.raises(TypeError, match="object_ids: hard ids must be int64"):
+        model(positions, quats, ids.int())
+    with pytest.raises(ValueError, match="positions: contains NaN"):
+        model(positions * float("nan"), quats, ids)

@@ -1,0 +1,152 @@
+"""The dynamics model: features, the U-Net, integration and per-object pose fitting.
+
+The network knows no physics: it maps normalised per-Gaussian features
+[v_{t-1}, v_t, z_{t-1}, z_t] to a normalised velocity (or acceleration). This
+wrapper builds the features, integrates, and (with pose fitting) replaces each
+object's predicted motion by its best rigid motion, which also rotates the
+Gaussians. Training, ``rollout`` and ``warpgs.step`` all go through
+:meth:`DynamicsModel.forward`.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from .. import ops
+from ..atomic import atomic_write
+from ..checks import check_tensor
+from .config import ModelConfig
+from .hierarchy import build_hierarchy
+from .rotations import matrix_to_quat, quat_multiply, rotation_6d_to_matrix
+from .unet import UNet
+
+__all__ = ["DynamicsModel", "rollout", "membership"]
+
+
+def membership(object_ids: torch.Tensor, num_gaussians: int, object_centric: bool) -> torch.Tensor:
+    """ID vectors w (N, M): one-hot for hard ids (N,), soft ids as given, all ones without objects."""
+    if not object_centric:
+        return torch.ones(num_gaussians, 1, device=object_ids.device)
+    if object_ids.ndim == 1:
+        if object_ids.dtype != torch.int64:
+            raise TypeError(f"object_ids: hard ids must be int64, got {object_ids.dtype}")
+        if num_gaussians and int(object_ids.min()) < 0:
+            raise ValueError("object_ids: hard ids must be >= 0")
+        m = int(object_ids.max()) + 1 if num_gaussians else 1
+        return torch.nn.functional.one_hot(object_ids, m).float()
+    return object_ids.float()
+
+
+class DynamicsModel(nn.Module):
+    """Predicts every Gaussian's next position and rotation from its last three positions.
+
+    Args:
+        config: :class:`ModelConfig` (defaults: the paper's main model).
+    """
+
+    def __init__(self, config: ModelConfig | None = None):
+        super().__init__()
+        self.config = ModelConfig() if config is None else config
+        # Rotation from a per-Gaussian 6D head wherever it is not given by pose fitting.
+        self.rotation_head = not self.config.pose_fitting
+        self.net = UNet(self.config, 3 + (6 if self.rotation_head else 0))
+
+    def forward(self, positions: torch.Tensor, quats: torch.Tensor, object_ids: torch.Tensor,
+                offsets: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """One step.
+
+        Args:
+            positions: (3, N, 3) [m] positions at t-2, t-1, t.
+            quats: (N, 4) rotations w, x, y, z at t.
+            object_ids: (N,) int64 object index, or (N, M) soft membership.
+            offsets: (B+1,) int64 packed-scene boundaries (None: one scene).
+
+        Returns:
+            positions (N, 3) and unit quaternions (N, 4) at t+1.
+        """
+        cfg = self.config
+        positions = check_tensor("positions", positions, (3, None, 3), dtypes=(torch.float32,))
+        n = positions.shape[1]
+        if n == 0:
+            raise ValueError("positions: the scene is empty (N=0)")
+        quats = check_tensor("quats", quats, (n, 4), dtypes=(torch.float32,), device=positions.device)
+        if offsets is None:
+            offsets = torch.tensor([0, n], device=positions.device)
+        ids = membership(object_ids, n, cfg.object_centric)
+        if ids.shape[0] != n:
+            raise ValueError(f"object_ids: expected {n} rows, got {ids.shape[0]}")
+        x_prev2, x_prev, x_t = positions
+        v_prev, v_t = x_prev - x_prev2, x_t - x_prev
+        features = torch.cat([v_prev / cfg.velocity_scale, v_t / cfg.velocity_scale,
+                              x_prev[:, 2:] / cfg.height_scale, x_t[:, 2:] / cfg.height_scale], dim=1)
+        hierarchy = build_hierarchy(x_t, ids, offsets, cfg)
+        out = self.net(features, hierarchy)
+        motion = out[:, :3] * cfg.velocity_scale
+        predicted = x_t + motion if cfg.parameterisation == "velocity" else x_t + v_t + motion
+        q_t = quats / quats.norm(dim=1, keepdim=True)
+        if cfg.pose_fitting:
+            next_x, delta = self._fit_objects(x_t, predicted, ids, offsets)
+        else:
+            next_x = predicted
+            identity = torch.tensor([1.0, 0, 0, 0, 1.0, 0], device=out.device)
+            delta = rotation_6d_to_matrix(out[:, 3:] + identity)
+        return next_x, quat_multiply(matrix_to_quat(delta), q_t)
+
+    @staticmethod
+    def _fit_objects(x_t, predicted, ids, offsets):
+        """Best rigid motion of every (scene, object) from the predicted one, weighted by membership.
+
+        Each Gaussian then moves with the rigid motion of its most likely object.
+        """
+        num_scenes, m = len(offsets) - 1, ids.shape[1]
+        scene = torch.repeat_interleave(torch.arange(num_scenes, device=x_t.device), offsets.diff())
+        # Every Gaussian enters the fit of each object with its membership as weight.
+        segments = (scene[:, None] * m + torch.arange(m, device=x_t.device)).reshape(-1)
+        src = x_t[:, None, :].expand(-1, m, -1).reshape(-1, 3)
+        dst = predicted[:, None, :].expand(-1, m, -1).reshape(-1, 3)
+        R, t = ops.fit_rigid(src, dst, segments, num_scenes * m, weights=ids.reshape(-1))
+        own = scene * m + ids.argmax(1)
+        return torch.einsum("nij,nj->ni", R[own], x_t) + t[own], R[own]
+
+    # -- checkpoints ---------------------------------------------------------------------------
+    def save(self, path: str | os.PathLike) -> None:
+        """Write config and weights (atomically); read back with :meth:`load`."""
+        with atomic_write(path) as tmp:
+            torch.save({"config": self.config.to_dict(), "state_dict": self.state_dict()}, tmp)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, map_location="cpu") -> "DynamicsModel":
+        """Read a checkpoint written by :meth:`save`. Loading never executes code (weights_only)."""
+        path = Path(path)
+        try:
+            ckpt = torch.load(path, map_location=map_location, weights_only=True)
+        except Exception as e:  # noqa: BLE001  (torch raises several types for bad files)
+            raise ValueError(f"{path}: not a readable warpgs checkpoint ({e})") from e
+        if not isinstance(ckpt, dict) or "config" not in ckpt or "state_dict" not in ckpt:
+            raise ValueError(f"{path}: expected a dict with 'config' and 'state_dict'")
+        model = cls(ModelConfig.from_dict(ckpt["config"]))
+        model.load_state_dict(ckpt["state_dict"])
+        return model
+
+
+def rollout(model: DynamicsModel, positions: torch.Tensor, quats: torch.Tensor, object_ids: torch.Tensor,
+            steps: int, offsets: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Autoregressive rollout from three frames ``positions`` (3, N, 3) and rotations ``quats`` (N, 4).
+
+    Returns predicted positions (steps, N, 3) and quaternions (steps, N, 4); each
+    prediction is fed back as the newest input frame.
+    """
+    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+        raise ValueError(f"steps: expected an int >= 1, got {steps!r}")
+    history = list(positions.unbind(0))
+    out_x, out_q = [], []
+    for _ in range(steps):
+        x, quats = model(torch.stack(history[-3:]), quats, object_ids, offsets)
+        history.append(x)
+        out_x.append(x)
+        out_q.append(quats)
+    return torch.stack(out_x), torch.stack(out_q)

@@ -1,0 +1,77 @@
+"""The point hierarchy the U-Net runs on: dense Gaussians, 2 cm and 5 cm voxel levels, and neighbour lists.
+
+Built once per step and shared by every block: each coarse level averages the
+points of one (scene, object, cell); neighbour lists are object-agnostic kNN
+(paper Sec. 3.4) from the query level to the source level, and the object masks
+m = w_i . w_0 (Object conv) and 1 - w_i . w_0 (Relational conv) come from the
+ID vectors.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from .. import ops
+from .config import ModelConfig
+
+__all__ = ["Level", "Neighbours", "Hierarchy", "PAIRS", "build_hierarchy"]
+
+# (query level, source level) pairs the U-Net convolves over.
+PAIRS = ((0, 0), (1, 0), (1, 1), (2, 1), (2, 2), (1, 2), (0, 1))
+
+
+@dataclass
+class Level:
+    positions: torch.Tensor  # (P, 3) [m]
+    ids: torch.Tensor  # (P, M) object membership vectors (one-hot for hard IDs)
+    offsets: torch.Tensor  # (B+1,) int64 scene boundaries
+    cluster: torch.Tensor | None  # (P_finer,) int64: the point of this level each finer point pools into
+
+
+@dataclass
+class Neighbours:
+    idx: torch.Tensor  # (Q, K) int64 into the source level, -1 padded
+    rel: torch.Tensor  # (Q, K, 3) (p_i - p_0) / radius
+    same_object: torch.Tensor  # (Q, K) w_i . w_0
+
+
+@dataclass
+class Hierarchy:
+    levels: list[Level]
+    neighbours: dict[tuple[int, int], Neighbours]
+
+
+def _pool_level(fine: Level, cell: float) -> Level:
+    num_scenes = len(fine.offsets) - 1
+    m = fine.ids.shape[1]
+    scene = torch.repeat_interleave(torch.arange(num_scenes, device=fine.positions.device), fine.offsets.diff())
+    groups = scene * m + fine.ids.argmax(1)
+    cluster, count = ops.voxel_clusters(fine.positions, cell, groups)
+    positions = ops.voxel_pool(fine.positions, cluster, count)
+    ids = ops.voxel_pool(fine.ids, cluster, count)
+    # Clusters are ordered by group = scene * M + object, so each scene's clusters are contiguous.
+    cluster_scene = torch.zeros(count, dtype=torch.int64, device=scene.device).scatter_(0, cluster, scene)
+    per_scene = torch.bincount(cluster_scene, minlength=num_scenes)
+    offsets = torch.cat([per_scene.new_zeros(1), per_scene.cumsum(0)])
+    return Level(positions, ids, offsets, cluster)
+
+
+def build_hierarchy(positions: torch.Tensor, ids: torch.Tensor, offsets: torch.Tensor, config: ModelConfig) -> Hierarchy:
+    """Levels and neighbour lists for dense ``positions`` (N, 3) with membership ``ids`` (N, M)."""
+    levels = [Level(positions, ids, offsets, None)]
+    for cell in config.voxel_sizes:
+        levels.append(_pool_level(levels[-1], cell))
+    neighbours = {}
+    for q, s in PAIRS:
+        radius = max(config.radii[q], config.radii[s])
+        src, qry = levels[s], levels[q]
+        idx, _ = ops.knn(src.positions.detach(), config.k, radius, offsets=src.offsets,
+                         queries=qry.positions.detach(), query_offsets=qry.offsets)
+        safe = idx.clamp_min(0)
+        rel = (src.positions[safe] - qry.positions[:, None, :]) / radius
+        rel = torch.where((idx >= 0)[..., None], rel, torch.zeros_like(rel))
+        same = (src.ids[safe] * qry.ids[:, None, :]).sum(-1)
+        neighbours[(q, s)] = Neighbours(idx, rel, same)
+    return Hierarchy(levels, neighbours)
