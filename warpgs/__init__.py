@@ -8,8 +8,9 @@ from . import ops
 from .gaussians import Gaussians
 from .model import DynamicsModel, ModelConfig, rollout
 from .render import RenderOutput, assign_object_ids, render, rendering_contributions
+from .step import State, step
 
 __version__ = "0.1.0"
 
-__all__ = ["Cameras", "DynamicsModel", "Gaussians", "ModelConfig", "RenderOutput", "assign_object_ids", "ops", "render",
-           "rendering_contributions", "rollout", "__version__"]
+__all__ = ["Cameras", "DynamicsModel", "Gaussians", "ModelConfig", "RenderOutput", "State", "assign_object_ids", "ops", "render",
+           "rendering_contributions", "rollout", "step", "__version__"]

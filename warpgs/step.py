@@ -1,0 +1,119 @@
+"""warpgs.step(): one learned dynamics step on Warp arrays, for other Warp simulations.
+
+Like a newton solver, ``step(model, state_in, state_out)`` reads ``state_in``
+and writes only ``state_out``; the caller swaps the two. One step advances one
+video frame (1/30 s): a host simulation with a smaller dt calls it once per
+frame interval. Arrays are shared with torch without copies (only the
+quaternion order changes at the boundary), and nothing is copied to the host.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from dataclasses import dataclass
+
+import torch
+import warp as wp
+
+from .bridge import warp_device, wxyz_to_xyzw, xyzw_to_wxyz
+from .gaussians import Gaussians
+from .model import DynamicsModel
+
+__all__ = ["State", "step"]
+
+
+@dataclass
+class State:
+    """What changes from frame to frame.
+
+    positions: Gaussian centres [m] at frames t-2, t-1, t, shape (3, N), wp.vec3.
+    rotations: orientations at t, shape (N,), wp.quat (x, y, z, w: Warp's order).
+    object_ids: object index per Gaussian, shape (N,), wp.int64; or soft
+        membership, shape (N, M), float32.
+    offsets: packed-scene boundaries, shape (B+1,), wp.int64; None for one scene.
+    """
+
+    positions: wp.array
+    rotations: wp.array
+    object_ids: wp.array
+    offsets: wp.array | None = None
+
+    @property
+    def num_gaussians(self) -> int:
+        return self.positions.shape[1]
+
+    @classmethod
+    def from_torch(cls, positions: torch.Tensor, quats_wxyz: torch.Tensor, object_ids: torch.Tensor,
+                   offsets: torch.Tensor | None = None) -> "State":
+        """A state owning copies of (3, N, 3) positions, (N, 4) w,x,y,z quaternions and ids."""
+        warp_device(positions.device)
+        pos = wp.from_torch(positions.detach().float().contiguous().clone(), dtype=wp.vec3)
+        rot = wp.from_torch(wxyz_to_xyzw(quats_wxyz.detach().float()).contiguous(), dtype=wp.quat)
+        ids = object_ids.detach().clone()
+        ids = wp.from_torch(ids if ids.ndim == 1 else ids.float().contiguous())
+        off = None if offsets is None else wp.from_torch(offsets.detach().clone())
+        return cls(pos, rot, ids, off)
+
+    @classmethod
+    def from_gaussians(cls, gaussians: Gaussians, previous_means: torch.Tensor | None = None) -> "State":
+        """A state at rest (or moving, given ``previous_means`` (2, N, 3) at t-2, t-1) from Gaussians with ids."""
+        if gaussians.object_ids is None:
+            raise ValueError("gaussians: object_ids are needed (assign them with wg.assign_object_ids)")
+        means = gaussians.means.detach().float()
+        if previous_means is None:
+            previous_means = means.expand(2, -1, -1)
+        if tuple(previous_means.shape) != (2, len(gaussians), 3):
+            raise ValueError(f"previous_means: expected shape (2, {len(gaussians)}, 3), got {tuple(previous_means.shape)}")
+        positions = torch.cat([previous_means.to(means), means[None]])
+        return cls.from_torch(positions, gaussians.quats, gaussians.object_ids, gaussians.offsets)
+
+    def zeros_like(self) -> "State":
+        """A state of the same shapes (for ``state_out``)."""
+        return State(wp.zeros_like(self.positions), wp.zeros_like(self.rotations), wp.clone(self.object_ids),
+                     None if self.offsets is None else wp.clone(self.offsets))
+
+
+def _check_state(name: str, s: State, device) -> None:
+    if not isinstance(s, State):
+        raise TypeError(f"{name}: expected warpgs.State, got {type(s).__name__}")
+    if s.positions.dtype != wp.vec3 or s.positions.ndim != 2 or s.positions.shape[0] != 3:
+        raise ValueError(f"{name}.positions: expected a (3, N) wp.vec3 array, got {s.positions.dtype} {s.positions.shape}")
+    n = s.positions.shape[1]
+    if s.rotations.dtype != wp.quat or s.rotations.shape != (n,):
+        raise ValueError(f"{name}.rotations: expected a ({n},) wp.quat array, got {s.rotations.dtype} {s.rotations.shape}")
+    if s.object_ids.shape[0] != n:
+        raise ValueError(f"{name}.object_ids: expected {n} rows, got {s.object_ids.shape}")
+    for field in ("positions", "rotations", "object_ids"):
+        if getattr(s, field).device != device:
+            raise ValueError(f"{name}.{field}: on {getattr(s, field).device}, expected the model's device {device}")
+
+
+def step(model: DynamicsModel, state_in: State, state_out: State) -> State:
+    """Advance ``state_in`` by one frame into ``state_out`` (which may be ``state_in``); returns ``state_out``.
+
+    Runs the model without gradients, on the model's device, ordered on Warp's
+    current stream of that device.
+    """
+    if not isinstance(model, DynamicsModel):
+        raise TypeError(f"model: expected warpgs.DynamicsModel, got {type(model).__name__}")
+    param = next(model.parameters())
+    device = warp_device(param.device)
+    _check_state("state_in", state_in, device)
+    _check_state("state_out", state_out, device)
+    if state_out.num_gaussians != state_in.num_gaussians:
+        raise ValueError(f"state_out: holds {state_out.num_gaussians} Gaussians, state_in {state_in.num_gaussians}")
+    stream = torch.cuda.stream(wp.stream_to_torch(wp.get_stream(device))) if device.is_cuda else contextlib.nullcontext()
+    with torch.no_grad(), stream:
+        x = wp.to_torch(state_in.positions)
+        q = xyzw_to_wxyz(wp.to_torch(state_in.rotations))
+        ids = wp.to_torch(state_in.object_ids)
+        offsets = None if state_in.offsets is None else wp.to_torch(state_in.offsets)
+        next_x, next_q = model(x, q, ids, offsets)
+        out = wp.to_torch(state_out.positions)
+        out[0].copy_(x[1])  # safe in place: each row is read before it is overwritten
+        out[1].copy_(x[2])
+        out[2].copy_(next_x)
+        wp.to_torch(state_out.rotations).copy_(wxyz_to_xyzw(next_q))
+        if state_out.object_ids.ptr != state_in.object_ids.ptr:
+            wp.to_torch(state_out.object_ids).copy_(ids)
+    return state_out
