@@ -90,8 +90,7 @@ def main() -> None:
             if have_gsplat:
                 theirs = gsplat_runner(g, cams, backward)
                 tg, memg = measure(theirs, args.device, args.repeats)
-                with torch.no_grad():
-                    diff = float((ours() - theirs()).abs().max())
+                diff = float((ours() - theirs()).detach().abs().max())
                 print(f"| {n:,} | {label} | gsplat 1.5.3 | {tg * 1e3:.2f} | {memg:.1f} | {tg / t:.2f}x | {diff:.2e} |",
                       flush=True)
 

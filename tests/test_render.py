@@ -77,10 +77,11 @@ def test_packed_scenes_render_like_separate_scenes(device):
     cams = cameras(4)
     packed = wg.Gaussians.pack([a, b]).to(device)
     out = wg.render(packed, cams.to(device))  # cameras 0, 1 -> scene 0; 2, 3 -> scene 1
-    sep = torch.cat([wg.render(a, cams[:2]).rgb, wg.render(b, cams[2:]).rgb])
-    assert (out.rgb.cpu() - sep).abs().max() <= 1e-5
-    out = wg.render(packed, cams.to(device), camera_scenes=torch.tensor([1, 1, 0, 0], device=device))
-    assert (out.rgb[0].cpu() - wg.render(b, cams[:1]).rgb[0]).abs().max() <= 1e-5
+    cams = cams.to(device)
+    sep = torch.cat([wg.render(a.to(device), cams[:2]).rgb, wg.render(b.to(device), cams[2:]).rgb])
+    assert (out.rgb - sep).abs().max() <= 1e-5
+    out = wg.render(packed, cams, camera_scenes=torch.tensor([1, 1, 0, 0], device=device))
+    assert (out.rgb[0] - wg.render(b.to(device), cams[:1]).rgb[0]).abs().max() <= 1e-5
 
 
 def _grads(fn, g: wg.Gaussians, cotangents):
@@ -158,12 +159,12 @@ def _object_scene(seed=0):
 def test_object_ids_recovered_from_four_views(device):
     g, ids = _object_scene()
     cams = wg.Cameras.ring(num_cameras=4, width=64, height=48, radius=0.5, elevation=0.35, target=(0, 0, 0.05))
-    out = wg.render(g, cams)
+    out = wg.render(g.to(device), cams.to(device))
     labels = torch.where(out.alpha > 0.3, out.rgb.argmax(-1) + 1, torch.zeros_like(out.alpha, dtype=torch.int64))
-    gamma = wg.rendering_contributions(g.to(device), cams.to(device), labels.to(device), 3)
+    gamma = wg.rendering_contributions(g.to(device), cams.to(device), labels, 3)
     assert gamma.shape == (120, 4, 3)
     rgamma = ref.rendering_contributions(g.means, g.quats, g.log_scales, g.logit_opacities, g.sh, cams.K, cams.w2c,
-                                         64, 48, labels, 3)
+                                         64, 48, labels.cpu(), 3)
     assert (gamma.cpu() - rgamma).abs().max() <= 1e-5
     voted = wg.assign_object_ids(gamma, mode="vote").cpu()
     seen = voted >= 0
