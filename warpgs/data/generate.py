@@ -1,0 +1,248 @@
+"""Simulated multi-view collision dataset in the paper's scene layout.
+
+    python -m warpgs.data.generate --scenario bowling --scenes 4 --out data/sim --split train
+
+Per scene: newton (SolverXPBD) simulates the objects, newton's SensorCamera
+renders RGB, depth and per-shape masks in the calibrated rig, and the writer
+produces the released layout (see ``warpgs.data.scene``) plus ``depth/`` and
+``gt/``. The data carries the paper's noise (ARCHITECTURE.md): every gs/ frame
+is an independent surface sample, obj_poses/ are per-camera estimates with
+mm / degree errors, and Gamma scores come from rendering contributions to the
+masks. ``--clean`` turns the pose noise off. Each scene is written to a
+temporary folder and renamed when complete, so an interrupted run resumes by
+skipping finished scenes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+import warp as wp
+from tqdm import tqdm
+
+from ..bridge import wxyz_to_xyzw
+from ..cameras import Cameras
+from ..gaussians import SH_C0, Gaussians
+from ..model.rotations import matrix_to_quat
+from ..render import rendering_contributions
+from .scene import colour_key
+from .simulate import FPS, SUBSTEPS, SimScene, body_poses, sample_scene, simulate
+
+__all__ = ["generate_scene", "generate_dataset", "SEG_PALETTE"]
+
+# Seg colours of objects 1..M (distinct, as the paper's colour-coded masks).
+SEG_PALETTE = np.array([[255, 0, 255], [0, 255, 255], [255, 0, 128], [0, 255, 0], [0, 0, 255], [255, 255, 0],
+                        [255, 128, 0], [128, 0, 255], [0, 128, 255], [255, 0, 0], [128, 255, 0]], dtype=np.uint8)
+MIN_MASK_FRACTION = 30 / (640 * 480)  # a pose is estimated only where the mask has >= 30 px at 640x480
+
+
+def _object_mesh(o):
+    import trimesh
+
+    if o.kind == "ball":
+        return trimesh.creation.icosphere(subdivisions=3, radius=o.size[0])
+    if o.kind == "pin":
+        return trimesh.creation.capsule(height=2 * o.size[1], radius=o.size[0], count=[16, 16])
+    return trimesh.creation.box(extents=[o.size[0]] * 3)
+
+
+def _surface_gaussians(meshes, colours, poses, per_object: int, rng) -> Gaussians:
+    """An independent surface sample (as a per-frame GS fit gives): flat Gaussians along the surface."""
+    import trimesh
+
+    means, quats, scales, sh, ids = [], [], [], [], []
+    for m, (mesh, colour, pose) in enumerate(zip(meshes, colours, poses)):
+        pts, faces = trimesh.sample.sample_surface(mesh, per_object, seed=int(rng.integers(2**31)))
+        normals = mesh.face_normals[faces]
+        world = pts @ pose[:3, :3].T + pose[:3, 3]
+        n_world = normals @ pose[:3, :3].T
+        # Rotation taking local z to the normal (Gaussian flat in its local xy plane).
+        z = np.array([0.0, 0.0, 1.0])
+        axis = np.cross(z, n_world)
+        s = np.linalg.norm(axis, axis=1, keepdims=True)
+        c = n_world @ z
+        angle = np.arctan2(s[:, 0], c)
+        axis = np.where(s > 1e-9, axis / np.maximum(s, 1e-12), np.array([1.0, 0.0, 0.0]))
+        q = np.concatenate([np.cos(angle / 2)[:, None], axis * np.sin(angle / 2)[:, None]], 1)
+        spacing = np.sqrt(mesh.area / per_object)
+        means.append(world)
+        quats.append(q)
+        scales.append(np.log(np.tile([0.6 * spacing, 0.6 * spacing, 0.15 * spacing], (per_object, 1))))
+        dc = (np.asarray(colour) - 0.5) / SH_C0
+        coeffs = np.zeros((per_object, 16, 3))
+        coeffs[:, 0] = dc
+        sh.append(coeffs)
+        ids.append(np.full(per_object, m))
+    f32 = lambda a: torch.from_numpy(np.concatenate(a).astype(np.float32))  # noqa: E731
+    n = len(meshes) * per_object
+    return Gaussians(f32(means), f32(quats), f32(scales), torch.full((n,), 3.0), f32(sh),
+                     object_ids=torch.from_numpy(np.concatenate(ids)).long())
+
+
+def _camera_transforms(cams: Cameras) -> wp.array:
+    """OpenCV world-to-camera -> newton camera-to-world transforms (camera looks along -Z, +Y up)."""
+    c2w = cams.c2w.double()
+    R = c2w[:, :3, :3] @ torch.diag(torch.tensor([1.0, -1.0, -1.0], dtype=torch.float64))
+    q = wxyz_to_xyzw(matrix_to_quat(R)).float().numpy()
+    p = c2w[:, :3, 3].float().numpy()
+    return wp.array([wp.transform(wp.vec3(*pi), wp.quat(*qi)) for pi, qi in zip(p, q)], dtype=wp.transformf,
+                    device="cpu")
+
+
+def _write_png(path: Path, image: np.ndarray) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(path), image):
+        raise OSError(f"{path}: could not write image")
+
+
+def _noisy_pose(pose: np.ndarray, sigma_t: float, sigma_r_deg: float, rng) -> np.ndarray:
+    axis_angle = rng.normal(0, np.radians(sigma_r_deg), 3)
+    R_noise, _ = cv2.Rodrigues(axis_angle)
+    out = pose.copy()
+    out[:3, :3] = R_noise @ pose[:3, :3]
+    out[:3, 3] += rng.normal(0, sigma_t, 3)
+    return out
+
+
+def generate_scene(out_dir: Path, scenario: str, seed: int, cams: Cameras, num_frames: int = 20,
+                   gaussians_per_object: int = 400, clean: bool = False) -> dict:
+    """Simulate, render and write one scene folder (``num_frames`` gs/ frames, 3 more rgb frames)."""
+    from newton.sensors import SensorCamera
+
+    scene: SimScene = sample_scene(scenario, seed)
+    rng = np.random.default_rng(seed + 1)
+    m = len(scene.objects)
+    w, h, c = cams.width, cams.height, len(cams)
+    total = num_frames + 3
+    meshes = [_object_mesh(o) for o in scene.objects]
+    seg_colours = SEG_PALETTE[:m]
+    tmp = out_dir.with_name(out_dir.name + f".tmp-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    poses = np.zeros((total, m, 4, 4))
+    velocities = np.zeros((total, m, 3))
+    labels_all = np.zeros((total, c, h, w), dtype=np.int64)
+    fy = float(cams.K[0, 1, 1])
+    rays = SensorCamera.compute_camera_rays_pinhole(w, h, camera_fov=2 * np.arctan(h / 2 / fy), device="cpu")
+    transforms = _camera_transforms(cams)
+    sensor = None
+    for frame, model, state in simulate(scene, total):
+        if sensor is None:
+            sensor = SensorCamera(model)
+            sensor.create_default_light()
+            color = sensor.allocate_image_color(c, w, h)
+            depth = sensor.allocate_image_depth(c, w, h)
+            index = sensor.allocate_image_shape_index(c, w, h)
+            world = wp.zeros(c, dtype=wp.int32, device="cpu")  # every view sees the one simulated world
+        poses[frame] = body_poses(state.body_q.numpy())
+        velocities[frame] = state.body_qd.numpy()[:, :3]
+        model.bvh_refit_shapes(state)
+        sensor.update(state, transforms, rays, color_image=color, forward_depth_image=depth, shape_index_image=index,
+                      world_indices=world)
+        shape = index.numpy().astype(np.int64)
+        label = np.where((shape >= 1) & (shape <= m), shape, 0)  # shape 0 is the table
+        labels_all[frame] = label
+        rgb = color.numpy().view(np.uint8).reshape(c, h, w, 4)[..., :3] * (label > 0)[..., None]
+        if frame == 0:
+            # Gaussian colours as a GS fit would see them: each object's mean shaded colour in the masks.
+            seen = [rgb[label == i + 1] for i in range(m)]
+            observed = [px.mean(0) / 255.0 if len(px) else np.asarray(o.colour) for px, o in zip(seen, scene.objects)]
+        z_mm = np.clip(np.round(depth.numpy() * 1000.0), 0, 65535).astype(np.uint16) * (label > 0)
+        for v, name in enumerate(cams.names):
+            _write_png(tmp / "rgb" / name / f"{frame:05d}.png", cv2.cvtColor(rgb[v].astype(np.uint8), cv2.COLOR_RGB2BGR))
+            seg = np.zeros((h, w, 3), np.uint8)
+            seg[label[v] > 0] = seg_colours[label[v][label[v] > 0] - 1]
+            _write_png(tmp / "seg" / name / f"{frame:05d}.png", cv2.cvtColor(seg, cv2.COLOR_RGB2BGR))
+            _write_png(tmp / "depth" / name / f"{frame:05d}.png", z_mm[v].astype(np.uint16))
+    cams.to_json(tmp / "camera_meta.json")
+    # Per-frame independent Gaussians, with Gamma from their rendering contributions to the masks.
+    id_table = {name: [(i + 1, [int(x) for x in seg_colours[i]]) for i in range(m)] for name in cams.names}
+    for frame in range(num_frames):
+        g = _surface_gaussians(meshes, observed, poses[frame], gaussians_per_object, rng)
+        gamma = rendering_contributions(g, cams, torch.from_numpy(labels_all[frame]), m)
+        (tmp / "gs" / str(frame)).mkdir(parents=True, exist_ok=True)
+        g.replace(object_ids=None).save(tmp / "gs" / str(frame) / "params_coarse.npz")
+        np.savez(tmp / "gs" / str(frame) / "gs_soft_ids_coarse.npz", gaussian_ids_to_object_ids=gamma.numpy(),
+                 obj_id_to_color=np.array(id_table, dtype=object))
+    # Per-camera pose estimates: a few mm and a degree or two of error, differing per camera.
+    noise = {}
+    for v, name in enumerate(cams.names):
+        sigma_t, sigma_r = (0.0, 0.0) if clean else (rng.uniform(0.001, 0.005), rng.uniform(0.5, 2.0))
+        noise[name] = {"sigma_t_m": sigma_t, "sigma_r_deg": sigma_r}
+        table, errors = {}, {}
+        for i in range(m):
+            key = colour_key(seg_colours[i])
+            table[key], errors[key] = {}, {}
+            for f in range(total):
+                if (labels_all[f, v] == i + 1).mean() >= MIN_MASK_FRACTION:
+                    noisy = _noisy_pose(poses[f, i], sigma_t, sigma_r, rng)
+                    table[key][f] = noisy
+                    errors[key][f] = float(np.linalg.norm(noisy[:3, 3] - poses[f, i, :3, 3]))
+        (tmp / "obj_poses" / name).mkdir(parents=True, exist_ok=True)
+        np.savez(tmp / "obj_poses" / name / "obj_poses.npz", obj_poses=np.array(table, dtype=object),
+                 obj_poses_error=np.array(errors, dtype=object))
+    # Ground truth, read only by evaluation.
+    (tmp / "gt" / "meshes").mkdir(parents=True, exist_ok=True)
+    for i, mesh in enumerate(meshes):
+        mesh.export(tmp / "gt" / "meshes" / f"obj_{i:02d}_{'_'.join(map(str, seg_colours[i]))}.obj")
+    np.savez(tmp / "gt" / "poses.npz", poses=poses, velocities=velocities,
+             kinds=np.array([o.kind for o in scene.objects]), extents=np.array([o.extents for o in scene.objects]),
+             masses=np.array([o.mass for o in scene.objects]), frictions=np.array([o.friction for o in scene.objects]),
+             seg_colors=seg_colours, times=np.arange(total) / FPS)
+    params = {"scenario": scenario, "seed": seed, "simulator": "newton SolverXPBD", "fps": FPS,
+              "substeps_per_frame": SUBSTEPS, "n_frames_gs": num_frames, "n_frames_rgb": total,
+              "table_friction": scene.table_friction, "obj_pose_noise": noise, "clean": clean,
+              "objects": [{"kind": o.kind, "size": list(o.size), "mass": o.mass, "friction": o.friction,
+                           "colour": list(o.colour), "velocity": list(o.velocity)} for o in scene.objects],
+              "conventions": {"pose": "4x4 world-from-object", "depth_png": "uint16 z-depth in mm, 0 = background",
+                              "frames": "frame 0 = the push; gs/ has 3 frames fewer than rgb/"}}
+    (tmp / "gt" / "sim_params.json").write_text(json.dumps(params, indent=1))
+    shutil.rmtree(out_dir, ignore_errors=True)
+    os.replace(tmp, out_dir)
+    return params
+
+
+def generate_dataset(root: Path, scenario: str, split: str, scenes: int, seed: int = 0, width: int = 160,
+                     height: int = 120, num_frames: int = 20, gaussians_per_object: int = 400, clean: bool = False,
+                     rig: str = "table4", progress: bool = True) -> list[Path]:
+    """Write ``scenes`` scenes to ``root/scenario/split/scene_XXXXX`` (finished scenes are kept)."""
+    if scenes < 1:
+        raise ValueError(f"scenes: expected >= 1, got {scenes}")
+    cams = Cameras.from_rig(rig, width=width, height=height)
+    split_offset = {"train": 0, "test": 1_000_000}.get(split, 2_000_000)
+    out = []
+    for i in tqdm(range(scenes), desc=f"{scenario}/{split}", disable=not progress):
+        path = Path(root) / scenario / split / f"scene_{i:05d}"
+        if not (path / "gt" / "sim_params.json").exists():
+            generate_scene(path, scenario, seed * 10_000_000 + split_offset + i, cams, num_frames,
+                           gaussians_per_object, clean)
+        out.append(path)
+    return out
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--scenario", required=True, choices=["bowling", "cube_stacks"])
+    p.add_argument("--scenes", type=int, required=True)
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--split", default="train")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--width", type=int, default=160)
+    p.add_argument("--height", type=int, default=120)
+    p.add_argument("--frames", type=int, default=20, help="gs/ frames per scene (rgb/ has 3 more)")
+    p.add_argument("--gaussians-per-object", type=int, default=400)
+    p.add_argument("--rig", default="table4", help="camera rig in assets/rigs")
+    p.add_argument("--clean", action="store_true", help="no pose-estimate noise (debugging)")
+    a = p.parse_args(argv)
+    generate_dataset(a.out, a.scenario, a.split, a.scenes, a.seed, a.width, a.height, a.frames,
+                     a.gaussians_per_object, a.clean, a.rig)
+
+
+if __name__ == "__main__":
+    main()
