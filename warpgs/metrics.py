@@ -1,0 +1,67 @@
+"""Evaluation metrics, as the paper's evaluation computes them (ARCHITECTURE.md, "Metrics").
+
+- :func:`chamfer_cm`: mean nearest-neighbour distance A->B plus B->A, in cm, by
+  hash-grid search (never an N x N matrix).
+- :func:`delta_counts` / :func:`delta_avg`: fraction of points within 5, 10 and
+  20 cm of their pseudo labels, pooled over all points, averaged over thresholds.
+- :func:`psnr`, :func:`ssim`: per image, images in [0, 1].
+"""
+
+from __future__ import annotations
+
+import torch
+
+from . import ops
+from .checks import check_tensor
+
+__all__ = ["chamfer_cm", "delta_counts", "delta_avg", "psnr", "ssim", "DELTA_THRESHOLDS"]
+
+DELTA_THRESHOLDS = (0.05, 0.10, 0.20)  # [m]
+
+
+def _nearest(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Distance [m] from every point of a to its nearest point of b."""
+    span = torch.cat([a, b]).detach()
+    radius = float((span.max(0).values - span.min(0).values).norm()) + 1e-3
+    _, d2 = ops.knn(b, 1, radius, queries=a)
+    return d2[:, 0].sqrt()
+
+
+def chamfer_cm(a, b) -> float:
+    """Chamfer distance between point sets a (N, 3) and b (M, 3) [m], returned in cm."""
+    a = check_tensor("a", a, (None, 3))
+    b = check_tensor("b", b, (None, 3), dtypes=(a.dtype,), device=a.device)
+    if not len(a) or not len(b):
+        raise ValueError("a, b: Chamfer distance needs two non-empty point sets")
+    return float(100.0 * (_nearest(a, b).mean() + _nearest(b, a).mean()))
+
+
+def delta_counts(pred, target, thresholds=DELTA_THRESHOLDS) -> torch.Tensor:
+    """Number of points within each threshold [m] of their target, (T,), for pooling over scenes."""
+    pred = check_tensor("pred", pred, (None, 3))
+    target = check_tensor("target", target, tuple(pred.shape), dtypes=(pred.dtype,), device=pred.device)
+    err = (pred - target).norm(dim=1)
+    return torch.stack([(err <= t).sum() for t in thresholds])
+
+
+def delta_avg(counts: torch.Tensor, total: int) -> float:
+    """delta_avg in percent from pooled :func:`delta_counts` over ``total`` points."""
+    if total <= 0:
+        raise ValueError("total: expected > 0 points")
+    return float(100.0 * counts.double().mean() / total)
+
+
+def psnr(image, reference) -> torch.Tensor:
+    """PSNR [dB] of each (..., H, W, 3) image in [0, 1] against its reference."""
+    image = check_tensor("image", image, (None,) * image.ndim)
+    mse = ((image - reference) ** 2).flatten(-3).mean(-1)
+    return 10.0 * torch.log10(1.0 / mse.clamp_min(1e-12))
+
+
+def ssim(image, reference) -> torch.Tensor:
+    """SSIM (Gaussian window 11, sigma 1.5; Wang et al. 2004) of each (N, H, W, 3) image in [0, 1]."""
+    from pytorch_msssim import ssim as _ssim
+
+    image = check_tensor("image", image, (None, None, None, 3))
+    reference = check_tensor("reference", reference, tuple(image.shape), dtypes=(image.dtype,))
+    return _ssim(image.permute(0, 3, 1, 2), reference.permute(0, 3, 1, 2), data_range=1.0, size_average=False)
