@@ -4,7 +4,7 @@ The whole public API is re-exported here.
 """
 
 from .cameras import Cameras
-from . import ops
+from . import data, ops
 from .gaussians import Gaussians
 from .model import DynamicsModel, ModelConfig, rollout
 from .render import RenderOutput, assign_object_ids, render, rendering_contributions
@@ -12,5 +12,5 @@ from .step import State, step
 
 __version__ = "0.1.0"
 
-__all__ = ["Cameras", "DynamicsModel", "Gaussians", "ModelConfig", "RenderOutput", "State", "assign_object_ids", "ops", "render",
+__all__ = ["Cameras", "DynamicsModel", "Gaussians", "ModelConfig", "RenderOutput", "State", "assign_object_ids", "data", "ops", "render",
            "rendering_contributions", "rollout", "step", "__version__"]
