@@ -62,7 +62,11 @@ def test_training_reduces_the_loss_and_evaluates(tiny_root, tmp_path):
     report = (tmp_path / "run" / "eval.md").read_text()
     assert "warpgs (trained)" in report and "constant velocity" in report and "n/a" in report
     results = json.loads((tmp_path / "run" / "eval.json").read_text())["bowling"]
-    assert set(results["stay still"]) == {"PSNR", "SSIM", "LPIPS", "CD", "delta_avg"}
+    assert {"PSNR", "SSIM", "LPIPS", "CD", "delta_avg", "outcome_accuracy"} <= set(results["stay still"])
+    assert results["stay still"]["LPIPS"] is None  # reported as unavailable, never a made-up value
+    assert (tmp_path / "run" / "videos" / "bowling" / "scene_00000.mp4").stat().st_size > 0
+    assert (tmp_path / "run" / "plots" / "bowling_position_error_cm_per_frame.png").exists()
+    assert any((tmp_path / "run" / "tensorboard").iterdir())
 
 
 def test_resume_refuses_a_different_configuration(tiny_root, tmp_path):

@@ -6,7 +6,11 @@ view (prediction rendered on black against the masked rgb; LPIPS is reported as
 unavailable: its backbone weights cannot be fetched here), Chamfer distance [cm]
 on the last frame with gs/ Gaussians, delta_avg [%] on the last predicted frame
 pooled over all Gaussians. The trained model is compared with the reference
-predictors in one markdown table.
+predictors in one markdown table. For simulated scenes (gt/ present) it adds
+object-level physical metrics: per-object position and rotation error over
+time and the fraction of pins / cubes whose fallen-or-standing outcome is
+right. The run folder gets eval.md, eval.json, videos/<scenario>/<scene>.mp4
+(ground truth above prediction, one column per view) and plots/.
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
+from . import ops
 from .atomic import atomic_write
 from .baselines import REFERENCE_PREDICTORS
 from .data import SceneDataset
@@ -29,9 +34,63 @@ from .render import render
 __all__ = ["evaluate_predictor", "evaluate_run", "markdown_table"]
 
 
-def evaluate_predictor(predict, dataset: SceneDataset, progress: bool = False) -> dict:
-    """Metrics of ``predict(positions, quats, ids, steps)`` over every scene of ``dataset``."""
-    psnrs, ssims, chamfers = [], [], []
+def _object_outcomes(scene, g, pred_x, x0) -> dict:
+    """Object-level physical metrics from gt/: per-object position / rotation error over time and
+    whether each pin or cube's fallen-or-standing outcome is predicted right."""
+    gt = scene.ground_truth()
+    ids = g.object_ids if g.object_ids.ndim == 1 else g.object_ids.argmax(1)
+    true_poses = torch.from_numpy(gt["poses"])  # (F, M, 4, 4)
+    rel = true_poses[3:] @ torch.linalg.inv(true_poses[0])[None]  # true motion from frame 0
+    true_x = torch.einsum("fnij,nj->fni", rel[:, ids, :3, :3].float(), x0) + rel[:, ids, :3, 3].float()
+    pos_err, rot_err, correct, judged = [], [], 0, 0
+    for m in range(scene.num_objects):
+        sel = ids == m
+        if int(sel.sum()) < 3:
+            continue
+        pos_err.append(100 * (pred_x[:, sel] - true_x[:, sel]).norm(dim=-1).mean(1))  # (steps,) cm
+        R_pred = torch.stack([ops.fit_rigid(x0[sel], p[sel], torch.zeros(int(sel.sum()), dtype=torch.int64), 1)[0][0]
+                              for p in pred_x])
+        R_true = rel[:, m, :3, :3].float()
+        cos = ((R_pred.transpose(1, 2) @ R_true).diagonal(dim1=1, dim2=2).sum(-1) - 1) / 2
+        rot_err.append(torch.rad2deg(torch.arccos(cos.clamp(-1, 1))))
+        kind = str(gt["kinds"][m])
+        if kind in ("pin", "cube"):
+            start, end_true = true_poses[0, m].float(), true_poses[-1, m].float()
+            end_pred = start.clone()
+            end_pred[:3, :3] = R_pred[-1] @ start[:3, :3]
+            end_pred[:3, 3] = pred_x[-1, sel].mean(0) - (x0[sel].mean(0) - start[:3, 3]) @ R_pred[-1].T
+            edge = float(gt["extents"][m][0])
+
+            def fallen(pose):
+                if kind == "pin":
+                    return bool(pose[2, 2] < 0.7071)  # axis tilted past 45 degrees
+                return bool(pose[2, 3] < start[2, 3] - edge / 2)  # dropped by half an edge
+
+            correct += fallen(end_pred) == fallen(end_true)
+            judged += 1
+    return {"position_error_cm": torch.stack(pos_err).mean(0), "rotation_error_deg": torch.stack(rot_err).mean(0),
+            "outcomes_correct": correct, "outcomes_judged": judged}
+
+
+def _video(path: Path, frames: list) -> None:
+    """Frames (H, W, 3) float RGB in [0, 1] -> an mp4, atomically."""
+    import cv2
+
+    h, w = frames[0].shape[:2]
+    with atomic_write(path) as tmp:
+        writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), 10, (w, h))
+        for f in frames:
+            writer.write(cv2.cvtColor((f.clamp(0, 1) * 255).byte().numpy(), cv2.COLOR_RGB2BGR))
+        writer.release()
+
+
+def evaluate_predictor(predict, dataset: SceneDataset, progress: bool = False, video_dir: Path | None = None) -> dict:
+    """Metrics of ``predict(positions, quats, ids, steps)`` over every scene of ``dataset``.
+
+    Also per rollout frame: PSNR and, for simulated scenes, object-level errors; with ``video_dir`` an
+    mp4 per scene of ground truth (top row) above the prediction (bottom row), one column per view.
+    """
+    psnrs, ssims, chamfers, curves, objects = [], [], [], [], []
     counts, total = torch.zeros(3, dtype=torch.int64), 0
     for scene in tqdm(dataset.scenes, desc="eval", disable=not progress):
         g = scene.gaussians(0, dataset.id_mode)
@@ -40,18 +99,58 @@ def evaluate_predictor(predict, dataset: SceneDataset, progress: bool = False) -
         steps = scene.num_frames - 3
         with torch.no_grad():
             pred_x, pred_q = predict(x[:3], q[2], g.object_ids, steps)
+        video, per_frame = [], []
         for k in range(steps):
             out = render(g.replace(means=pred_x[k], quats=pred_q[k]), scene.cameras)
             target = scene.images(3 + k)
-            psnrs.append(psnr(out.rgb, target))
+            p = psnr(out.rgb, target)
+            psnrs.append(p)
+            per_frame.append(float(p.mean()))
             ssims.append(ssim(out.rgb, target))
+            video.append(torch.cat([torch.cat(list(target), 1), torch.cat(list(out.rgb.detach()), 1)], 0))
+        curves.append(per_frame)
+        if video_dir is not None:
+            _video(Path(video_dir) / f"{scene.name}.mp4", video)
         last_gs = len(scene.gs_frames) - 1
         chamfers.append(chamfer_cm(pred_x[last_gs - 3], Gaussians.load(scene.path / "gs" / str(last_gs) /
                                                                          "params_coarse.npz").means))
         counts += delta_counts(pred_x[-1], x[-1])
         total += len(g)
-    return {"PSNR": float(torch.cat(psnrs).mean()), "SSIM": float(torch.cat(ssims).mean()), "LPIPS": None,
-            "CD": float(torch.tensor(chamfers).mean()), "delta_avg": delta_avg(counts, total)}
+        if scene.ground_truth() is not None:
+            objects.append(_object_outcomes(scene, g, pred_x, x[0]))
+    result = {"PSNR": float(torch.cat(psnrs).mean()), "SSIM": float(torch.cat(ssims).mean()), "LPIPS": None,
+              "CD": float(torch.tensor(chamfers).mean()), "delta_avg": delta_avg(counts, total),
+              "psnr_per_frame": curves}
+    if objects:
+        steps = min(len(o["position_error_cm"]) for o in objects)
+        result["position_error_cm_per_frame"] = torch.stack([o["position_error_cm"][:steps] for o in objects]).mean(0).tolist()
+        result["rotation_error_deg_per_frame"] = torch.stack([o["rotation_error_deg"][:steps] for o in objects]).mean(0).tolist()
+        judged = sum(o["outcomes_judged"] for o in objects)
+        result["outcome_accuracy"] = sum(o["outcomes_correct"] for o in objects) / judged if judged else None
+    return result
+
+
+def _plot(path: Path, rows: dict, key: str, ylabel: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    for name, m in rows.items():
+        values = m.get(key)
+        if values is None:
+            continue
+        curve = torch.tensor(values, dtype=torch.float64)
+        curve = curve.mean(0) if curve.ndim == 2 else curve
+        ax.plot(range(1, len(curve) + 1), curve.numpy(), label=name)
+    ax.set_xlabel("rollout frame")
+    ax.set_ylabel(ylabel)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    with atomic_write(path) as tmp:
+        fig.savefig(tmp, dpi=120)
+    plt.close(fig)
 
 
 def markdown_table(rows: dict[str, dict]) -> str:
@@ -84,11 +183,20 @@ def evaluate_run(run_dir: Path, data_root: Path | None = None, progress: bool = 
     results, text = {}, []
     for scenario in config["scenarios"]:
         ds = SceneDataset(root, scenario, "test", future=1, id_mode=config["id_mode"])
-        rows = {"warpgs (trained)": evaluate_predictor(lambda x, q, i, s: rollout(model, x, q, i, s), ds, progress)}
+        videos = run_dir / "videos" / scenario
+        rows = {"warpgs (trained)": evaluate_predictor(lambda x, q, i, s: rollout(model, x, q, i, s), ds, progress,
+                                                       video_dir=videos)}
         for name, fn in REFERENCE_PREDICTORS.items():
             rows[name] = evaluate_predictor(fn, ds)
         results[scenario] = rows
+        for key, label in [("psnr_per_frame", "PSNR [dB]"), ("position_error_cm_per_frame", "object position error [cm]"),
+                           ("rotation_error_deg_per_frame", "object rotation error [deg]")]:
+            _plot(run_dir / "plots" / f"{scenario}_{key}.png", rows, key, label)
         text += [f"## {scenario} ({len(ds.scenes)} test scenes)", "", markdown_table(rows), ""]
+        accuracy = {n: m.get("outcome_accuracy") for n, m in rows.items() if m.get("outcome_accuracy") is not None}
+        if accuracy:
+            text += ["Fallen-or-standing outcome of pins / cubes predicted right (from gt/): "
+                     + ", ".join(f"{n} {100 * a:.0f}%" for n, a in accuracy.items()), ""]
     text.append("LPIPS: n/a (its backbone weights are not available offline).")
     report = "\n".join(text)
     with atomic_write(run_dir / "eval.md") as tmp:

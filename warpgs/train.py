@@ -11,7 +11,7 @@ samples each scene ``samples_per_scene`` times, uniformly or by hard-example
 mining (after each epoch every window is scored and sampled in proportion to
 its loss). The run folder holds the resolved config, a checkpoint written
 atomically after every epoch (``--resume`` continues from it exactly), a
-metrics log, the final model and its evaluation.
+metrics log (metrics.jsonl and TensorBoard), the final model and its evaluation.
 """
 
 from __future__ import annotations
@@ -169,6 +169,9 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, stop_after_step
         start_epoch, step = ckpt["epoch"], ckpt["step"]
         _set_rng_state(ckpt["rng"])
     log = run_dir / "metrics.jsonl"
+    from torch.utils.tensorboard import SummaryWriter
+
+    board = SummaryWriter(str(run_dir / "tensorboard"))
     for epoch in range(start_epoch, cfg.epochs):
         epoch_rng = np.random.default_rng([cfg.seed, epoch])
         batches = []
@@ -189,9 +192,12 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, stop_after_step
             opt.step()
             step += 1
             bar.set_postfix(loss=f"{loss.item():.4f}")
+            board.add_scalar("train/loss", loss.item(), step)
+            board.add_scalar("train/lr", opt.param_groups[0]["lr"], step)
             with open(log, "a") as f:
                 f.write(json.dumps({"epoch": epoch, "step": step, "loss": loss.item(), "time": time.time()}) + "\n")
             if stop_after_steps is not None and step >= stop_after_steps:
+                board.close()
                 return model
         sched.step()
         if cfg.hard_example_mining:
@@ -199,6 +205,7 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, stop_after_step
         with atomic_write(ckpt_path) as tmp:
             torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
                         "weights": [[w.tolist() for w in per_ds] for per_ds in weights], "epoch": epoch + 1, "step": step, "rng": _rng_state()}, tmp)
+    board.close()
     model.save(run_dir / "model.pt")
     if cfg.evaluate:
         from .evaluate import evaluate_run

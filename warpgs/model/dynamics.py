@@ -11,6 +11,7 @@ Gaussians. Training, ``rollout`` and ``warpgs.step`` all go through
 from __future__ import annotations
 
 import os
+from importlib import resources
 from pathlib import Path
 
 import torch
@@ -24,7 +25,9 @@ from .hierarchy import build_hierarchy
 from .rotations import matrix_to_quat, quat_multiply, rotation_6d_to_matrix
 from .unet import UNet
 
-__all__ = ["DynamicsModel", "rollout", "membership"]
+__all__ = ["DynamicsModel", "rollout", "membership", "PRETRAINED"]
+
+PRETRAINED = "default_quick.pt"  # assets/checkpoints: trained by `python -m warpgs.train` (quick preset)
 
 
 def membership(object_ids: torch.Tensor, num_gaussians: int, object_centric: bool) -> torch.Tensor:
@@ -131,6 +134,14 @@ class DynamicsModel(nn.Module):
         model = cls(ModelConfig.from_dict(ckpt["config"]))
         model.load_state_dict(ckpt["state_dict"])
         return model
+
+    @classmethod
+    def from_pretrained(cls, path: str | os.PathLike | None = None) -> "DynamicsModel":
+        """The bundled checkpoint (no argument), or any file written by :meth:`save`."""
+        if path is not None:
+            return cls.load(path)
+        with resources.as_file(resources.files("warpgs.assets") / "checkpoints" / PRETRAINED) as bundled:
+            return cls.load(bundled)
 
 
 def rollout(model: DynamicsModel, positions: torch.Tensor, quats: torch.Tensor, object_ids: torch.Tensor,
