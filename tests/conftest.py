@@ -5,7 +5,8 @@ from pathlib import Path
 import pytest
 import torch
 
-FIXTURE_ROOT = Path(__file__).resolve().parents[2] / "shared" / "fixtures" / "paper_layout"
+# One scene in the paper's released formats, written by independent code (see fixtures/README.md).
+FIXTURE_ROOT = Path(__file__).resolve().parent / "fixtures" / "paper_layout"
 FIXTURE_SCENE = FIXTURE_ROOT / "bowling" / "test" / "scene_00000"
 
 
@@ -27,8 +28,7 @@ DEVICES = ["cpu", pytest.param("cuda", marks=[pytest.mark.gpu, pytest.mark.skipi
 
 @pytest.fixture
 def fixture_scene() -> Path:
-    if not FIXTURE_SCENE.is_dir():
-        pytest.skip(f"fixture scene not found at {FIXTURE_SCENE}")
+    assert FIXTURE_SCENE.is_dir(), f"fixture scene missing: {FIXTURE_SCENE}"
     return FIXTURE_SCENE
 
 
