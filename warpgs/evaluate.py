@@ -34,10 +34,9 @@ from .render import render
 __all__ = ["evaluate_predictor", "evaluate_run", "markdown_table"]
 
 
-def _object_outcomes(scene, g, pred_x, x0) -> dict:
+def _object_outcomes(scene, gt: dict, g, pred_x, x0) -> dict:
     """Object-level physical metrics from gt/: per-object position / rotation error over time and
     whether each pin or cube's fallen-or-standing outcome is predicted right."""
-    gt = scene.ground_truth()
     ids = g.object_ids if g.object_ids.ndim == 1 else g.object_ids.argmax(1)
     true_poses = torch.from_numpy(gt["poses"])  # (F, M, 4, 4)
     rel = true_poses[3:] @ torch.linalg.inv(true_poses[0])[None]  # true motion from frame 0
@@ -116,8 +115,9 @@ def evaluate_predictor(predict, dataset: SceneDataset, progress: bool = False, v
                                                                          "params_coarse.npz").means))
         counts += delta_counts(pred_x[-1], x[-1])
         total += len(g)
-        if scene.ground_truth() is not None:
-            objects.append(_object_outcomes(scene, g, pred_x, x[0]))
+        gt = scene.ground_truth()
+        if gt is not None:
+            objects.append(_object_outcomes(scene, gt, g, pred_x, x[0]))
     result = {"PSNR": float(torch.cat(psnrs).mean()), "SSIM": float(torch.cat(ssims).mean()), "LPIPS": None,
               "CD": float(torch.tensor(chamfers).mean()), "delta_avg": delta_avg(counts, total),
               "psnr_per_frame": curves}
