@@ -43,6 +43,9 @@ def test_physics_is_plausible(sim_root, scenario):
     if scenario == "bowling":
         tilt = np.degrees(np.arccos(np.clip(poses[-1, 1:, 2, 2], -1, 1)))
         assert (tilt > 45).any(), "no pin toppled"
+    else:
+        drop = poses[0, :, 2, 3] - poses[-1, :, 2, 3]
+        assert (drop > extents[:, 0] / 2).sum() >= len(drop) // 2, "the tower did not collapse"
 
 
 def test_generation_is_deterministic(sim_root, tmp_path):
