@@ -101,7 +101,8 @@ def sample_scene(scenario: str, seed: int) -> SimScene:
             objects.append(SimObject("cube", (edge,), float(density * edge ** 3), float(rng.uniform(0.3, 0.8)),
                                      _pastel(rng), (xy[0], xy[1], z + edge / 2)))
             z += edge
-        pushed = int(rng.integers(0, max(1, count // 2)))  # knock a lower cube out: the ones above fall
+        # Knock a lower cube (above the bottom one, which the tower pins down) out: the ones above fall.
+        pushed = int(rng.integers(min(1, count - 1), max(2, (count + 1) // 2)))
         angle = rng.uniform(0, 2 * np.pi)
         speed = rng.uniform(1.5, 3.0)
         o = objects[pushed]
