@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-__all__ = ["as_tensor", "check_tensor"]
+__all__ = ["as_tensor", "check_tensor", "check_offsets"]
 
 
 def as_tensor(name: str, value) -> torch.Tensor:
@@ -33,3 +33,16 @@ def check_tensor(name: str, value, shape: tuple, dtypes: tuple = (torch.float32,
     if finite and t.is_floating_point() and not bool(torch.isfinite(t).all()):
         raise ValueError(f"{name}: contains NaN or Inf")
     return t
+
+
+def check_offsets(name: str, offsets, n: int, device=None) -> torch.Tensor:
+    """Packed-scene boundaries: (B+1,) int64, B >= 1, starting at 0, ending at ``n``, never decreasing."""
+    off = as_tensor(name, offsets)
+    if off.dtype != torch.int64 or off.ndim != 1 or off.shape[0] < 2:
+        raise ValueError(f"{name}: expected int64 of shape (B+1,) with B >= 1, got {off.dtype} {tuple(off.shape)}")
+    if device is not None and off.device != torch.device(device):
+        raise ValueError(f"{name}: on device {off.device}, expected {device}")
+    off_cpu = off.cpu()
+    if int(off_cpu[0]) != 0 or int(off_cpu[-1]) != n or bool((off_cpu[1:] < off_cpu[:-1]).any()):
+        raise ValueError(f"{name}: must start at 0, end at N={n} and never decrease, got {off_cpu.tolist()}")
+    return off

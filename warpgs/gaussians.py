@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from .atomic import atomic_write
-from .checks import as_tensor
+from .checks import as_tensor, check_offsets
 from .plyfile import read_ply, write_ply
 
 __all__ = ["Gaussians", "SH_C0", "sh_coeffs_for_degree", "sh_degree_for_coeffs"]
@@ -127,16 +127,8 @@ class Gaussians:
             raise ValueError(f"object_ids: expected (N,) hard or (N, M) soft ids, got shape {tuple(ids.shape)}")
 
     def _validate_offsets(self, n: int) -> None:
-        off = self.offsets
-        if off is None:
-            return
-        if off.dtype != torch.int64 or off.ndim != 1 or off.shape[0] < 2:
-            raise ValueError(f"offsets: expected int64 of shape (B+1,) with B >= 1, got {off.dtype} {tuple(off.shape)}")
-        off_cpu = off.cpu()
-        if int(off_cpu[0]) != 0 or int(off_cpu[-1]) != n or bool((off_cpu[1:] < off_cpu[:-1]).any()):
-            raise ValueError(f"offsets: must start at 0, end at N={n} and never decrease, got {off_cpu.tolist()}")
-        if off.device != self.means.device:
-            raise ValueError(f"offsets: on device {off.device}, expected {self.means.device}")
+        if self.offsets is not None:
+            check_offsets("offsets", self.offsets, n, self.means.device)
 
     def require_nonempty(self) -> "Gaussians":
         """Raise a ``ValueError`` if there are no Gaussians (or a packed scene has none)."""

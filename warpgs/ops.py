@@ -19,7 +19,7 @@ import torch
 import warp as wp
 
 from .bridge import to_warp, torch_stream
-from .checks import check_tensor
+from .checks import check_offsets, check_tensor
 from .kernels import neighbors, pointconv, umeyama, voxel
 
 __all__ = ["knn", "radius_neighbors", "voxel_clusters", "voxel_pool", "voxel_unpool",
@@ -39,12 +39,7 @@ def _hash_grid(device: wp.context.Device) -> wp.HashGrid:
 
 
 def _check_offsets(name: str, offsets, n: int, device) -> torch.Tensor | None:
-    if offsets is None:
-        return None
-    off = check_tensor(name, offsets, (None,), dtypes=(torch.int64,), device=device)
-    if off.shape[0] < 2 or int(off[0]) != 0 or int(off[-1]) != n or bool((off.diff() < 0).any()):
-        raise ValueError(f"{name}: expected (B+1,) int64 starting at 0, ending at {n}, never decreasing")
-    return off
+    return None if offsets is None else check_offsets(name, offsets, n, device)
 
 
 def _group_ids(offsets: torch.Tensor | None, n: int, device) -> torch.Tensor:
