@@ -26,7 +26,7 @@ from .atomic import atomic_write
 from .checks import as_tensor, check_offsets
 from .plyfile import read_ply, write_ply
 
-__all__ = ["Gaussians", "SH_C0", "sh_coeffs_for_degree", "sh_degree_for_coeffs"]
+__all__ = ["Gaussians", "SH_C0", "scene_index", "sh_coeffs_for_degree", "sh_degree_for_coeffs"]
 
 SH_C0 = 0.28209479177387814  # degree-0 real spherical harmonic, 1 / (2 sqrt(pi))
 _SH_COEFFS = {1: 0, 4: 1, 9: 2, 16: 3}  # coefficients per channel -> degree
@@ -37,6 +37,13 @@ def sh_coeffs_for_degree(degree: int) -> int:
     if degree not in (0, 1, 2, 3):
         raise ValueError(f"sh_degree: expected 0, 1, 2 or 3, got {degree}")
     return (degree + 1) ** 2
+
+
+def scene_index(offsets: torch.Tensor | None, n: int, device=None) -> torch.Tensor:
+    """Scene of every packed row, (n,) int64, from (B+1,) ``offsets`` (all 0 without offsets)."""
+    if offsets is None:
+        return torch.zeros(n, dtype=torch.int64, device=device)
+    return torch.repeat_interleave(torch.arange(len(offsets) - 1, device=offsets.device), offsets.diff())
 
 
 def sh_degree_for_coeffs(num_coeffs: int) -> int:
@@ -197,8 +204,7 @@ class Gaussians:
 
     def scene_ids(self) -> torch.Tensor:
         """Scene index of every row, (N,) int64."""
-        counts = self.scene_offsets.diff()
-        return torch.repeat_interleave(torch.arange(self.num_scenes, device=self.device), counts)
+        return scene_index(self.offsets, len(self), self.device)
 
     # -- construction and conversion ---------------------------------------------
     def _fields(self) -> dict:

@@ -20,6 +20,7 @@ import warp as wp
 
 from .bridge import to_warp, torch_stream
 from .checks import check_offsets, check_tensor
+from .gaussians import scene_index
 from .kernels import neighbors, pointconv, umeyama, voxel
 
 __all__ = ["knn", "radius_neighbors", "voxel_clusters", "voxel_pool", "voxel_unpool",
@@ -43,9 +44,7 @@ def _check_offsets(name: str, offsets, n: int, device) -> torch.Tensor | None:
 
 
 def _group_ids(offsets: torch.Tensor | None, n: int, device) -> torch.Tensor:
-    if offsets is None:
-        return torch.zeros(n, dtype=torch.int32, device=device)
-    return torch.repeat_interleave(torch.arange(len(offsets) - 1, dtype=torch.int32, device=device), offsets.diff())
+    return scene_index(offsets, n, device).to(torch.int32)
 
 
 def _prepare_search(points, radius, offsets, queries, query_offsets):

@@ -9,6 +9,7 @@ from __future__ import annotations
 import torch
 
 from ..data.simulate import FPS, GRAVITY
+from ..gaussians import scene_index
 
 GRAVITY_PER_FRAME2 = GRAVITY / FPS**2  # [m / frame^2]; one step is one video frame
 
@@ -30,9 +31,7 @@ def constant_velocity(positions, quats, object_ids, steps: int, offsets=None):
 def constant_velocity_gravity(positions, quats, object_ids, steps: int, offsets=None):
     """Constant velocity plus gravity, each object lifted back onto the table (z >= 0) when it would sink."""
     ids = object_ids if object_ids.ndim == 1 else object_ids.argmax(1)
-    num_scenes = 1 if offsets is None else len(offsets) - 1
-    scene = (torch.zeros_like(ids) if offsets is None
-             else torch.repeat_interleave(torch.arange(num_scenes, device=ids.device), offsets.diff()))
+    scene = scene_index(offsets, len(ids), ids.device)
     group = scene * (int(ids.max()) + 1) + ids
     x, v = positions[2].clone(), positions[2] - positions[1]
     out = []

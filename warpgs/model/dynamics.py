@@ -20,6 +20,7 @@ from torch import nn
 from .. import ops
 from ..atomic import atomic_write
 from ..checks import check_tensor
+from ..gaussians import scene_index
 from .config import ModelConfig
 from .hierarchy import build_hierarchy
 from .rotations import matrix_to_quat, quat_multiply, rotation_6d_to_matrix
@@ -106,7 +107,7 @@ class DynamicsModel(nn.Module):
         Each Gaussian then moves with the rigid motion of its most likely object.
         """
         num_scenes, m = len(offsets) - 1, ids.shape[1]
-        scene = torch.repeat_interleave(torch.arange(num_scenes, device=x_t.device), offsets.diff())
+        scene = scene_index(offsets, len(x_t))
         # Every Gaussian enters the fit of each object with its membership as weight.
         segments = (scene[:, None] * m + torch.arange(m, device=x_t.device)).reshape(-1)
         src = x_t[:, None, :].expand(-1, m, -1).reshape(-1, 3)

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import torch
 
 from .. import ops
+from ..gaussians import scene_index
 from .config import ModelConfig
 
 __all__ = ["Level", "Neighbours", "Hierarchy", "PAIRS", "build_hierarchy"]
@@ -46,7 +47,7 @@ class Hierarchy:
 def _pool_level(fine: Level, cell: float) -> Level:
     num_scenes = len(fine.offsets) - 1
     m = fine.ids.shape[1]
-    scene = torch.repeat_interleave(torch.arange(num_scenes, device=fine.positions.device), fine.offsets.diff())
+    scene = scene_index(fine.offsets, len(fine.positions))
     groups = scene * m + fine.ids.argmax(1)
     cluster, count = ops.voxel_clusters(fine.positions, cell, groups)
     positions = ops.voxel_pool(fine.positions, cluster, count)
