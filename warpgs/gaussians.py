@@ -218,7 +218,12 @@ class Gaussians:
         return Gaussians(**{**self._fields(), **changes})
 
     def to(self, device=None, dtype: torch.dtype | None = None) -> "Gaussians":
-        """Move to ``device`` and/or cast the floating fields (and soft ids) to ``dtype``."""
+        """Move to ``device`` and/or cast the floating fields (and soft ids) to ``dtype``.
+
+        Returns ``self`` when nothing would change (no copy, no re-validation on hot paths like render).
+        """
+        if (device is None or torch.device(device) == self.device) and (dtype is None or dtype == self.dtype):
+            return self
         out = {}
         for name, t in self._fields().items():
             if t is None:
