@@ -25,3 +25,29 @@ def test_warp_sim_example():
                          text=True, timeout=600)
     assert run.returncode == 0, run.stderr[-2000:]
     assert "frame   3:" in run.stdout
+
+
+def _run(*args, cwd=None):
+    run = subprocess.run([sys.executable, *map(str, args)], capture_output=True, text=True, timeout=600, cwd=cwd)
+    assert run.returncode == 0, run.stderr[-2000:]
+    return run.stdout
+
+
+def test_train_and_export_example(tmp_path):
+    out = tmp_path / "rollout.usd"
+    _run(EXAMPLES / "train_and_export.py", "--test", "--run", tmp_path / "run", "--out", out)
+    r, = wg.read_usd(out)
+    assert r.num_frames > 3 and (tmp_path / "run" / "model.pt").is_file()
+
+
+def test_newton_push_then_read_back_examples(tmp_path):
+    usd = tmp_path / "push.usda"
+    stdout = _run(EXAMPLES / "newton_push.py", "--test", "--out", usd)
+    assert "ball moved" in stdout
+    r, = wg.read_usd(usd)
+    assert r.name == "newton_push" and r.num_frames == 5 and r.input_frames == 3
+    ball = r.hard_object_ids == 0
+    assert float((r.positions[2, ball] - r.positions[0, ball]).norm(dim=1).mean()) > 0.05  # newton rolled it
+    png = tmp_path / "frame.png"
+    stdout = _run(EXAMPLES / "read_usd_rollout.py", usd, "--png", png)
+    assert "newton_push: 5 frames (3 given)" in stdout and png.stat().st_size > 0

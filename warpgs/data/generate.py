@@ -35,7 +35,7 @@ from ..render import rendering_contributions
 from .scene import colour_key
 from .simulate import FPS, SUBSTEPS, SimScene, body_poses, sample_scene, simulate
 
-__all__ = ["generate_scene", "generate_dataset", "SEG_PALETTE"]
+__all__ = ["generate_scene", "generate_dataset", "object_mesh", "surface_gaussians", "SEG_PALETTE"]
 
 # Seg colours of objects 1..M (distinct, as the paper's colour-coded masks).
 SEG_PALETTE = np.array([[255, 0, 255], [0, 255, 255], [255, 0, 128], [0, 255, 0], [0, 0, 255], [255, 255, 0],
@@ -43,7 +43,7 @@ SEG_PALETTE = np.array([[255, 0, 255], [0, 255, 255], [255, 0, 128], [0, 255, 0]
 MIN_MASK_FRACTION = 30 / (640 * 480)  # a pose is estimated only where the mask has >= 30 px at 640x480
 
 
-def _object_mesh(o):
+def object_mesh(o):
     import trimesh
 
     if o.kind == "ball":
@@ -53,7 +53,7 @@ def _object_mesh(o):
     return trimesh.creation.box(extents=[o.size[0]] * 3)
 
 
-def _surface_gaussians(meshes, colours, poses, per_object: int, rng) -> Gaussians:
+def surface_gaussians(meshes, colours, poses, per_object: int, rng) -> Gaussians:
     """An independent surface sample (as a per-frame GS fit gives): flat Gaussians along the surface."""
     import trimesh
 
@@ -121,7 +121,7 @@ def generate_scene(out_dir: Path, scenario: str, seed: int, cams: Cameras, num_f
     m = len(scene.objects)
     w, h, c = cams.width, cams.height, len(cams)
     total = num_frames + 3
-    meshes = [_object_mesh(o) for o in scene.objects]
+    meshes = [object_mesh(o) for o in scene.objects]
     seg_colours = SEG_PALETTE[:m]
     tmp = out_dir.with_name(out_dir.name + f".tmp-{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
@@ -164,7 +164,7 @@ def generate_scene(out_dir: Path, scenario: str, seed: int, cams: Cameras, num_f
     # Per-frame independent Gaussians, with Gamma from their rendering contributions to the masks.
     id_table = {name: [(i + 1, [int(x) for x in seg_colours[i]]) for i in range(m)] for name in cams.names}
     for frame in range(num_frames):
-        g = _surface_gaussians(meshes, observed, poses[frame], gaussians_per_object, rng)
+        g = surface_gaussians(meshes, observed, poses[frame], gaussians_per_object, rng)
         gamma = rendering_contributions(g, cams, torch.from_numpy(labels_all[frame]), m)
         (tmp / "gs" / str(frame)).mkdir(parents=True, exist_ok=True)
         g.replace(object_ids=None).save(tmp / "gs" / str(frame) / "params_coarse.npz")
