@@ -39,7 +39,8 @@ def test_resume_after_interruption_matches_an_uninterrupted_run(tiny_root, tmp_p
     # The run folder: resolved config, checkpoint, metrics log, final model.
     assert json.loads((interrupted / "config.json").read_text())["data"] == str(tiny_root)
     assert (interrupted / "checkpoint.pt").exists() and (interrupted / "model.pt").exists()
-    losses = [json.loads(line)["loss"] for line in (tmp_path / "full" / "metrics.jsonl").read_text().splitlines()]
+    records = [json.loads(line) for line in (tmp_path / "full" / "metrics.jsonl").read_text().splitlines()]
+    losses = [r["loss"] for r in records if "event" not in r]
     assert len(losses) == 4 and all(torch.isfinite(torch.tensor(losses)))
     wg.DynamicsModel.load(interrupted / "model.pt")
 

@@ -3,6 +3,7 @@
     python -m warpgs.train                                   # quick preset on the embedded default data
     python -m warpgs.train --preset paper --data /data/gs_physics --run runs/paper
     python -m warpgs.train --set epochs=10 --set batch_size=2 --resume --run runs/quick
+    torchrun --nproc_per_node=2 -m warpgs.train --preset paper --data /data/gs_physics --run-dir runs/paper
 
 From three input frames the model predicts K frames autoregressively; the loss
 is (1/BK) sum (lambda_rend L1(render, image) + lambda_pos Huber(pred, pseudo label)),
@@ -18,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import hashlib
 import json
 import math
 import random
@@ -31,7 +33,9 @@ from tqdm import tqdm
 
 from .atomic import atomic_write
 from .cameras import Cameras
+from .checkpoint import config_hash, load_checkpoint, save_checkpoint
 from .data import Sample, SceneDataset, default_dataset_root
+from .distributed import World, init_world
 from .gaussians import Gaussians
 from .model import DynamicsModel, ModelConfig
 from .model.rotations import quat_multiply
@@ -60,6 +64,8 @@ class TrainConfig:
     id_mode: str = "vote"
     seed: int = 0
     evaluate: bool = True
+    device: str = "auto"  # "auto" (CUDA if available), "cpu" or "cuda"; under torchrun each rank takes cuda:LOCAL_RANK
+    max_bad_steps: int = 5  # stop after this many steps in a row with a non-finite loss or gradient
     model: dict = field(default_factory=dict)  # ModelConfig fields
 
 
@@ -86,25 +92,49 @@ def _rotate_sample(s: Sample, angle: float) -> Sample:
 def batch_loss(model: DynamicsModel, samples: list[Sample], cfg: TrainConfig) -> torch.Tensor:
     """Per-sample loss (B,): mean over the K steps of lambda_rend L1 + lambda_pos Huber."""
     g = Gaussians.pack([s.gaussians for s in samples])
+    device = g.device
     positions = torch.cat([s.positions for s in samples], dim=1)
     quats = torch.cat([s.quats for s in samples], dim=1)
     cams = Cameras.cat([s.cameras for s in samples])
     per_scene = len(samples[0].cameras)
-    camera_scenes = torch.arange(len(samples)).repeat_interleave(per_scene)
+    camera_scenes = torch.arange(len(samples), device=device).repeat_interleave(per_scene)
     images = torch.cat([s.images for s in samples], dim=1)  # (K, B*C, H, W, 3)
     scene = g.scene_ids()
     counts = g.scene_offsets.diff().float()
     history, q = list(positions[:3]), quats[2]
-    total = torch.zeros(len(samples))
+    total = torch.zeros(len(samples), device=device)
     for k in range(cfg.future):
         x, q = model(torch.stack(history[-3:]), q, g.object_ids, g.offsets)
         history.append(x)
         out = render(g.replace(means=x, quats=q), cams, camera_scenes=camera_scenes)
         l1 = (out.rgb - images[k]).abs().flatten(1).mean(1).reshape(len(samples), per_scene).mean(1)
         huber = torch.nn.functional.huber_loss(x, positions[3 + k], delta=cfg.huber_delta, reduction="none").mean(1)
-        pos = torch.zeros(len(samples)).index_add(0, scene, huber) / counts
+        pos = torch.zeros(len(samples), device=device).index_add(0, scene, huber) / counts
         total = total + cfg.lambda_rend * l1 + cfg.lambda_pos * pos
     return total / cfg.future
+
+
+class _SummedLoss(torch.nn.Module):
+    """The summed loss of a list of samples, as one module call (what DDP wraps).
+
+    A rank with no samples in a step still returns a loss tied to every parameter
+    (times zero) so that the gradient all-reduce sees every rank.
+    """
+
+    def __init__(self, model: DynamicsModel, cfg: TrainConfig):
+        super().__init__()
+        self.model, self.cfg = model, cfg
+
+    def forward(self, samples: list[Sample]) -> torch.Tensor:
+        if not samples:
+            return sum(p.sum() for p in self.model.parameters()) * 0.0
+        return batch_loss(self.model, samples, self.cfg).sum()
+
+
+def _sample_to(s: Sample, device: torch.device) -> Sample:
+    return dataclasses.replace(s, gaussians=s.gaussians.to(device), positions=s.positions.to(device),
+                               quats=s.quats.to(device), images=s.images.to(device), labels=s.labels.to(device),
+                               cameras=s.cameras.to(device))
 
 
 def _rng_state() -> dict:
@@ -135,43 +165,92 @@ def _epoch_plan(ds: SceneDataset, weights: list[np.ndarray], cfg: TrainConfig, r
     return plan
 
 
+def _parameter_digest(model: torch.nn.Module) -> str:
+    h = hashlib.sha256()
+    for name, p in model.state_dict().items():
+        h.update(name.encode())
+        h.update(p.detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()
+
+
+def _finite_gradients(model: torch.nn.Module) -> bool:
+    grads = [p.grad for p in model.parameters() if p.grad is not None]
+    return bool(torch.stack([torch.isfinite(g).all() for g in grads]).all()) if grads else True
+
+
+def _resumable_config(resolved: dict) -> dict:
+    """The fields a resumed run must share with the run that wrote the checkpoint (not epochs or device)."""
+    return json.loads(json.dumps({k: v for k, v in resolved.items() if k not in ("epochs", "device")}))
+
+
 def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, stop_after_steps: int | None = None,
           progress: bool = True) -> DynamicsModel:
-    """Train (or resume) into ``run_dir``; returns the model. ``stop_after_steps`` interrupts (for tests)."""
+    """Train (or resume) into ``run_dir``; returns the model. ``stop_after_steps`` interrupts (for tests).
+
+    Under torchrun every rank trains on its share of each global batch of ``batch_size``
+    windows (gradients averaged by DDP), and only rank 0 writes into ``run_dir``.
+    """
+    world = init_world(cfg.device)
+    device = world.device
+    main_rank = world.is_main
     run_dir = Path(run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
+    progress = progress and main_rank
+    if cfg.batch_size < world.size:
+        raise ValueError(f"batch_size: {cfg.batch_size} is smaller than the {world.size} processes; "
+                         f"the global batch must give every rank at least one window")
+    if not main_rank:
+        world.barrier()  # rank 0 builds the default dataset (if missing) first
     root = Path(cfg.data) if cfg.data else default_dataset_root(progress=progress)
+    if main_rank:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        world.barrier()
     resolved = {**dataclasses.asdict(cfg), "data": str(root)}
+    digest = config_hash(_resumable_config(resolved))
     ckpt_path = run_dir / "checkpoint.pt"
     if resume and (run_dir / "config.json").exists():
-        saved = json.loads((run_dir / "config.json").read_text())
-        if {k: v for k, v in saved.items() if k != "epochs"} != json.loads(json.dumps(
-                {k: v for k, v in resolved.items() if k != "epochs"})):
-            raise ValueError(f"--resume: {run_dir / 'config.json'} differs from this run's configuration")
-    with atomic_write(run_dir / "config.json") as tmp:
-        tmp.write_text(json.dumps(resolved, indent=1))
+        saved = _resumable_config(json.loads((run_dir / "config.json").read_text()))
+        differing = sorted(k for k in set(saved) | set(_resumable_config(resolved))
+                           if saved.get(k) != _resumable_config(resolved).get(k))
+        if differing:
+            raise ValueError(f"--resume: {run_dir / 'config.json'} differs from this run's configuration in {differing}")
+    if main_rank:
+        with atomic_write(run_dir / "config.json") as tmp:
+            tmp.write_text(json.dumps(resolved, indent=1))
     torch.manual_seed(cfg.seed)
     random.seed(cfg.seed)
     np.random.seed(cfg.seed)
     datasets = [SceneDataset(root, s, "train", cfg.future, cfg.id_mode) for s in cfg.scenarios]
-    model = DynamicsModel(ModelConfig(**cfg.model))
+    model = DynamicsModel(ModelConfig(**cfg.model)).to(device)
+    loss_module = _SummedLoss(model, cfg)
+    if world.distributed:
+        from torch.nn.parallel import DistributedDataParallel
+
+        loss_module = DistributedDataParallel(loss_module, device_ids=[device.index] if device.type == "cuda" else None)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     milestones = sorted({max(1, round(f * cfg.epochs)) for f in cfg.milestones})
     sched = torch.optim.lr_scheduler.MultiStepLR(opt, milestones=milestones, gamma=0.1)
     weights = [[np.ones(len(sc.gs_frames) - cfg.future + 1) for sc in ds.scenes] for ds in datasets]
-    start_epoch, step = 0, 0
+    start_epoch, step, bad_in_a_row, skipped = 0, 0, 0, 0
     if resume and ckpt_path.exists():
-        ckpt = torch.load(ckpt_path, weights_only=True)  # loading never executes code
+        ckpt = load_checkpoint(ckpt_path, digest)
         model.load_state_dict(ckpt["model"])
         opt.load_state_dict(ckpt["optimizer"])
         sched.load_state_dict(ckpt["scheduler"])
         weights = [[np.asarray(w) for w in per_ds] for per_ds in ckpt["weights"]]
-        start_epoch, step = ckpt["epoch"], ckpt["step"]
+        start_epoch, step, skipped = ckpt["epoch"], ckpt["step"], ckpt.get("skipped_steps", 0)
         _set_rng_state(ckpt["rng"])
     log = run_dir / "metrics.jsonl"
-    from torch.utils.tensorboard import SummaryWriter
 
-    board = SummaryWriter(str(run_dir / "tensorboard"))
+    def write_log(record: dict) -> None:
+        if main_rank:
+            with open(log, "a") as f:
+                f.write(json.dumps(record) + "\n")
+
+    board = None
+    if main_rank:
+        from torch.utils.tensorboard import SummaryWriter
+
+        board = SummaryWriter(str(run_dir / "tensorboard"))
     for epoch in range(start_epoch, cfg.epochs):
         epoch_rng = np.random.default_rng([cfg.seed, epoch])
         batches = []
@@ -183,49 +262,83 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, stop_after_step
         model.train()
         for b in bar:
             d, windows = batches[b]
-            samples = [datasets[d][int(w)] for w in windows]
-            if cfg.rotation_augmentation:
-                samples = [_rotate_sample(s, float(epoch_rng.uniform(0, 2 * math.pi))) for s in samples]
-            loss = batch_loss(model, samples, cfg).mean()
+            angles = epoch_rng.uniform(0, 2 * math.pi, len(windows)) if cfg.rotation_augmentation else None
+            mine = world.shard(list(range(len(windows))))
+            samples = [datasets[d][int(windows[i])] for i in mine]
+            if angles is not None:
+                samples = [_rotate_sample(s, float(angles[i])) for s, i in zip(samples, mine)]
+            samples = [_sample_to(s, device) for s in samples]
+            # Each rank's sum over its windows, scaled so DDP's average over ranks is the global mean.
+            loss = loss_module(samples) * (world.size / len(windows))
             opt.zero_grad()
             loss.backward()
-            opt.step()
+            global_loss = float(world.all_reduce_sum(loss.detach()) / world.size)
             step += 1
-            bar.set_postfix(loss=f"{loss.item():.4f}")
-            board.add_scalar("train/loss", loss.item(), step)
-            board.add_scalar("train/lr", opt.param_groups[0]["lr"], step)
-            with open(log, "a") as f:
-                f.write(json.dumps({"epoch": epoch, "step": step, "loss": loss.item(), "time": time.time()}) + "\n")
+            if not (math.isfinite(global_loss) and _finite_gradients(model)):
+                # Gradients are identical on every rank after the all-reduce, so all ranks skip together.
+                opt.zero_grad()
+                bad_in_a_row += 1
+                skipped += 1
+                write_log({"epoch": epoch, "step": step, "loss": None, "skipped": "non-finite loss or gradient"})
+                if bad_in_a_row >= cfg.max_bad_steps:
+                    if board is not None:
+                        board.close()
+                    kept = f"the last good checkpoint {ckpt_path} is intact" if ckpt_path.exists() else \
+                        "no checkpoint had been written yet"
+                    raise RuntimeError(f"training stopped at step {step}: {bad_in_a_row} steps in a row had a "
+                                       f"non-finite loss or gradient (max_bad_steps={cfg.max_bad_steps}); {kept}")
+                continue
+            bad_in_a_row = 0
+            opt.step()
+            bar.set_postfix(loss=f"{global_loss:.4f}")
+            if board is not None:
+                board.add_scalar("train/loss", global_loss, step)
+                board.add_scalar("train/lr", opt.param_groups[0]["lr"], step)
+            write_log({"epoch": epoch, "step": step, "loss": global_loss, "time": time.time()})
             if stop_after_steps is not None and step >= stop_after_steps:
-                board.close()
+                if board is not None:
+                    board.close()
                 return model
         sched.step()
         if cfg.hard_example_mining:
-            weights = _score_windows(model, datasets, cfg)
-        with atomic_write(ckpt_path) as tmp:
-            torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
-                        "weights": [[w.tolist() for w in per_ds] for per_ds in weights], "epoch": epoch + 1, "step": step, "rng": _rng_state()}, tmp)
-    board.close()
-    model.save(run_dir / "model.pt")
-    if cfg.evaluate:
-        from .evaluate import evaluate_run
+            weights = _score_windows(model, datasets, cfg, world)
+        digests = world.gather(_parameter_digest(model))
+        if len(set(digests)) != 1:
+            raise RuntimeError(f"ranks hold different parameters after epoch {epoch + 1}: {digests}")
+        write_log({"epoch": epoch, "step": step, "event": "epoch_end", "rank_parameter_digests": digests,
+                   "skipped_steps": skipped})
+        if main_rank:
+            save_checkpoint(ckpt_path, {"model": model.state_dict(), "optimizer": opt.state_dict(),
+                                        "scheduler": sched.state_dict(),
+                                        "weights": [[w.tolist() for w in per_ds] for per_ds in weights],
+                                        "epoch": epoch + 1, "step": step, "skipped_steps": skipped,
+                                        "rng": _rng_state()}, digest)
+    if board is not None:
+        board.close()
+    if main_rank:
+        model.save(run_dir / "model.pt")
+        if cfg.evaluate:
+            from .evaluate import evaluate_run
 
-        print(evaluate_run(run_dir, root, progress=progress))
+            print(evaluate_run(run_dir, root, progress=progress))
+    world.barrier()
     return model
 
 
-def _score_windows(model: DynamicsModel, datasets, cfg: TrainConfig) -> list:
-    """Hard-example mining: every window's loss, as sampling weights per scene."""
+def _score_windows(model: DynamicsModel, datasets, cfg: TrainConfig, world: World) -> list:
+    """Hard-example mining: every window's loss, as sampling weights per scene (windows shared out over ranks)."""
     model.eval()
     weights = []
     with torch.no_grad():
         for ds in datasets:
-            per_scene = []
-            for i, scene in enumerate(ds.scenes):
-                n = len(scene.gs_frames) - cfg.future + 1
-                losses = np.array([float(batch_loss(model, [ds.sample(i, s)], cfg)[0]) for s in range(n)])
-                per_scene.append(np.maximum(losses, 1e-8))
-            weights.append(per_scene)
+            sizes = [len(scene.gs_frames) - cfg.future + 1 for scene in ds.scenes]
+            flat = torch.zeros(sum(sizes), dtype=torch.float64)
+            windows = [(i, s) for i, n in enumerate(sizes) for s in range(n)]
+            for j in world.shard(list(range(len(windows)))):
+                sample = _sample_to(ds.sample(*windows[j]), world.device)
+                flat[j] = float(batch_loss(model, [sample], cfg)[0])
+            flat = world.all_reduce_sum(flat).numpy()
+            weights.append([np.maximum(part, 1e-8) for part in np.split(flat, np.cumsum(sizes)[:-1])])
     model.train()
     return weights
 
@@ -268,7 +381,8 @@ def main(argv=None) -> None:
     p.add_argument("--config", type=Path, default=None, help="JSON file of TrainConfig fields")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a TrainConfig field")
     p.add_argument("--data", default=None, help="dataset root in the scene layout (default: embedded data)")
-    p.add_argument("--run", type=Path, default=Path("runs") / "quick", help="run folder")
+    p.add_argument("--run-dir", "--run", dest="run", type=Path, default=Path("runs") / "quick",
+                   help="run folder (under torchrun spell it --run-dir: torchrun takes --run for its --run-path)")
     p.add_argument("--resume", action="store_true", help="continue the run folder's checkpoint")
     a = p.parse_args(argv)
     cfg = config_from_args(a.preset, a.config, a.set, a.data)
