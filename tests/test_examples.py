@@ -4,6 +4,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import torch
 
 import warpgs as wg
@@ -51,3 +52,10 @@ def test_newton_push_then_read_back_examples(tmp_path):
     png = tmp_path / "frame.png"
     stdout = _run(EXAMPLES / "read_usd_rollout.py", usd, "--png", png)
     assert "newton_push: 5 frames (3 given)" in stdout and png.stat().st_size > 0
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+def test_newton_push_example_on_cuda(tmp_path):
+    stdout = _run(EXAMPLES / "newton_push.py", "--test", "--device", "cuda", "--out", tmp_path / "push.usdc")
+    assert "on cuda:0" in stdout

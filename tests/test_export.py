@@ -7,7 +7,7 @@ import sys
 import numpy as np
 import pytest
 import torch
-from conftest import FIXTURE_ROOT, random_gaussians
+from conftest import DEVICES, FIXTURE_ROOT, random_gaussians
 from pxr import Usd, UsdGeom, UsdVol
 
 import warpgs as wg
@@ -171,3 +171,13 @@ def test_export_cli(tmp_path):
     assert len(list((tmp_path / "ply" / "scene_00000").glob("frame_*.ply"))) == 5
     bad = subprocess.run(cmd[:6] + ["nope", "--out", str(out)], capture_output=True, text=True, timeout=600)
     assert bad.returncode != 0 and "no 'nope'" in bad.stderr
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_export_from_device_tensors(tmp_path, device):
+    r = spinning_rollout()
+    on_device = wg.Rollout(r.gaussians.to(device), r.positions.to(device), r.quats.to(device), r.cameras, r.name)
+    torch.testing.assert_close(on_device.object_transforms(), r.object_transforms(), rtol=0, atol=1e-9)
+    wg.export_usd(on_device, tmp_path / "r.usdc")
+    back, = wg.read_usd(tmp_path / "r.usdc")
+    torch.testing.assert_close(back.positions, r.positions, rtol=0, atol=0)

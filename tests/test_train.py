@@ -9,7 +9,7 @@ import torch
 import warpgs as wg
 from warpgs.data.generate import generate_dataset
 from warpgs.data import SceneDataset
-from warpgs.train import TrainConfig, batch_loss, config_from_args, train
+from warpgs.train import TrainConfig, _sample_to, batch_loss, config_from_args, train
 
 
 @pytest.fixture(scope="module")
@@ -88,3 +88,20 @@ def test_config_presets_files_and_overrides(tmp_path):
         config_from_args("quick", None, ["epoch=3"], None)
     with pytest.raises(ValueError, match="key=value"):
         config_from_args("quick", None, ["epochs"], None)
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+def test_training_on_cuda_matches_cpu(tiny_root, tmp_path):
+    cfg = tiny_config(tiny_root, device="cuda", epochs=1)
+    ds = SceneDataset(tiny_root, "bowling", "train", cfg.future)
+    samples = [ds[i] for i in range(2)]
+    torch.manual_seed(0)
+    model = wg.DynamicsModel(wg.ModelConfig(**cfg.model))
+    with torch.no_grad():
+        cpu = batch_loss(model, samples, cfg)
+        gpu = batch_loss(model.to("cuda"), [_sample_to(s, torch.device("cuda")) for s in samples], cfg)
+    torch.testing.assert_close(gpu.cpu(), cpu, rtol=1e-3, atol=1e-5)
+    trained = train(cfg, tmp_path / "run", progress=False)
+    assert next(trained.parameters()).is_cuda
+    assert all(torch.isfinite(p).all() for p in trained.parameters())

@@ -26,6 +26,7 @@ from . import ops
 from .atomic import atomic_write
 from .baselines import REFERENCE_PREDICTORS
 from .data import SceneDataset
+from .distributed import resolve_device
 from .gaussians import Gaussians
 from .metrics import chamfer_cm, delta_avg, delta_counts, psnr, ssim
 from .model import DynamicsModel, rollout
@@ -83,11 +84,13 @@ def _video(path: Path, frames: list) -> None:
         writer.release()
 
 
-def evaluate_predictor(predict, dataset: SceneDataset, progress: bool = False, video_dir: Path | None = None) -> dict:
+def evaluate_predictor(predict, dataset: SceneDataset, progress: bool = False, video_dir: Path | None = None,
+                       device: str | torch.device = "cpu") -> dict:
     """Metrics of ``predict(positions, quats, ids, steps)`` over every scene of ``dataset``.
 
-    Also per rollout frame: PSNR and, for simulated scenes, object-level errors; with ``video_dir`` an
-    mp4 per scene of ground truth (top row) above the prediction (bottom row), one column per view.
+    Rollouts and rendering run on ``device``. Also per rollout frame: PSNR and, for simulated
+    scenes, object-level errors; with ``video_dir`` an mp4 per scene of ground truth (top row)
+    above the prediction (bottom row), one column per view.
     """
     psnrs, ssims, chamfers, curves, objects = [], [], [], [], []
     counts, total = torch.zeros(3, dtype=torch.int64), 0
@@ -96,23 +99,26 @@ def evaluate_predictor(predict, dataset: SceneDataset, progress: bool = False, v
         frames = range(scene.num_frames)
         x, q = scene.moved(g, 0, frames)
         steps = scene.num_frames - 3
+        g_dev, cams = g.to(device), scene.cameras.to(device)
         with torch.no_grad():
-            pred_x, pred_q = predict(x[:3], q[2], g.object_ids, steps)
+            pred_x, pred_q = predict(x[:3].to(device), q[2].to(device), g_dev.object_ids, steps)
         video, per_frame = [], []
         for k in range(steps):
-            out = render(g.replace(means=pred_x[k], quats=pred_q[k]), scene.cameras)
+            with torch.no_grad():
+                rgb = render(g_dev.replace(means=pred_x[k], quats=pred_q[k]), cams).rgb.cpu()
             target = scene.images(3 + k)
-            p = psnr(out.rgb, target)
+            p = psnr(rgb, target)
             psnrs.append(p)
             per_frame.append(float(p.mean()))
-            ssims.append(ssim(out.rgb, target))
-            video.append(torch.cat([torch.cat(list(target), 1), torch.cat(list(out.rgb.detach()), 1)], 0))
+            ssims.append(ssim(rgb, target))
+            video.append(torch.cat([torch.cat(list(target), 1), torch.cat(list(rgb), 1)], 0))
         curves.append(per_frame)
         if video_dir is not None:
             _video(Path(video_dir) / f"{scene.name}.mp4", video)
         last_gs = len(scene.gs_frames) - 1
-        chamfers.append(chamfer_cm(pred_x[last_gs - 3], Gaussians.load(scene.path / "gs" / str(last_gs) /
-                                                                         "params_coarse.npz").means))
+        last = Gaussians.load(scene.path / "gs" / str(last_gs) / "params_coarse.npz").means
+        chamfers.append(chamfer_cm(pred_x[last_gs - 3], last.to(pred_x.device)))
+        pred_x = pred_x.cpu()
         counts += delta_counts(pred_x[-1], x[-1])
         total += len(g)
         gt = scene.ground_truth()
@@ -174,20 +180,21 @@ def markdown_table(rows: dict[str, dict]) -> str:
     return "\n".join(lines)
 
 
-def evaluate_run(run_dir: Path, data_root: Path | None = None, progress: bool = True) -> str:
+def evaluate_run(run_dir: Path, data_root: Path | None = None, progress: bool = True,
+                 device: str | torch.device = "cpu") -> str:
     """Evaluate the run's final model and the reference predictors on every test split; writes eval.md / eval.json."""
     run_dir = Path(run_dir)
     config = json.loads((run_dir / "config.json").read_text())
     root = Path(data_root or config["data"])
-    model = DynamicsModel.load(run_dir / "model.pt").eval()
+    model = DynamicsModel.load(run_dir / "model.pt").eval().to(device)
     results, text = {}, []
     for scenario in config["scenarios"]:
         ds = SceneDataset(root, scenario, "test", future=1, id_mode=config["id_mode"])
         videos = run_dir / "videos" / scenario
         rows = {"warpgs (trained)": evaluate_predictor(lambda x, q, i, s: rollout(model, x, q, i, s), ds, progress,
-                                                       video_dir=videos)}
+                                                       video_dir=videos, device=device)}
         for name, fn in REFERENCE_PREDICTORS.items():
-            rows[name] = evaluate_predictor(fn, ds)
+            rows[name] = evaluate_predictor(fn, ds, device=device)
         results[scenario] = rows
         for key, label in [("psnr_per_frame", "PSNR [dB]"), ("position_error_cm_per_frame", "object position error [cm]"),
                            ("rotation_error_deg_per_frame", "object rotation error [deg]")]:
@@ -210,8 +217,9 @@ def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--run", type=Path, required=True, help="a run folder written by python -m warpgs.train")
     p.add_argument("--data", type=Path, default=None, help="dataset root (default: the run's)")
+    p.add_argument("--device", default="auto", help="auto (CUDA if available), cpu or cuda[:N]")
     a = p.parse_args(argv)
-    print(evaluate_run(a.run, a.data))
+    print(evaluate_run(a.run, a.data, device=resolve_device(a.device)))
 
 
 if __name__ == "__main__":

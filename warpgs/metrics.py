@@ -20,11 +20,28 @@ DELTA_THRESHOLDS = (0.05, 0.10, 0.20)  # [m]
 
 
 def _nearest(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Distance [m] from every point of a to its nearest point of b."""
-    span = torch.cat([a, b]).detach()
-    radius = float((span.max(0).values - span.min(0).values).norm()) + 1e-3
-    _, d2 = ops.knn(b, 1, radius, queries=a)
-    return d2[:, 0].sqrt()
+    """Distance [m] from every point of a to its nearest point of b.
+
+    A radius search is exact for every query that finds a point within the radius, so
+    the search starts at about b's point spacing (as if b covered a surface: too small a
+    start costs a few cheap rounds, too large a start scans crowded cells) and only the
+    queries left without a neighbour are searched again at 4x the radius: near-linear
+    time, never an all-pairs scan.
+    """
+    a, b = a.detach(), b.detach()
+    both = torch.cat([a, b])
+    bound = float((both.max(0).values - both.min(0).values).norm()) + 1e-6  # covers every pair
+    extent = float((b.max(0).values - b.min(0).values).norm()) + 1e-6
+    radius = min(bound, max(extent / len(b) ** 0.5, 1e-5))
+    out = torch.empty(len(a), dtype=torch.float32, device=a.device)
+    todo = torch.arange(len(a), device=a.device)
+    while len(todo):
+        _, d2 = ops.knn(b, 1, radius, queries=a[todo])
+        found = torch.isfinite(d2[:, 0])
+        out[todo[found]] = d2[found, 0].sqrt()
+        todo = todo[~found]
+        radius = min(4 * radius, bound) if radius < bound else 2 * radius  # bound is reached, then all are found
+    return out
 
 
 def chamfer_cm(a, b) -> float:

@@ -320,7 +320,7 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, stop_after_step
         if cfg.evaluate:
             from .evaluate import evaluate_run
 
-            print(evaluate_run(run_dir, root, progress=progress))
+            print(evaluate_run(run_dir, root, progress=progress, device=device))
     world.barrier()
     return model
 

@@ -84,13 +84,13 @@ class Rollout:
         Fitted per object (Umeyama) from frame 0's centres to frame t's: exact for rigid
         rollouts, the best rigid approximation otherwise.
         """
-        ids = self.hard_object_ids.cpu()
+        ids = self.hard_object_ids.to(self.positions.device)
         m = int(ids.max()) + 1 if len(ids) else 1
-        src = self.positions[0].detach().cpu().double()
+        src = self.positions[0].detach().double()
         out = torch.eye(4, dtype=torch.float64).repeat(self.num_frames, m, 1, 1)
-        for t in range(1, self.num_frames):
-            R, tr = ops.fit_rigid(src, self.positions[t].detach().cpu().double(), ids, m)
-            out[t, :, :3, :3], out[t, :, :3, 3] = R, tr
+        for t in range(1, self.num_frames):  # one frame at a time: memory stays O(N)
+            R, tr = ops.fit_rigid(src, self.positions[t].detach().double(), ids, m)
+            out[t, :, :3, :3], out[t, :, :3, 3] = R.cpu(), tr.cpu()
         return out
 
     @classmethod
