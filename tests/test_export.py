@@ -8,10 +8,12 @@ import numpy as np
 import pytest
 import torch
 from conftest import DEVICES, FIXTURE_ROOT, random_gaussians
-from pxr import Usd, UsdGeom, UsdVol
 
 import warpgs as wg
 from warpgs.model.rotations import quat_multiply
+
+pytest.importorskip("pxr")  # usd-core (a dependency; absent on bare GPU test machines)
+from pxr import Usd, UsdGeom, UsdVol  # noqa: E402
 
 
 def spinning_rollout(frames=5, n=60, object_ids="hard", name="spin", cameras=True):

@@ -18,7 +18,8 @@ time codes 0 .. T-1 (one per frame). The format follows the suffix: ``.usda`` is
 (slow for big rollouts), ``.usdc`` and ``.usd`` are binary crate files.
 Camera lenses are in millimetres with a 0.01 mm pixel pitch (horizontalAperture =
 width / 100 mm); the image size is kept in ``warpgs:imageSize`` so reading the stage
-back gives the exact intrinsics.
+back gives the exact intrinsics. OpenUSD (pxr) is imported where it is used, so that
+``import warpgs`` does not load it.
 """
 
 from __future__ import annotations
@@ -29,7 +30,6 @@ from typing import Sequence
 
 import numpy as np
 import torch
-from pxr import Gf, Sdf, Usd, UsdGeom, UsdVol, Vt
 
 from ..atomic import atomic_write
 from ..bridge import wxyz_to_xyzw, xyzw_to_wxyz
@@ -52,6 +52,7 @@ def _check_path(path) -> Path:
 
 
 def _gf_matrix(m: np.ndarray):
+    from pxr import Gf
 
     return Gf.Matrix4d(m.T.tolist())  # Gf multiplies row vectors: store the transpose
 
@@ -61,6 +62,7 @@ def _np_matrix(m) -> np.ndarray:
 
 
 def _write_cameras(stage, root: str, cameras: Cameras) -> None:
+    from pxr import Gf, Sdf, UsdGeom
 
     K, c2w = cameras.K.detach().cpu().double().numpy(), cameras.c2w.detach().cpu().double().numpy()
     names = cameras.names
@@ -81,6 +83,7 @@ def _write_cameras(stage, root: str, cameras: Cameras) -> None:
 
 
 def _read_cameras(stage, root) -> Cameras | None:
+    from pxr import Usd, UsdGeom
 
     prims = [p for p in Usd.PrimRange(root) if p.IsA(UsdGeom.Camera)]
     if not prims:
@@ -117,6 +120,7 @@ def _dc_colours(g: Gaussians) -> np.ndarray:
 
 
 def _write_rollout(stage, r: Rollout) -> None:
+    from pxr import Gf, Sdf, UsdGeom, UsdVol, Vt
 
     root = f"/World/{r.name}"
     UsdGeom.Xform.Define(stage, root)
@@ -172,6 +176,7 @@ def export_usd(rollouts: Rollout | Sequence[Rollout], path: str | os.PathLike, f
     Each rollout becomes ``/World/<rollout.name>`` (names must differ); time code t is frame t,
     played at ``fps`` frames per second. Returns the path written.
     """
+    from pxr import Sdf, Usd, UsdGeom
 
     path = _check_path(path)
     rollouts = [rollouts] if isinstance(rollouts, Rollout) else list(rollouts)
@@ -201,6 +206,7 @@ def export_usd(rollouts: Rollout | Sequence[Rollout], path: str | os.PathLike, f
 
 def read_usd(path: str | os.PathLike) -> list[Rollout]:
     """The rollouts of a stage written by :func:`export_usd` (hard object ids, float32)."""
+    from pxr import Usd, UsdVol
 
     path = _check_path(path)
     if not path.is_file():
