@@ -9,7 +9,7 @@ import torch
 
 import warpgs as wg
 from warpgs.data import SceneDataset, colour_key, load_npz
-from warpgs.data.safe_pickle import safe_loads
+from warpgs.npzfile import safe_loads
 
 
 class _Evil:

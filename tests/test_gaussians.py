@@ -185,7 +185,7 @@ def test_npz_without_time_axis_and_colour_only(tmp_path):
     (lambda a: a.update(means3D=np.zeros((1, 4, 3), np.int32)), "means3D has dtype int32"),
     (lambda a: a.update(means3D=np.full((1, 4, 3), np.nan, np.float32)), "means: contains NaN"),
     (lambda a: a.update(unnorm_rotations=np.zeros((1, 5, 4), np.float32)), "quats: expected shape"),
-    (lambda a: a.update(means3D=np.array({"a": 1}, dtype=object)), "cannot be read without unpickling"),
+    (lambda a: a.update(means3D=np.array({"a": 1}, dtype=object)), "hold pickled objects"),
 ])
 def test_bad_npz_names_file_and_field(tmp_path, mutate, match):
     n = 4

@@ -24,6 +24,7 @@ import torch
 
 from .atomic import atomic_write
 from .checks import as_tensor, check_offsets
+from .npzfile import load_npz
 from .plyfile import read_ply, write_ply
 
 __all__ = ["Gaussians", "SH_C0", "scene_index", "sh_coeffs_for_degree", "sh_degree_for_coeffs"]
@@ -402,13 +403,10 @@ def _to_npz(g: Gaussians, path: Path) -> None:
 
 
 def _from_npz(path: Path) -> Gaussians:
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            arrays = {k: data[k] for k in data.files}
-    except ValueError as e:  # object arrays (pickles) are refused by allow_pickle=False
-        raise ValueError(f"{path}: cannot be read without unpickling ({e}); params_coarse.npz holds plain arrays") from e
-    except (OSError, EOFError) as e:
-        raise ValueError(f"{path}: not a readable .npz file ({e})") from e
+    arrays = load_npz(path)
+    objects = [k for k, a in arrays.items() if not isinstance(a, np.ndarray) or a.dtype.hasobject]
+    if objects:
+        raise ValueError(f"{path}: keys {objects} hold pickled objects; params_coarse.npz holds plain arrays")
     if "shs" not in arrays and "rgb_colors" in arrays:
         # Colour-only files: degree-0 SH whose DC term reproduces rgb_colors.
         arrays["shs"] = ((arrays["rgb_colors"].astype(np.float64) - 0.5) / SH_C0)[..., None, :]

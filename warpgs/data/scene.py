@@ -32,7 +32,7 @@ from ..cameras import Cameras
 from ..gaussians import Gaussians
 from ..model.rotations import matrix_to_quat, quat_multiply
 from ..render import assign_object_ids
-from .safe_pickle import load_npz
+from ..npzfile import load_npz
 
 __all__ = ["Scene", "Sample", "SceneDataset", "colour_key"]
 
@@ -42,10 +42,15 @@ def colour_key(rgb) -> str:
     return "_".join(str(int(c) / 255) for c in rgb)
 
 
-def _read_png(path: Path, flags=cv2.IMREAD_UNCHANGED) -> np.ndarray:
+def _read_png(path: Path, size: tuple[int, int], flags=cv2.IMREAD_UNCHANGED, dtype=None) -> np.ndarray:
+    """An image of ``size`` (width, height), optionally of one ``dtype``; ValueError naming the file otherwise."""
     image = cv2.imread(str(path), flags)
     if image is None:
         raise ValueError(f"{path}: not a readable image")
+    if (image.shape[1], image.shape[0]) != size:
+        raise ValueError(f"{path}: image is {image.shape[1]}x{image.shape[0]}, the cameras are {size[0]}x{size[1]}")
+    if dtype is not None and image.dtype != dtype:
+        raise ValueError(f"{path}: image has dtype {image.dtype}, expected {np.dtype(dtype)}")
     return image
 
 
@@ -81,6 +86,7 @@ class Scene:
             raise ValueError(f"path: {self.path} is not a scene folder")
         self.name = self.path.name
         self.cameras = Cameras.from_json(self.path / "camera_meta.json")
+        self._size = (self.cameras.width, self.cameras.height)
         gs_dirs = [p for p in (self.path / "gs").glob("*") if p.is_dir() and p.name.isdigit()]
         self.gs_frames = sorted(int(p.name) for p in gs_dirs)
         if not self.gs_frames or self.gs_frames != list(range(len(self.gs_frames))):
@@ -175,14 +181,16 @@ class Scene:
 
     def images(self, frame: int) -> torch.Tensor:
         """(C, H, W, 3) float RGB in [0, 1]."""
-        ims = [cv2.cvtColor(_read_png(f[frame], cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB) for f in self.rgb_files]
+        ims = [cv2.cvtColor(_read_png(f[frame], self._size, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB) for f in self.rgb_files]
         return torch.from_numpy(np.stack(ims)).float() / 255.0
 
     def labels(self, frame: int) -> torch.Tensor:
         """(C, H, W) int64 labels 0..M from colour-coded (or single-channel label) seg PNGs."""
         out = []
         for files in self.seg_files:
-            seg = _read_png(files[frame])
+            seg = _read_png(files[frame], self._size)
+            if seg.dtype != np.uint8 and seg.ndim == 3:
+                raise ValueError(f"{files[frame]}: colour seg image has dtype {seg.dtype}, expected uint8")
             if seg.ndim == 2:
                 lab = seg.astype(np.int64)
             else:
@@ -199,7 +207,13 @@ class Scene:
         """(C, H, W) camera depth [m] (0 = none) when depth/ exists, else None."""
         if not (self.path / "depth").is_dir():
             return None
-        ims = [_read_png(self.path / "depth" / cam / self.rgb_files[0][frame].name) for cam in self.cameras.names]
+        ims = []
+        for cam in self.cameras.names:
+            path = self.path / "depth" / cam / self.rgb_files[0][frame].name
+            im = _read_png(path, self._size, dtype=np.uint16)
+            if im.ndim != 2:
+                raise ValueError(f"{path}: depth PNGs must be single-channel uint16 [mm], got {im.shape[2]} channels")
+            ims.append(im)
         return torch.from_numpy(np.stack(ims).astype(np.float32) / 1000.0)
 
     def ground_truth(self) -> dict | None:

@@ -204,45 +204,69 @@ def export_usd(rollouts: Rollout | Sequence[Rollout], path: str | os.PathLike, f
     return path
 
 
+def _read_rollout(stage, prim) -> Rollout:
+    from pxr import UsdVol
+
+    pos_attr = UsdVol.ParticleFieldPositionAttributeAPI(prim).GetPositionsAttr()
+    rot_attr = UsdVol.ParticleFieldOrientationAttributeAPI(prim).GetOrientationsAttr()
+    times = pos_attr.GetTimeSamples()
+    if not times or rot_attr.GetTimeSamples() != times:
+        raise ValueError("positions and orientations must share their time samples")
+    positions = np.stack([np.array(pos_attr.Get(t), dtype=np.float32).reshape(-1, 3) for t in times])
+    orientations = np.stack([np.array(rot_attr.Get(t), dtype=np.float32).reshape(-1, 4) for t in times])
+    n = positions.shape[1]
+    scales = np.array(UsdVol.ParticleFieldScaleAttributeAPI(prim).GetScalesAttr().Get(), np.float32)
+    opacities = np.array(UsdVol.ParticleFieldOpacityAttributeAPI(prim).GetOpacitiesAttr().Get(), np.float32)
+    sh_api = UsdVol.ParticleFieldSphericalHarmonicsAttributeAPI(prim)
+    degree = sh_api.GetRadianceSphericalHarmonicsDegreeAttr().Get()
+    sh = np.array(sh_api.GetRadianceSphericalHarmonicsCoefficientsAttr().Get(), np.float32)
+    ids = prim.GetAttribute("warpgs:objectIds").Get()
+    if not isinstance(degree, int) or not 0 <= degree <= 3:
+        raise ValueError(f"radiance:sphericalHarmonicsDegree is {degree!r}, expected 0..3")
+    if scales.shape != (n, 3) or opacities.shape != (n,) or sh.shape != (n * sh_coeffs_for_degree(degree), 3) \
+            or ids is None or len(ids) != n:
+        raise ValueError(f"scales / opacities / SH coefficients / warpgs:objectIds do not match {n} Gaussians")
+    quats = xyzw_to_wxyz(torch.from_numpy(orientations))
+    op = torch.from_numpy(opacities).clamp(1e-7, 1 - 1e-7)
+    g = Gaussians(torch.from_numpy(positions[0]), quats[0], torch.from_numpy(scales).log(), torch.logit(op),
+                  torch.from_numpy(sh).reshape(n, -1, 3), object_ids=torch.tensor(np.array(ids), dtype=torch.int64))
+    scene = prim.GetParent()
+    frames = prim.GetCustomDataByKey("warpgs:inputFrames")
+    return Rollout(g, torch.from_numpy(positions), quats, _read_cameras(stage, scene), scene.GetName(),
+                   input_frames=frames if isinstance(frames, int) else 0)
+
+
+def _message(e: Exception) -> str:
+    """An exception's text, short; pxr's parser errors may quote undecodable bytes."""
+    try:
+        return str(e).strip()[:300]
+    except UnicodeError:
+        return type(e).__name__
+
+
 def read_usd(path: str | os.PathLike) -> list[Rollout]:
-    """The rollouts of a stage written by :func:`export_usd` (hard object ids, float32)."""
+    """The rollouts of a stage written by :func:`export_usd` (hard object ids, float32).
+
+    A damaged or foreign stage gives a ValueError naming the file and the prim.
+    """
     from pxr import Usd, UsdVol
 
     path = _check_path(path)
     if not path.is_file():
         raise ValueError(f"path: {str(path)!r} does not exist")
-    stage = Usd.Stage.Open(str(path))
+    try:
+        stage = Usd.Stage.Open(str(path))
+    except RuntimeError as e:  # pxr.Tf.ErrorException: the layer does not parse
+        raise ValueError(f"{path}: not a readable USD stage ({_message(e)})") from e
     if stage is None:
         raise ValueError(f"{path}: not a readable USD stage")
     out = []
     for prim in stage.Traverse():
-        if not prim.IsA(UsdVol.ParticleField3DGaussianSplat):
-            continue
-        where = f"{path}:{prim.GetPath()}"
-        pos_attr = UsdVol.ParticleFieldPositionAttributeAPI(prim).GetPositionsAttr()
-        rot_attr = UsdVol.ParticleFieldOrientationAttributeAPI(prim).GetOrientationsAttr()
-        times = pos_attr.GetTimeSamples()
-        if not times or rot_attr.GetTimeSamples() != times:
-            raise ValueError(f"{where}: positions and orientations must share their time samples")
-        positions = np.stack([np.array(pos_attr.Get(t), dtype=np.float32) for t in times])
-        orientations = np.stack([np.array(rot_attr.Get(t), dtype=np.float32) for t in times])
-        n = positions.shape[1]
-        scales = np.array(UsdVol.ParticleFieldScaleAttributeAPI(prim).GetScalesAttr().Get(), np.float32)
-        opacities = np.array(UsdVol.ParticleFieldOpacityAttributeAPI(prim).GetOpacitiesAttr().Get(), np.float32)
-        sh_api = UsdVol.ParticleFieldSphericalHarmonicsAttributeAPI(prim)
-        degree = int(sh_api.GetRadianceSphericalHarmonicsDegreeAttr().Get())
-        sh = np.array(sh_api.GetRadianceSphericalHarmonicsCoefficientsAttr().Get(), np.float32)
-        ids = prim.GetAttribute("warpgs:objectIds").Get()
-        if scales.shape != (n, 3) or opacities.shape != (n,) or sh.shape != (n * sh_coeffs_for_degree(degree), 3) \
-                or ids is None or len(ids) != n:
-            raise ValueError(f"{where}: scales / opacities / SH / warpgs:objectIds do not match {n} Gaussians")
-        quats = xyzw_to_wxyz(torch.from_numpy(orientations))
-        op = torch.from_numpy(opacities).clamp(1e-7, 1 - 1e-7)
-        g = Gaussians(torch.from_numpy(positions[0]), quats[0], torch.from_numpy(scales).log(), torch.logit(op),
-                      torch.from_numpy(sh).reshape(n, -1, 3), object_ids=torch.tensor(np.array(ids), dtype=torch.int64))
-        scene = prim.GetParent()
-        out.append(Rollout(g, torch.from_numpy(positions), quats, _read_cameras(stage, scene), scene.GetName(),
-                           input_frames=int(prim.GetCustomDataByKey("warpgs:inputFrames") or 0)))
+        if prim.IsA(UsdVol.ParticleField3DGaussianSplat):
+            try:
+                out.append(_read_rollout(stage, prim))
+            except (ValueError, TypeError, RuntimeError) as e:
+                raise ValueError(f"{path}:{prim.GetPath()}: {_message(e)}") from e
     if not out:
         raise ValueError(f"{path}: no ParticleField3DGaussianSplat prims")
     return out

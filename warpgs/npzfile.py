@@ -1,4 +1,4 @@
-"""Reading the pickles inside the paper's .npz files without executing code.
+""".npz reading that never executes code and refuses damaged archives with a ValueError.
 
 The released ``obj_poses.npz`` and ``gs_soft_ids_coarse.npz`` hold pickled
 dicts as 0-d object arrays. ``np.load(allow_pickle=True)`` would run any code a
@@ -13,11 +13,14 @@ import io
 import os
 import pickle
 import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
 
-__all__ = ["load_npz", "safe_loads"]
+__all__ = ["load_npz", "safe_loads", "MAX_ARRAY_BYTES"]
+
+MAX_ARRAY_BYTES = 8 << 30  # one array of an .npz, uncompressed (a 1M-Gaussian degree-3 scene is ~250 MB)
 
 # The only globals numpy's own pickles of arrays, scalars and dtypes need.
 _ALLOWED = {
@@ -44,43 +47,55 @@ def safe_loads(data: bytes):
     return _RestrictedUnpickler(io.BytesIO(data)).load()
 
 
-def load_npz(path: str | os.PathLike) -> dict:
+def load_npz(path: str | os.PathLike, max_bytes: int = MAX_ARRAY_BYTES) -> dict:
     """Every array of an .npz; object arrays are unpickled with the restricted unpickler
     (a 0-d object array comes back as the object it holds).
 
-    Raises ``ValueError`` naming the file and key for anything else (code objects,
-    arbitrary classes, corrupt archives).
+    Raises ``ValueError`` naming the file and key for anything else: code objects, arbitrary
+    classes, corrupt or truncated archives, and entries over ``max_bytes`` uncompressed (checked
+    before reading, so a zip bomb is refused without allocating it).
     """
     path = Path(path)
     out = {}
     try:
         archive = zipfile.ZipFile(path)
-    except (zipfile.BadZipFile, OSError) as e:
+    except (zipfile.BadZipFile, OSError, EOFError, ValueError) as e:
         raise ValueError(f"{path}: not a readable .npz archive ({e})") from e
     with archive:
-        for name in archive.namelist():
-            key = name[:-4] if name.endswith(".npy") else name
-            with archive.open(name) as f:
-                raw = f.read()
+        for info in archive.infolist():
+            key = info.filename[:-4] if info.filename.endswith(".npy") else info.filename
+            if info.file_size > max_bytes:
+                raise ValueError(f"{path}: key {key!r} is {info.file_size} bytes uncompressed, over the "
+                                 f"{max_bytes}-byte limit")
+            try:
+                with archive.open(info) as f:
+                    raw = f.read(max_bytes + 1)
+            except (zipfile.BadZipFile, zlib.error, OSError, EOFError, NotImplementedError, ValueError) as e:
+                raise ValueError(f"{path}: key {key!r} cannot be read from the archive ({e})") from e
             buf = io.BytesIO(raw)
             try:
                 version = np.lib.format.read_magic(buf)
                 read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
                                else np.lib.format.read_array_header_2_0)
                 shape, fortran, dtype = read_header(buf)
-            except (ValueError, OSError, EOFError) as e:
-                raise ValueError(f"{path}: key {key!r} is not a valid .npy array ({e})") from e
+            except Exception as e:  # noqa: BLE001  (numpy parses the header with ast: any error is possible)
+                raise ValueError(f"{path}: key {key!r} is not a valid .npy array ({type(e).__name__}: {e})") from e
             if dtype.hasobject:
                 try:
                     value = safe_loads(raw[buf.tell():])
                     # np.save pickles the whole object array; a 0-d one wraps a single object (a dict).
                     out[key] = value.item() if isinstance(value, np.ndarray) and value.ndim == 0 else value
-                except (pickle.UnpicklingError, EOFError, ValueError, TypeError, AttributeError) as e:
+                except (pickle.UnpicklingError, EOFError, ValueError, TypeError, AttributeError, IndexError,
+                        KeyError, MemoryError, RecursionError, UnicodeDecodeError, OverflowError) as e:
                     raise ValueError(f"{path}: key {key!r}: {e}") from e
             else:
+                expected = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+                if len(raw) - buf.tell() < expected:
+                    raise ValueError(f"{path}: key {key!r} holds {len(raw) - buf.tell()} bytes of data, its header "
+                                     f"says {shape} {dtype} ({expected} bytes)")
                 buf.seek(0)
                 try:
                     out[key] = np.lib.format.read_array(buf, allow_pickle=False)
-                except (ValueError, OSError) as e:
+                except (ValueError, OSError, EOFError) as e:
                     raise ValueError(f"{path}: key {key!r}: {e}") from e
     return out
