@@ -4,7 +4,7 @@ The whole public API is re-exported here.
 """
 
 from .cameras import Cameras
-from . import data, ops
+from . import arrays, data, ops
 from .export import Rollout, export_ply_frames, export_usd, read_usd
 from .gaussians import Gaussians
 from .model import DynamicsModel, ModelConfig, rollout
@@ -13,6 +13,6 @@ from .step import State, step
 
 __version__ = "0.1.0"
 
-__all__ = ["Cameras", "DynamicsModel", "Gaussians", "ModelConfig", "RenderOutput", "Rollout", "State", "assign_object_ids",
-           "data", "export_ply_frames", "export_usd", "ops", "read_usd", "render", "rendering_contributions", "rollout", "step",
+__all__ = ["Cameras", "DynamicsModel", "Gaussians", "ModelConfig", "RenderOutput", "Rollout", "State", "arrays",
+           "assign_object_ids", "data", "export_ply_frames", "export_usd", "ops", "read_usd", "render", "rendering_contributions", "rollout", "step",
            "__version__"]

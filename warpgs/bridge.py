@@ -25,7 +25,8 @@ import warp as wp
 if wp.config.log_level < wp.LOG_WARNING:
     wp.config.log_level = wp.LOG_WARNING
 
-__all__ = ["init_warp", "warp_device", "to_warp", "torch_stream", "wxyz_to_xyzw", "xyzw_to_wxyz"]
+__all__ = ["active_tape", "init_warp", "paused_tape", "torch_on_warp_stream", "warp_device", "to_warp", "torch_stream",
+           "wxyz_to_xyzw", "xyzw_to_wxyz"]
 
 
 @functools.cache
@@ -65,14 +66,43 @@ def to_warp(t: torch.Tensor, dtype=None, name: str = "tensor", requires_grad: bo
 
 @contextlib.contextmanager
 def torch_stream(device: torch.device | str) -> Iterator[wp.context.Device]:
-    """Run the Warp launches inside on torch's current stream of ``device``; yields the Warp device."""
+    """Run the Warp launches inside on torch's current stream of ``device``; yields the Warp device.
+
+    A user's active ``wp.Tape`` is paused meanwhile: warpgs's kernels reach the tape through
+    their hand-written adjoints (:mod:`warpgs.arrays`), never as raw launches the tape would
+    try to differentiate itself.
+    """
     wd = warp_device(device)
-    if wd.is_cuda:
-        with wp.ScopedDevice(wd), wp.ScopedStream(wp.stream_from_torch(torch.device(device))):
-            yield wd
-    else:
-        with wp.ScopedDevice(wd):
-            yield wd
+    with paused_tape():
+        if wd.is_cuda:
+            with wp.ScopedDevice(wd), wp.ScopedStream(wp.stream_from_torch(torch.device(device))):
+                yield wd
+        else:
+            with wp.ScopedDevice(wd):
+                yield wd
+
+
+def torch_on_warp_stream(device: wp.context.Device):
+    """Context that makes torch run on Warp's current stream of ``device`` (a no-op on the CPU)."""
+    if device.is_cuda:
+        return torch.cuda.stream(wp.stream_to_torch(wp.get_stream(device)))
+    return contextlib.nullcontext()
+
+
+def active_tape() -> wp.Tape | None:
+    """The ``wp.Tape`` being recorded, if any. Warp 1.19 keeps it on its runtime and has no public getter."""
+    return wp._src.context.runtime.tape
+
+
+@contextlib.contextmanager
+def paused_tape() -> Iterator[wp.Tape | None]:
+    """Stop recording onto the active tape inside (yields that tape)."""
+    runtime = wp._src.context.runtime
+    tape, runtime.tape = runtime.tape, None
+    try:
+        yield tape
+    finally:
+        runtime.tape = tape
 
 
 def wxyz_to_xyzw(q):

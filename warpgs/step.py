@@ -9,13 +9,13 @@ quaternion order changes at the boundary), and nothing is copied to the host.
 
 from __future__ import annotations
 
-import contextlib
 from dataclasses import dataclass
 
 import torch
 import warp as wp
 
-from .bridge import warp_device, wxyz_to_xyzw, xyzw_to_wxyz
+from .arrays import tape_call
+from .bridge import active_tape, torch_on_warp_stream, warp_device, wxyz_to_xyzw, xyzw_to_wxyz
 from .gaussians import Gaussians
 from .model import DynamicsModel
 
@@ -88,11 +88,31 @@ def _check_state(name: str, s: State, device) -> None:
             raise ValueError(f"{name}.{field}: on {getattr(s, field).device}, expected the model's device {device}")
 
 
+def _step_on_tape(model: DynamicsModel, state_in: State, state_out: State) -> State:
+    if state_out.positions.ptr == state_in.positions.ptr or state_out.rotations.ptr == state_in.rotations.ptr:
+        raise ValueError("state_out: on a wp.Tape, state_out must not share arrays with state_in")
+    ids = wp.to_torch(state_in.object_ids)
+    offsets = None if state_in.offsets is None else wp.to_torch(state_in.offsets)
+
+    def advance(x, q_xyzw):
+        next_x, next_q = model(x, xyzw_to_wxyz(q_xyzw), ids, offsets)
+        return torch.stack([x[1], x[2], next_x]), wxyz_to_xyzw(next_q)
+
+    tape_call(advance, [state_in.positions, state_in.rotations], out=[state_out.positions, state_out.rotations])
+    if state_out.object_ids.ptr != state_in.object_ids.ptr:
+        wp.to_torch(state_out.object_ids).copy_(ids)
+    return state_out
+
+
 def step(model: DynamicsModel, state_in: State, state_out: State) -> State:
     """Advance ``state_in`` by one frame into ``state_out`` (which may be ``state_in``); returns ``state_out``.
 
-    Runs the model without gradients, on the model's device, ordered on Warp's
-    current stream of that device.
+    Runs on the model's device, ordered on Warp's current stream of that device. Without an
+    active ``wp.Tape`` it runs without gradients. Inside one, the step is recorded: after
+    ``tape.backward()`` the ``.grad`` of ``state_in``'s positions and rotations (where created
+    with ``requires_grad=True``) and of the model's torch parameters hold the gradient. On a
+    tape give every step its own ``state_out`` (with ``requires_grad=True``), as differentiable
+    Warp simulations do: reusing a state would overwrite what the backward pass reads.
     """
     if not isinstance(model, DynamicsModel):
         raise TypeError(f"model: expected warpgs.DynamicsModel, got {type(model).__name__}")
@@ -102,8 +122,9 @@ def step(model: DynamicsModel, state_in: State, state_out: State) -> State:
     _check_state("state_out", state_out, device)
     if state_out.num_gaussians != state_in.num_gaussians:
         raise ValueError(f"state_out: holds {state_out.num_gaussians} Gaussians, state_in {state_in.num_gaussians}")
-    stream = torch.cuda.stream(wp.stream_to_torch(wp.get_stream(device))) if device.is_cuda else contextlib.nullcontext()
-    with torch.no_grad(), stream:
+    if active_tape() is not None:
+        return _step_on_tape(model, state_in, state_out)
+    with torch.no_grad(), torch_on_warp_stream(device):
         x = wp.to_torch(state_in.positions)
         q = xyzw_to_wxyz(wp.to_torch(state_in.rotations))
         ids = wp.to_torch(state_in.object_ids)

@@ -64,8 +64,9 @@ class DynamicsModel(nn.Module):
         """One step.
 
         Args:
-            positions: (3, N, 3) [m] positions at t-2, t-1, t.
-            quats: (N, 4) rotations w, x, y, z at t.
+            positions: (3, N, 3) [m] positions at t-2, t-1, t (float32, or float64 for a model
+                converted with ``.double()``, e.g. for finite-difference checks).
+            quats: (N, 4) rotations w, x, y, z at t, of the positions' dtype.
             object_ids: (N,) int64 object index, or (N, M) soft membership.
             offsets: (B+1,) int64 packed-scene boundaries (None: one scene).
 
@@ -73,14 +74,14 @@ class DynamicsModel(nn.Module):
             positions (N, 3) and unit quaternions (N, 4) at t+1.
         """
         cfg = self.config
-        positions = check_tensor("positions", positions, (3, None, 3), dtypes=(torch.float32,))
+        positions = check_tensor("positions", positions, (3, None, 3), dtypes=(torch.float32, torch.float64))
         n = positions.shape[1]
         if n == 0:
             raise ValueError("positions: the scene is empty (N=0)")
-        quats = check_tensor("quats", quats, (n, 4), dtypes=(torch.float32,), device=positions.device)
+        quats = check_tensor("quats", quats, (n, 4), dtypes=(positions.dtype,), device=positions.device)
         if offsets is None:
             offsets = torch.tensor([0, n], device=positions.device)
-        ids = membership(object_ids, n, cfg.object_centric)
+        ids = membership(object_ids, n, cfg.object_centric).to(positions.dtype)
         if ids.shape[0] != n:
             raise ValueError(f"object_ids: expected {n} rows, got {ids.shape[0]}")
         x_prev2, x_prev, x_t = positions
@@ -96,7 +97,7 @@ class DynamicsModel(nn.Module):
             next_x, delta = self._fit_objects(x_t, predicted, ids, offsets)
         else:
             next_x = predicted
-            identity = torch.tensor([1.0, 0, 0, 0, 1.0, 0], device=out.device)
+            identity = torch.tensor([1.0, 0, 0, 0, 1.0, 0], device=out.device, dtype=out.dtype)
             delta = rotation_6d_to_matrix(out[:, 3:] + identity)
         return next_x, quat_multiply(matrix_to_quat(delta), q_t)
 
