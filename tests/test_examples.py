@@ -6,6 +6,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from conftest import DEVICES
 
 import warpgs as wg
 
@@ -59,3 +60,13 @@ def test_newton_push_then_read_back_examples(tmp_path):
 def test_newton_push_example_on_cuda(tmp_path):
     stdout = _run(EXAMPLES / "newton_push.py", "--test", "--device", "cuda", "--out", tmp_path / "push.usdc")
     assert "on cuda:0" in stdout
+
+
+def _losses(stdout):
+    return [float(line.split("image loss ")[1].split(",")[0]) for line in stdout.splitlines() if "image loss" in line]
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_tape_push_velocity_example(device):
+    losses = _losses(_run(EXAMPLES / "tape_push_velocity.py", "--test", "--device", device))
+    assert len(losses) == 3 and losses[-1] < losses[0]  # the push found through wp.Tape gradients improves
