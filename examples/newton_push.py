@@ -60,7 +60,7 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--device", default="cpu")
     p.add_argument("--frames", type=int, default=40, help="video frames in all (newton's push included)")
-    p.add_argument("--out", default="newton_push.usd", help="USD rollout to write (.usd, .usda or .usdc)")
+    p.add_argument("--out", default="newton_push.usd", help="USD rollout to write (.usd, .usda or .usdc); '' for none")
     p.add_argument("--test", action="store_true", help="short run that checks the final state for NaNs")
     a = p.parse_args()
     frames = PUSH_FRAMES + 2 if a.test else a.frames
@@ -91,11 +91,13 @@ def main() -> None:
         quats = wg.bridge.xyzw_to_wxyz(torch.stack([wp.to_torch(q) for _, q in history]).cpu())
     if not bool(torch.isfinite(positions).all()):
         raise SystemExit("the rollout produced NaN or Inf")
-    rollout = wg.Rollout(g, positions, quats, wg.Cameras.from_rig("table4"), "newton_push", input_frames=PUSH_FRAMES)
-    wg.export_usd(rollout, a.out, fps=FPS)
     moved = (positions[-1] - positions[0]).norm(dim=1)
     print(f"{frames} frames on {device}: ball moved {float(moved[ids == 0].mean()):.3f} m, "
-          f"pins moved {float(moved[ids != 0].mean()):.3f} m; wrote {a.out}")
+          f"pins moved {float(moved[ids != 0].mean()):.3f} m")
+    if a.out:
+        rollout = wg.Rollout(g, positions, quats, wg.Cameras.from_rig("table4"), "newton_push", input_frames=PUSH_FRAMES)
+        wg.export_usd(rollout, a.out, fps=FPS)
+        print(f"wrote {a.out}")
 
 
 if __name__ == "__main__":

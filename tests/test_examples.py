@@ -58,7 +58,7 @@ def test_newton_push_then_read_back_examples(tmp_path):
 @pytest.mark.gpu
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
 def test_newton_push_example_on_cuda(tmp_path):
-    stdout = _run(EXAMPLES / "newton_push.py", "--test", "--device", "cuda", "--out", tmp_path / "push.usdc")
+    stdout = _run(EXAMPLES / "newton_push.py", "--test", "--device", "cuda", "--out", "")
     assert "on cuda:0" in stdout
 
 

@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+import shutil
 
 import pytest
 import torch
@@ -92,9 +93,12 @@ def test_config_presets_files_and_overrides(tmp_path):
 
 @pytest.mark.gpu
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
-def test_training_on_cuda_matches_cpu(tiny_root, tmp_path):
-    cfg = tiny_config(tiny_root, device="cuda", epochs=1)
-    ds = SceneDataset(tiny_root, "bowling", "train", cfg.future)
+def test_training_on_cuda_matches_cpu(tmp_path, fixture_scene):
+    # The vendored fixture scene as training data (generating scenes needs Warp's CPU compiler).
+    root = tmp_path / "data"
+    shutil.copytree(fixture_scene, root / "bowling" / "train" / "scene_00000")
+    cfg = tiny_config(root, device="cuda", epochs=1, samples_per_scene=2)
+    ds = SceneDataset(root, "bowling", "train", cfg.future)
     samples = [ds[i] for i in range(2)]
     torch.manual_seed(0)
     model = wg.DynamicsModel(wg.ModelConfig(**cfg.model))
