@@ -84,3 +84,159 @@ def test_images_masks_depth_and_gaussians_agree(sim_root, scenario):
     err = np.linalg.norm(scene.poses[:, :, :3, 3] - scene.ground_truth()["poses"][:, :, :3, 3], axis=-1)
     assert 0 < err.mean() < 0.01
     assert s.gaussians.object_ids.dtype == torch.int64
+
+
+def test_free_fall_matches_g_and_scenes_come_to_rest():
+    from warpgs.data.simulate import FPS, GRAVITY, SimObject, SimScene, sample_scene, simulate
+
+    drop = SimScene("cube_stacks", 0, [SimObject("cube", (0.06,), 0.1, 0.5, (0.5, 0.5, 0.5), (0.0, 0.0, 0.6))], 0.5)
+    z = np.array([state.body_q.numpy()[0, 2] for _, _, state in simulate(drop, 10)])
+    t = np.arange(len(z)) / FPS
+    airborne = z > 0.03 + 0.005  # the cube's half edge above the table
+    a2, _, _ = np.polyfit(t[airborne], z[airborne], 2)
+    assert -2 * a2 == pytest.approx(GRAVITY, rel=0.01), f"free fall at {-2 * a2:.3f} m/s^2"
+    for scenario in ("bowling", "cube_stacks"):
+        scene = sample_scene(scenario, 4)
+        masses = np.array([o.mass for o in scene.objects])
+        start = np.linalg.norm(np.array([o.velocity for o in scene.objects]), axis=1)
+        for frame, _, state in simulate(scene, 5 * FPS):  # 5 s
+            pass
+        speed = np.linalg.norm(state.body_qd.numpy()[:, :3], axis=1)
+        # At rest: almost no kinetic energy left (a pin lying on its side may roll on: XPBD has no rolling friction).
+        assert (masses * speed ** 2).sum() < 0.01 * (masses * start ** 2).sum(), f"{scenario}: still moving {speed}"
+        assert (speed < 0.01).mean() >= 0.8, f"{scenario}: objects not at rest {speed}"
+
+
+def test_pins_and_cubes_topple_in_most_scenes():
+    from warpgs.data.simulate import sample_scene, simulate
+
+    toppled = {"bowling": 0, "cube_stacks": 0}
+    seeds = range(10, 16)
+    for scenario in toppled:
+        for seed in seeds:
+            scene = sample_scene(scenario, seed)
+            first = None
+            for frame, _, state in simulate(scene, 25):
+                first = state.body_q.numpy().copy() if first is None else first
+            last = state.body_q.numpy()
+            if scenario == "bowling":
+                up = np.array([2 * (q[0] * q[2] + q[3] * q[1]) for q in last[1:, 3:]]), \
+                    np.array([1 - 2 * (q[0] ** 2 + q[1] ** 2) for q in last[1:, 3:]])
+                toppled[scenario] += bool((up[1] < np.cos(np.radians(45))).any())  # a pin's axis tilted past 45 deg
+            else:
+                edges = np.array([o.size[0] for o in scene.objects])
+                toppled[scenario] += bool(((first[:, 2] - last[:, 2]) > edges / 2).any())  # a cube fell
+    assert all(n >= 0.6 * len(seeds) for n in toppled.values()), toppled
+
+
+def _mesh_labels(scene, frame: int, supersample: int = 8) -> np.ndarray:
+    """(C, H, W) object labels of the gt/ meshes at their gt poses, each pixel labelled by what covers its centre.
+
+    Per object, its triangles are painted far to near with their depth (exact for the convex toy shapes);
+    each pixel then takes the nearest object. Rendered at ``supersample`` x and sampled at pixel centres.
+    """
+    import cv2
+    import trimesh
+
+    gt = scene.ground_truth()
+    cams, s = scene.cameras, supersample
+    objects = []
+    for m, path in enumerate(sorted((scene.path / "gt" / "meshes").glob("*.obj"))):
+        mesh = trimesh.load(path, force="mesh", process=False)
+        pose = gt["poses"][frame, m]
+        objects.append((mesh.vertices @ pose[:3, :3].T + pose[:3, 3])[mesh.faces])
+    K, w2c = cams.K.double().numpy(), cams.w2c.double().numpy()
+    out = np.zeros((len(cams), cams.height, cams.width), np.int64)
+    for c in range(len(cams)):
+        depth = np.full((len(objects), cams.height * s, cams.width * s), np.inf, np.float32)
+        for m, tris in enumerate(objects):
+            xc = tris @ w2c[c, :3, :3].T + w2c[c, :3, 3]
+            uv = xc[..., :2] / xc[..., 2:] * K[c, [0, 1], [0, 1]] + K[c, :2, 2]  # pixel centres at +0.5
+            points = np.round((uv * s - 0.5) * 16).astype(np.int32)  # cv2: centres at integers, 4 fractional bits
+            z = xc[..., 2].mean(1)
+            for i in np.argsort(-z):
+                cv2.fillPoly(depth[m], [points[i]], float(z[i]), shift=4)
+        nearest = depth.argmin(0) + 1
+        nearest[np.isinf(depth.min(0))] = 0
+        out[c] = nearest[s // 2::s, s // 2::s]
+    return out
+
+
+def _object_edges(labels: np.ndarray) -> np.ndarray:
+    """Pixels whose 3x3 neighbourhood holds two different objects: where one object occludes another, a
+    sub-pixel difference in silhouette moves pixels from one to the other."""
+    import cv2
+
+    objects = np.where(labels > 0, labels, 0).astype(np.float32)
+    high = cv2.dilate(objects, np.ones((3, 3), np.uint8))
+    low = -cv2.dilate(-np.where(labels > 0, objects, np.inf).astype(np.float32), np.ones((3, 3), np.uint8))
+    return (high > low) & np.isfinite(low)
+
+
+def _mask_ious(scene, frames, min_pixels=30):
+    """IoU of every seg mask of >= min_pixels with the projected mesh, over all views and ``frames``
+    (pixels on an edge between two objects do not count)."""
+    ious = []
+    for frame in frames:
+        seg, meshes = scene.labels(frame).numpy(), _mesh_labels(scene, frame)
+        for c in range(len(scene.cameras)):
+            keep = ~_object_edges(meshes[c])
+            for m in range(1, scene.num_objects + 1):
+                a, b = (seg[c] == m) & keep, (meshes[c] == m) & keep
+                if a.sum() >= min_pixels:
+                    ious.append((a & b).sum() / (a | b).sum())
+    return np.array(ious)
+
+
+@pytest.fixture(scope="module")
+def hires_root(tmp_path_factory):
+    """Short scenes at 320x240: at 160x120 a toy pin covers ~30 px, where one boundary pixel costs 3% IoU."""
+    root = tmp_path_factory.mktemp("hires")
+    for scenario in ("bowling", "cube_stacks"):
+        generate_dataset(root, scenario, "test", scenes=1, seed=3, width=320, height=240, num_frames=4,
+                         gaussians_per_object=50, progress=False)
+    return root
+
+
+@pytest.mark.parametrize("scenario", ["bowling", "cube_stacks"])
+def test_projected_meshes_match_the_seg_masks(hires_root, scenario):
+    scene = SceneDataset(hires_root, scenario, "test", future=1).scenes[0]
+    ious = _mask_ious(scene, range(scene.num_frames), min_pixels=50)
+    assert len(ious) >= 8 and ious.min() >= 0.9, ious
+
+
+def test_fixture_meshes_match_its_masks(fixture_scene):
+    """The independent fixture read with warpgs's camera and pose conventions: its meshes land on its masks."""
+    from warpgs.data import Scene
+
+    ious = _mask_ious(Scene(fixture_scene), [0, 11, 22])
+    assert len(ious) >= 30 and ious.mean() >= 0.9 and ious.min() >= 0.8, ious
+
+
+def test_release_layout_variant_loads_to_the_same_tensors(sim_root, tmp_path):
+    """The generator's scene and the same scene as the paper releases it (no depth/ or gt/, single-channel label
+    PNGs instead of colour-coded ones) give identical training samples."""
+    import shutil
+
+    import cv2
+
+    src = sim_root / "bowling" / "test" / "scene_00000"
+    dst = tmp_path / "bowling" / "test" / "scene_00000"
+    shutil.copytree(src, dst)
+    shutil.rmtree(dst / "depth")
+    shutil.rmtree(dst / "gt")
+    scene = SceneDataset(sim_root, "bowling", "test").scenes[0]
+    for c, files in enumerate(scene.seg_files):
+        for f, path in enumerate(files):
+            target = dst / "seg" / scene.cameras.names[c] / path.name
+            assert cv2.imwrite(str(target), scene.labels(f)[c].numpy().astype(np.uint8))
+    a, b = SceneDataset(sim_root, "bowling", "test"), SceneDataset(tmp_path, "bowling", "test")
+    assert len(a) == len(b)
+    assert b.scenes[0].depth(0) is None and b.scenes[0].ground_truth() is None
+    for i in (0, len(a) - 1):
+        sa, sb = a[i], b[i]
+        for field in ("positions", "quats", "images", "labels"):
+            assert torch.equal(getattr(sa, field), getattr(sb, field)), field
+        for field in ("means", "quats", "log_scales", "logit_opacities", "sh", "object_ids"):
+            assert torch.equal(getattr(sa.gaussians, field), getattr(sb.gaussians, field)), field
+        assert torch.equal(sa.cameras.K, sb.cameras.K) and torch.equal(sa.cameras.w2c, sb.cameras.w2c)

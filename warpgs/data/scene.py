@@ -77,6 +77,10 @@ class Sample:
     cameras: Cameras
 
 
+# gt/poses.npz key -> the name another generator (the vendored fixture's) gives it.
+_GT_ALIASES = {"kinds": "object_kinds", "extents": "sizes", "velocities": "lin_vel"}
+
+
 class Scene:
     """One scene folder; files are read when asked for."""
 
@@ -217,10 +221,25 @@ class Scene:
         return torch.from_numpy(np.stack(ims).astype(np.float32) / 1000.0)
 
     def ground_truth(self) -> dict | None:
-        """gt/poses.npz arrays and gt/sim_params.json for simulated scenes, else None."""
+        """gt/poses.npz arrays and gt/sim_params.json for simulated scenes, else None.
+
+        Keys: ``poses`` (F, M, 4, 4) world-from-object, ``kinds`` (M,) "ball" / "pin" / "cube",
+        ``extents`` (M, 3) full sizes [m], ``velocities`` (F, M, 3) [m/s] when present; other
+        generators' names for them (object_kinds, sizes, lin_vel) are accepted.
+        """
         if not (self.path / "gt" / "poses.npz").exists():
             return None
         gt = load_npz(self.path / "gt" / "poses.npz")
+        for name, alias in _GT_ALIASES.items():
+            if name not in gt and alias in gt:
+                gt[name] = gt[alias]
+        missing = [k for k in ("poses", "kinds", "extents") if k not in gt]
+        if missing:
+            raise ValueError(f"{self.path / 'gt' / 'poses.npz'}: missing keys {missing}")
+        poses = gt["poses"]
+        if not isinstance(poses, np.ndarray) or poses.shape != (self.num_frames, self.num_objects, 4, 4):
+            raise ValueError(f"{self.path / 'gt' / 'poses.npz'}: poses has shape {getattr(poses, 'shape', None)}, "
+                             f"expected ({self.num_frames}, {self.num_objects}, 4, 4)")
         params = self.path / "gt" / "sim_params.json"
         gt["sim_params"] = json.loads(params.read_text()) if params.exists() else {}
         return gt
