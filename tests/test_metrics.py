@@ -72,3 +72,25 @@ def test_reference_predictors():
     assert float(cvg[-1, 2, 2]) == pytest.approx(0.0, abs=1e-6)  # the falling object landed
     # object 0 rests on the table: its lowest point stays at z = 0.05 - 0 (nothing lower), sliding in x
     assert torch.allclose(cvg[-1, :2, 0], x0[:2, 0] + 30 * v[:2, 0], atol=1e-5)
+
+
+def test_summary_over_runs_is_mean_and_std(tmp_path):
+    import json
+
+    from warpgs.evaluate import summarize_runs
+
+    runs = []
+    for i, (cd, delta) in enumerate([(10.0, 40.0), (14.0, 50.0)]):
+        run = tmp_path / f"seed{i}"
+        run.mkdir()
+        rows = {"warpgs (trained)": {"PSNR": 20.0 + i, "SSIM": 0.5, "LPIPS": None, "CD": cd, "delta_avg": delta,
+                                     "outcome_accuracy": 0.5 + 0.25 * i},
+                "constant velocity": {"PSNR": 18.0, "SSIM": 0.4, "LPIPS": None, "CD": 20.0, "delta_avg": 30.0}}
+        (run / "eval.json").write_text(json.dumps({"bowling": rows}))
+        runs.append(run)
+    text = summarize_runs(runs)
+    # std is the sample standard deviation: |10 - 14| / sqrt(2)
+    assert "| warpgs (trained) | 20.50 ± 0.71 | 0.500 ± 0.000 | n/a | 12.00 ± 2.83 | 45.00 ± 7.07 |" in text
+    assert "| constant velocity | 18.00 ± 0.00 |" in text and "warpgs (trained) 62%" in text
+    with pytest.raises(ValueError, match="eval.json"):
+        summarize_runs([tmp_path / "missing"])

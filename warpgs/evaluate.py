@@ -1,4 +1,4 @@
-"""python -m warpgs.eval --run DIR: rollouts over every test scene and the paper's metrics.
+"""python -m warpgs.eval --run DIR [--run DIR2 ...]: rollouts over every test scene and the paper's metrics.
 
 Each test scene is rolled out from its first three frames over its whole
 sequence. Metrics (ARCHITECTURE.md): PSNR / SSIM on every predicted frame and
@@ -10,7 +10,9 @@ predictors in one markdown table. For simulated scenes (gt/ present) it adds
 object-level physical metrics: per-object position and rotation error over
 time and the fraction of pins / cubes whose fallen-or-standing outcome is
 right. The run folder gets eval.md, eval.json, videos/<scenario>/<scene>.mp4
-(ground truth above prediction, one column per view) and plots/.
+(ground truth above prediction, one column per view) and plots/. Several --run
+folders (e.g. the same config trained with different seeds) are also summarised
+as mean +- std over the runs.
 """
 
 from __future__ import annotations
@@ -32,7 +34,7 @@ from .metrics import chamfer_cm, delta_avg, delta_counts, psnr, ssim
 from .model import DynamicsModel, rollout
 from .render import render
 
-__all__ = ["evaluate_predictor", "evaluate_run", "markdown_table"]
+__all__ = ["evaluate_predictor", "evaluate_run", "markdown_table", "summarize_runs"]
 
 
 def _object_outcomes(scene, gt: dict, g, pred_x, x0) -> dict:
@@ -213,13 +215,53 @@ def evaluate_run(run_dir: Path, data_root: Path | None = None, progress: bool = 
     return report
 
 
+SUMMARY_KEYS = ("PSNR", "SSIM", "LPIPS", "CD", "delta_avg", "outcome_accuracy")
+
+
+def summarize_runs(run_dirs: list[Path]) -> str:
+    """Mean +- std over runs (e.g. seeds) of every metric in their eval.json, as one table per scenario."""
+    results = []
+    for run in run_dirs:
+        path = Path(run) / "eval.json"
+        if not path.is_file():
+            raise ValueError(f"run: {path} does not exist (evaluate the run first)")
+        results.append(json.loads(path.read_text()))
+    text = [f"# {len(results)} runs: {', '.join(str(r) for r in run_dirs)}", ""]
+    for scenario in results[0]:
+        rows: dict[str, dict] = {}
+        for res in results:
+            for name, metrics in res.get(scenario, {}).items():
+                row = rows.setdefault(name, {})
+                for key in SUMMARY_KEYS:
+                    if metrics.get(key) is not None:
+                        row.setdefault(key, []).append(metrics[key])
+        text += [f"## {scenario} (mean ± std over {len(results)} runs)", "", markdown_table(rows), ""]
+        accuracy = {n: m["outcome_accuracy"] for n, m in rows.items() if m.get("outcome_accuracy")}
+        if accuracy:
+            text += ["Fallen-or-standing outcome predicted right: " + ", ".join(
+                f"{n} {100 * float(torch.tensor(a).mean()):.0f}%" for n, a in accuracy.items()), ""]
+    return "\n".join(text)
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--run", type=Path, required=True, help="a run folder written by python -m warpgs.train")
+    p.add_argument("--run", type=Path, action="append", required=True,
+                   help="a run folder written by python -m warpgs.train; repeat for mean +- std over runs (seeds)")
     p.add_argument("--data", type=Path, default=None, help="dataset root (default: the run's)")
     p.add_argument("--device", default="auto", help="auto (CUDA if available), cpu or cuda[:N]")
+    p.add_argument("--out", type=Path, default=None, help="also write the (summary) report to this markdown file")
+    p.add_argument("--reuse", action="store_true", help="use a run's existing eval.json instead of evaluating again")
     a = p.parse_args(argv)
-    print(evaluate_run(a.run, a.data, device=resolve_device(a.device)))
+    device = resolve_device(a.device)
+    reports = []
+    for run in a.run:
+        if not (a.reuse and (run / "eval.json").is_file()):
+            reports.append(evaluate_run(run, a.data, device=device))
+    report = summarize_runs(a.run) if len(a.run) > 1 else (reports[0] if reports else (a.run[0] / "eval.md").read_text())
+    print(report)
+    if a.out is not None:
+        with atomic_write(a.out) as tmp:
+            tmp.write_text(report + "\n")
 
 
 if __name__ == "__main__":
