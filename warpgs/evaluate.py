@@ -183,8 +183,9 @@ def markdown_table(rows: dict[str, dict]) -> str:
 
 
 def evaluate_run(run_dir: Path, data_root: Path | None = None, progress: bool = True,
-                 device: str | torch.device = "cpu") -> str:
-    """Evaluate the run's final model and the reference predictors on every test split; writes eval.md / eval.json."""
+                 device: str | torch.device = "cpu", videos: bool = True) -> str:
+    """Evaluate the run's final model and the reference predictors on every test split; writes eval.md / eval.json
+    (and, with ``videos``, an mp4 per test scene)."""
     run_dir = Path(run_dir)
     config = json.loads((run_dir / "config.json").read_text())
     root = Path(data_root or config["data"])
@@ -192,9 +193,9 @@ def evaluate_run(run_dir: Path, data_root: Path | None = None, progress: bool = 
     results, text = {}, []
     for scenario in config["scenarios"]:
         ds = SceneDataset(root, scenario, "test", future=1, id_mode=config["id_mode"])
-        videos = run_dir / "videos" / scenario
+        video_dir = run_dir / "videos" / scenario if videos else None
         rows = {"warpgs (trained)": evaluate_predictor(lambda x, q, i, s: rollout(model, x, q, i, s), ds, progress,
-                                                       video_dir=videos, device=device)}
+                                                       video_dir=video_dir, device=device)}
         for name, fn in REFERENCE_PREDICTORS.items():
             rows[name] = evaluate_predictor(fn, ds, device=device)
         results[scenario] = rows

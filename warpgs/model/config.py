@@ -13,6 +13,9 @@ class ModelConfig:
     """Dynamics-model configuration (defaults: the paper's main model, ARCHITECTURE.md).
 
     Attributes:
+        architecture: "warpgs" (the paper's object-centric U-Net on the dense Gaussians) or
+            "gs_dynamics" (the GS-Dynamics* baseline, warpgs.baselines.gs_dynamics; its settings in
+            ``gs_dynamics``, a dict of GSDynamicsConfig fields).
         parameterisation: "velocity" (x_{t+1} = x_t + v) or "acceleration" (x_{t+1} = x_t + v_t + a).
         object_centric: Object / Relational PointConv split by object IDs; False = one conv
             over all neighbours, every Gaussian one object (the ablation), which also
@@ -31,6 +34,7 @@ class ModelConfig:
         height_scale: [m] heights z are divided by this.
     """
 
+    architecture: str = "warpgs"
     parameterisation: str = "velocity"
     object_centric: bool = True
     pose_fitting: bool = True
@@ -42,9 +46,12 @@ class ModelConfig:
     radii: tuple[float, float, float] = (0.03, 0.06, 0.15)
     velocity_scale: float = 0.01
     height_scale: float = 0.1
+    gs_dynamics: dict = field(default_factory=dict)  # GSDynamicsConfig fields (architecture="gs_dynamics")
     extra: dict = field(default_factory=dict)  # free-form notes kept with checkpoints
 
     def __post_init__(self) -> None:
+        if self.architecture not in ("warpgs", "gs_dynamics"):
+            raise ValueError(f"architecture: expected 'warpgs' or 'gs_dynamics', got {self.architecture!r}")
         if self.parameterisation not in ("velocity", "acceleration"):
             raise ValueError(f"parameterisation: expected 'velocity' or 'acceleration', got {self.parameterisation!r}")
         for name in ("k", "c_mid", "kernel_hidden"):

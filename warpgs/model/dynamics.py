@@ -55,6 +55,12 @@ class DynamicsModel(nn.Module):
     def __init__(self, config: ModelConfig | None = None):
         super().__init__()
         self.config = ModelConfig() if config is None else config
+        if self.config.architecture == "gs_dynamics":
+            from ..baselines.gs_dynamics import GSDynamicsConfig, GSDynamicsNet
+
+            self.rotation_head = False  # rotations come from each object's rigid fit
+            self.net = GSDynamicsNet(GSDynamicsConfig(**self.config.gs_dynamics))
+            return
         # Rotation from a per-Gaussian 6D head wherever it is not given by pose fitting.
         self.rotation_head = not self.config.pose_fitting
         self.net = UNet(self.config, 3 + (6 if self.rotation_head else 0))
@@ -84,15 +90,14 @@ class DynamicsModel(nn.Module):
         ids = membership(object_ids, n, cfg.object_centric).to(positions.dtype)
         if ids.shape[0] != n:
             raise ValueError(f"object_ids: expected {n} rows, got {ids.shape[0]}")
-        x_prev2, x_prev, x_t = positions
-        v_prev, v_t = x_prev - x_prev2, x_t - x_prev
-        features = torch.cat([v_prev / cfg.velocity_scale, v_t / cfg.velocity_scale,
-                              x_prev[:, 2:] / cfg.height_scale, x_t[:, 2:] / cfg.height_scale], dim=1)
-        hierarchy = build_hierarchy(x_t, ids, offsets, cfg)
-        out = self.net(features, hierarchy)
-        motion = out[:, :3] * cfg.velocity_scale
-        predicted = x_t + motion if cfg.parameterisation == "velocity" else x_t + v_t + motion
         q_t = quats / quats.norm(dim=1, keepdim=True)
+        if cfg.architecture == "gs_dynamics":
+            next_x, delta = self.net(positions, ids, offsets, self._features, self._predict)
+            return next_x, quat_multiply(matrix_to_quat(delta), q_t)
+        x_t, v_t = positions[2], positions[2] - positions[1]
+        hierarchy = build_hierarchy(x_t, ids, offsets, cfg)
+        out = self.net(self._features(positions), hierarchy)
+        predicted = self._predict(x_t, v_t, out[:, :3])
         if cfg.pose_fitting:
             next_x, delta = self._fit_objects(x_t, predicted, ids, offsets)
         else:
@@ -100,6 +105,18 @@ class DynamicsModel(nn.Module):
             identity = torch.tensor([1.0, 0, 0, 0, 1.0, 0], device=out.device, dtype=out.dtype)
             delta = rotation_6d_to_matrix(out[:, 3:] + identity)
         return next_x, quat_multiply(matrix_to_quat(delta), q_t)
+
+    def _features(self, positions: torch.Tensor) -> torch.Tensor:
+        """Per-point inputs [v_{t-1}, v_t, z_{t-1}, z_t] (normalised) from (3, P, 3) positions."""
+        cfg = self.config
+        x_prev2, x_prev, x_t = positions
+        return torch.cat([(x_prev - x_prev2) / cfg.velocity_scale, (x_t - x_prev) / cfg.velocity_scale,
+                          x_prev[:, 2:] / cfg.height_scale, x_t[:, 2:] / cfg.height_scale], dim=1)
+
+    def _predict(self, x_t: torch.Tensor, v_t: torch.Tensor, output: torch.Tensor) -> torch.Tensor:
+        """Predicted positions from the network's normalised output (the parameterisation's decoder)."""
+        motion = output * self.config.velocity_scale
+        return x_t + motion if self.config.parameterisation == "velocity" else x_t + v_t + motion
 
     @staticmethod
     def _fit_objects(x_t, predicted, ids, offsets):

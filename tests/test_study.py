@@ -1,0 +1,37 @@
+"""The study runner: rows x seeds trained and evaluated once, t-test bolding, the report."""
+
+import json
+
+import numpy as np
+
+from warpgs.study import _welch_worse, run_study, study_report
+from test_train import tiny_root  # noqa: F401  (the module-scoped dataset fixture)
+
+
+def test_welch_test_marks_only_clear_differences():
+    best = np.array([10.0, 10.2, 9.9])
+    assert _welch_worse(best, np.array([6.0, 6.3, 5.8]), higher_is_better=True)
+    assert not _welch_worse(best, np.array([14.0, 14.3, 13.8]), higher_is_better=True)
+    assert not _welch_worse(best, np.array([10.1, 9.8, 10.3]), higher_is_better=True)
+    assert _welch_worse(np.array([1.0, 1.1, 0.9]), np.array([3.0, 3.2, 2.9]), higher_is_better=False)
+    assert not _welch_worse(best, np.array([5.0]), higher_is_better=True)  # one sample: no test
+
+
+def test_study_trains_each_row_and_seed_once_and_reports(tiny_root, tmp_path):  # noqa: F811
+    base = dict(batch_size=2, epochs=1, samples_per_scene=2, hard_example_mining=False, evaluate=False,
+                device="cpu", model={"widths": [8, 16, 16], "k": 8})
+    rows = {"both losses": {}, "GS-Dynamics*": {"model": {"architecture": "gs_dynamics"},
+                                                "bowling": {"model": {"gs_dynamics": {"grid_size": 0.04}}}}}
+    runs = tmp_path / "runs"
+    results = run_study(rows, base, ["bowling"], [0, 1], runs, data=str(tiny_root), progress=False)
+    assert set(results["bowling"]) == set(rows) and all(len(v) == 2 for v in results["bowling"].values())
+    config = json.loads((runs / "bowling" / "gs_dynamics" / "seed1" / "config.json").read_text())
+    assert config["model"]["architecture"] == "gs_dynamics" and config["model"]["gs_dynamics"]["grid_size"] == 0.04
+    assert config["seed"] == 1 and config["scenarios"] == ["bowling"]
+    stamp = (runs / "bowling" / "both_losses" / "seed0" / "eval.json").stat().st_mtime_ns
+    again = run_study(rows, base, ["bowling"], [0, 1], runs, data=str(tiny_root), progress=False)
+    assert (runs / "bowling" / "both_losses" / "seed0" / "eval.json").stat().st_mtime_ns == stamp  # skipped
+    assert again == results
+    report = study_report(results, tmp_path / "out", "tiny study")
+    assert "| both losses |" in report and "| GS-Dynamics* |" in report and "| constant velocity |" in report
+    assert "**" in report and (tmp_path / "out" / "bowling_cd_delta.png").stat().st_size > 0

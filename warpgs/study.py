@@ -1,0 +1,208 @@
+"""python -m warpgs.study: the paper's ablation table and the GS-Dynamics* comparison, over seeds.
+
+Every row of the study is a set of TrainConfig overrides on a common base; each
+(scenario, row, seed) is trained into its own run folder and evaluated on that
+scenario's test split. Finished runs (eval.json present) are skipped and
+interrupted ones resume from their checkpoint, so the study itself can be killed
+and restarted. The report (markdown + plots) gives mean +- std over seeds per
+metric; a cell is bold where its row is the best or not significantly worse than
+the best (one-sided unpaired Welch t-test, p < 0.05, over seeds), as the paper marks
+its tables. Reference predictors (constant velocity, stay still, ...) are in every
+table.
+
+    python -m warpgs.study                                  # CPU-sized: the default data, 3 seeds
+    python -m warpgs.study --scale paper --data /data/gs_physics --runs runs/study-paper --out docs/study-paper
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+
+from .atomic import atomic_write
+from .evaluate import evaluate_run
+from .train import PRESETS, TrainConfig, train
+
+__all__ = ["ABLATION_ROWS", "SCALES", "run_study", "study_report"]
+
+# The paper's ablation table, top to bottom (Pos. loss, Rend. loss, O-centric, Disc. ID, P. fit, HEM),
+# then GS-Dynamics*. Per-scenario overrides: {"scenario": {...}}.
+ABLATION_ROWS: dict[str, dict] = {
+    "not object-centric": {"model": {"object_centric": False}},
+    "no pose fitting": {"model": {"pose_fitting": False}},
+    "soft IDs": {"id_mode": "soft"},
+    "no position loss": {"lambda_pos": 0.0},
+    "no rendering loss": {"lambda_rend": 0.0},
+    "warpgs (uniform sampling)": {},
+    "warpgs (HEM)": {"hard_example_mining": True},
+    "GS-Dynamics*": {"model": {"architecture": "gs_dynamics"},
+                     "bowling": {"model": {"gs_dynamics": {"grid_size": 0.04, "radius": 0.08}}},
+                     "cube_stacks": {"model": {"gs_dynamics": {"grid_size": 0.02, "radius": 0.05}}}},
+}
+
+# Common bases: every row starts from one of these (uniform sampling; rows switch HEM on).
+SCALES = {
+    "cpu": {**PRESETS["quick"], "epochs": 3, "samples_per_scene": 3, "hard_example_mining": False, "evaluate": False},
+    "paper": {**PRESETS["paper"], "hard_example_mining": False, "evaluate": False},
+}
+
+METRICS = (("PSNR", True), ("SSIM", True), ("CD", False), ("delta_avg", True), ("outcome_accuracy", True))
+
+
+def _merge(base: dict, over: dict) -> dict:
+    out = dict(base)
+    for key, value in over.items():
+        out[key] = _merge(out.get(key, {}), value) if isinstance(value, dict) and key == "model" else value
+    return out
+
+
+def _row_config(base: dict, row: dict, scenario: str, seed: int, data: str | None) -> TrainConfig:
+    over = {k: v for k, v in row.items() if k not in ("bowling", "cube_stacks")}
+    values = _merge(_merge(base, over), row.get(scenario, {}))
+    if "model" in values and "gs_dynamics" in values["model"]:
+        values["model"] = {**values["model"], "gs_dynamics": dict(values["model"]["gs_dynamics"])}
+    return TrainConfig(**{**values, "scenarios": (scenario,), "seed": seed, "data": data})
+
+
+def run_study(rows: dict[str, dict], base: dict, scenarios: list[str], seeds: list[int], runs: Path,
+              data: str | None = None, progress: bool = True) -> dict:
+    """Train and evaluate every (scenario, row, seed) not finished yet; returns {scenario: {row: [eval, ...]}}."""
+    results: dict = {}
+    total = len(scenarios) * len(rows) * len(seeds)
+    done = 0
+    for scenario in scenarios:
+        for name, row in rows.items():
+            for seed in seeds:
+                done += 1
+                run = runs / scenario / _slug(name) / f"seed{seed}"
+                if not (run / "eval.json").is_file():
+                    cfg = _row_config(base, row, scenario, seed, data)
+                    if progress:
+                        print(f"[{done}/{total}] {scenario} / {name} / seed {seed} -> {run}", flush=True)
+                    train(cfg, run, resume=(run / "config.json").is_file(), progress=progress)
+                    evaluate_run(run, progress=False, device=cfg.device if cfg.device != "auto" else "cpu",
+                                 videos=False)
+                evaluation = json.loads((run / "eval.json").read_text())[scenario]
+                results.setdefault(scenario, {}).setdefault(name, []).append(evaluation)
+    return results
+
+
+def _slug(name: str) -> str:
+    return "".join(c if c.isalnum() else "_" for c in name.lower()).strip("_")
+
+
+def _welch_worse(best: np.ndarray, other: np.ndarray, higher_is_better: bool) -> bool:
+    """Is ``other`` significantly worse than ``best`` (one-sided Welch t-test, p < 0.05)?"""
+    from scipy import stats
+
+    if len(best) < 2 or len(other) < 2:
+        return False
+    alternative = "greater" if higher_is_better else "less"
+    with np.errstate(all="ignore"):
+        p = stats.ttest_ind(best, other, equal_var=False, alternative=alternative).pvalue
+    return bool(np.isfinite(p) and p < 0.05)
+
+
+def study_report(results: dict, out: Path, title: str) -> str:
+    """Markdown tables (mean +- std over seeds, bold: best or not significantly worse) and plots under ``out``."""
+    lines = [f"# {title}", ""]
+    for scenario, rows in results.items():
+        table: dict[str, dict[str, np.ndarray]] = {}
+        trained = "warpgs (trained)"  # each run's own model in its eval.json
+        for name, evals in rows.items():
+            table[name] = {k: np.array([e[trained][k] for e in evals if e[trained].get(k) is not None])
+                           for k, _ in METRICS}
+        first = next(iter(rows.values()))[0]
+        for ref in (n for n in first if n != trained):
+            table[ref] = {k: np.array([first[ref][k]]) if first[ref].get(k) is not None else np.array([])
+                          for k, _ in METRICS}
+        seeds = max(len(v) for v in rows.values())
+        lines += [f"## {scenario} (mean ± std over {seeds} seeds; reference predictors are deterministic)", "",
+                  "| Method | PSNR ↑ | SSIM ↑ | CD [cm] ↓ | δ_avg [%] ↑ | outcome accuracy [%] ↑ |",
+                  "|---|---|---|---|---|---|"]
+        bold = {}
+        for key, higher in METRICS:
+            filled = {n: v[key] for n, v in table.items() if len(v[key])}
+            if not filled:
+                continue
+            best = (max if higher else min)(filled, key=lambda n: filled[n].mean())
+            for n, values in filled.items():
+                bold[(n, key)] = n == best or not _welch_worse(filled[best], values, higher)
+        for name, values in table.items():
+            cells = []
+            for key, _ in METRICS:
+                v = values[key] * (100 if key == "outcome_accuracy" else 1)
+                if not len(v):
+                    cells.append("n/a")
+                    continue
+                digits = 3 if key == "SSIM" else 2
+                text = f"{v.mean():.{digits}f} ± {v.std(ddof=1) if len(v) > 1 else 0.0:.{digits}f}"
+                cells.append(f"**{text}**" if bold.get((name, key)) else text)
+            lines.append(f"| {name} | " + " | ".join(cells) + " |")
+        lines.append("")
+        _bar_plot(out / f"{scenario}_cd_delta.png", table, scenario)
+        lines += [f"![{scenario}]({scenario}_cd_delta.png)", ""]
+    lines.append("LPIPS: n/a (its backbone weights are not available offline).")
+    return "\n".join(lines)
+
+
+def _bar_plot(path: Path, table: dict, scenario: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(table)
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for ax, (key, label) in zip(axes, [("CD", "CD [cm] ↓"), ("delta_avg", "δ_avg [%] ↑")]):
+        means = [table[n][key].mean() if len(table[n][key]) else 0 for n in names]
+        stds = [table[n][key].std(ddof=1) if len(table[n][key]) > 1 else 0 for n in names]
+        ax.barh(range(len(names)), means, xerr=stds, color="tab:blue")
+        ax.set_yticks(range(len(names)), names, fontsize=7)
+        ax.invert_yaxis()
+        ax.set_xlabel(label)
+    fig.suptitle(scenario)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_write(path) as tmp:
+        fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(prog="python -m warpgs.study", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--scale", choices=sorted(SCALES), default="cpu", help="training base of every row")
+    p.add_argument("--rows", type=Path, default=None, help="JSON {name: TrainConfig overrides}; default: the paper's")
+    p.add_argument("--data", default=None, help="dataset root (default: the embedded default dataset)")
+    p.add_argument("--scenarios", nargs="+", default=["bowling", "cube_stacks"])
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a base TrainConfig field")
+    p.add_argument("--runs", type=Path, default=Path("runs") / "study", help="one run folder per (scenario, row, seed)")
+    p.add_argument("--out", type=Path, default=Path("docs") / "study", help="report folder (README.md + plots)")
+    a = p.parse_args(argv)
+    rows = ABLATION_ROWS if a.rows is None else json.loads(a.rows.read_text())
+    base = dict(SCALES[a.scale])
+    for pair in a.set:
+        key, _, value = pair.partition("=")
+        if key not in {f.name for f in dataclasses.fields(TrainConfig)}:
+            p.error(f"--set: unknown TrainConfig field {key!r}")
+        try:
+            base[key] = json.loads(value)
+        except json.JSONDecodeError:
+            base[key] = value
+    results = run_study(rows, base, a.scenarios, a.seeds, a.runs, a.data)
+    report = study_report(results, a.out, f"warpgs study ({a.scale} scale, seeds {a.seeds})")
+    report += "\n\nBase configuration of every row:\n\n```json\n" + json.dumps(base, indent=1) + "\n```\n"
+    a.out.mkdir(parents=True, exist_ok=True)
+    with atomic_write(a.out / "README.md") as tmp:
+        tmp.write_text(report)
+    print(report)
+
+
+if __name__ == "__main__":
+    main()
