@@ -105,9 +105,6 @@ def test_one_hot_soft_ids_equal_hard_ids(model):
 def test_gradients_reach_every_parameter(cfg):
     torch.manual_seed(0)
     model = wg.DynamicsModel(cfg)
-    last = model.net.head[-1]
-    assert not last.weight.any() and not last.bias.any()  # starts as the reference predictor
-    torch.nn.init.normal_(last.weight, std=0.1)  # as after a first optimiser step: every layer then learns
     positions, quats, ids = touching_objects(seed=4)
     soft = torch.softmax(4 * torch.nn.functional.one_hot(ids, 3).float() + torch.rand(len(ids), 3), 1)
     x, q = model(positions, quats, soft)

@@ -47,7 +47,7 @@ def test_resume_after_interruption_matches_an_uninterrupted_run(tiny_root, tmp_p
 
 
 def test_training_reduces_the_loss_and_evaluates(tiny_root, tmp_path):
-    cfg = tiny_config(tiny_root, evaluate=True, epochs=4, samples_per_scene=8, hard_example_mining=False, lr=1e-2,
+    cfg = tiny_config(tiny_root, evaluate=True, epochs=4, samples_per_scene=8, hard_example_mining=False, lr=3e-3,
                       rotation_augmentation=False)
     torch.manual_seed(cfg.seed)
     initial = wg.DynamicsModel(wg.ModelConfig(**cfg.model))  # the run starts from these weights

@@ -183,9 +183,9 @@ def markdown_table(rows: dict[str, dict]) -> str:
 
 
 def evaluate_run(run_dir: Path, data_root: Path | None = None, progress: bool = True,
-                 device: str | torch.device = "cpu", videos: bool = True) -> str:
-    """Evaluate the run's final model and the reference predictors on every test split; writes eval.md / eval.json
-    (and, with ``videos``, an mp4 per test scene)."""
+                 device: str | torch.device = "cpu", videos: bool = True, references: bool = True) -> str:
+    """Evaluate the run's final model (and, with ``references``, the reference predictors) on every test split;
+    writes eval.md / eval.json (and, with ``videos``, an mp4 per test scene)."""
     run_dir = Path(run_dir)
     config = json.loads((run_dir / "config.json").read_text())
     root = Path(data_root or config["data"])
@@ -196,7 +196,7 @@ def evaluate_run(run_dir: Path, data_root: Path | None = None, progress: bool = 
         video_dir = run_dir / "videos" / scenario if videos else None
         rows = {"warpgs (trained)": evaluate_predictor(lambda x, q, i, s: rollout(model, x, q, i, s), ds, progress,
                                                        video_dir=video_dir, device=device)}
-        for name, fn in REFERENCE_PREDICTORS.items():
+        for name, fn in REFERENCE_PREDICTORS.items() if references else ():
             rows[name] = evaluate_predictor(fn, ds, device=device)
         results[scenario] = rows
         for key, label in [("psnr_per_frame", "PSNR [dB]"), ("position_error_cm_per_frame", "object position error [cm]"),

@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from .atomic import atomic_write
+from .distributed import resolve_device
 from .evaluate import evaluate_run
 from .train import PRESETS, TrainConfig, train
 
@@ -46,7 +47,7 @@ ABLATION_ROWS: dict[str, dict] = {
 
 # Common bases: every row starts from one of these (uniform sampling; rows switch HEM on).
 SCALES = {
-    "cpu": {**PRESETS["quick"], "epochs": 3, "samples_per_scene": 3, "hard_example_mining": False, "evaluate": False},
+    "cpu": {**PRESETS["quick"], "epochs": 2, "samples_per_scene": 2, "hard_example_mining": False, "evaluate": False},
     "paper": {**PRESETS["paper"], "hard_example_mining": False, "evaluate": False},
 }
 
@@ -84,8 +85,9 @@ def run_study(rows: dict[str, dict], base: dict, scenarios: list[str], seeds: li
                     if progress:
                         print(f"[{done}/{total}] {scenario} / {name} / seed {seed} -> {run}", flush=True)
                     train(cfg, run, resume=(run / "config.json").is_file(), progress=progress)
-                    evaluate_run(run, progress=False, device=cfg.device if cfg.device != "auto" else "cpu",
-                                 videos=False)
+                    # The reference predictors are deterministic: evaluated once per scenario (first run).
+                    evaluate_run(run, progress=False, device=resolve_device(cfg.device), videos=False,
+                                 references=not results.get(scenario))
                 evaluation = json.loads((run / "eval.json").read_text())[scenario]
                 results.setdefault(scenario, {}).setdefault(name, []).append(evaluation)
     return results
@@ -116,7 +118,7 @@ def study_report(results: dict, out: Path, title: str) -> str:
         for name, evals in rows.items():
             table[name] = {k: np.array([e[trained][k] for e in evals if e[trained].get(k) is not None])
                            for k, _ in METRICS}
-        first = next(iter(rows.values()))[0]
+        first = next(iter(rows.values()))[0]  # the scenario's first run also holds the reference predictors
         for ref in (n for n in first if n != trained):
             table[ref] = {k: np.array([first[ref][k]]) if first[ref].get(k) is not None else np.array([])
                           for k, _ in METRICS}

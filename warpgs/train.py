@@ -70,9 +70,8 @@ class TrainConfig:
 
 
 PRESETS = {
-    # quick: CPU-sized; the network predicts the change from constant velocity (it starts as that predictor).
     "quick": dict(batch_size=4, epochs=5, samples_per_scene=4, hard_example_mining=False,
-                  rotation_augmentation=True, model={"parameterisation": "acceleration"}),
+                  rotation_augmentation=True),
     "paper": dict(batch_size=12, epochs=50, samples_per_scene=10, hard_example_mining=True,
                   rotation_augmentation=False),
 }

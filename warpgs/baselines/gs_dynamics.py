@@ -66,8 +66,6 @@ class GSDynamicsNet(nn.Module):
         self.update = nn.ModuleList(_mlp(2 * h, h, h) for _ in range(config.steps))
         self.root = nn.ModuleList(_mlp(h, h, h) for _ in range(config.steps))
         self.decoder = _mlp(h, h, 3)
-        nn.init.zeros_(self.decoder[-1].weight)  # start as the reference predictor, as the warpgs network does
-        nn.init.zeros_(self.decoder[-1].bias)
 
     def forward(self, positions: torch.Tensor, membership: torch.Tensor, offsets: torch.Tensor, features_of,
                 predict_from) -> tuple[torch.Tensor, torch.Tensor]:

@@ -36,10 +36,6 @@ class UNet(nn.Module):
                                                 config.object_centric, residual=(q == s and prev == out)))
             prev = out
         self.head = nn.Sequential(nn.Linear(c0, c0), nn.GELU(), nn.Linear(c0, out_dim))
-        # A zero last layer: an untrained model predicts no motion (velocity parameterisation) or
-        # constant velocity (acceleration), and training starts from that reference predictor.
-        nn.init.zeros_(self.head[-1].weight)
-        nn.init.zeros_(self.head[-1].bias)
 
     def forward(self, features: torch.Tensor, hierarchy: Hierarchy) -> torch.Tensor:
         nb = hierarchy.neighbours
