@@ -1,0 +1,6 @@
+"""The browser rollout viewer: python -m warpgs.view RUN_DIR."""
+
+from .frames import decode_rollout, encode_rollout
+from .server import RunData, make_server
+
+__all__ = ["RunData", "decode_rollout", "encode_rollout", "make_server"]
