@@ -254,3 +254,12 @@ def test_writes_are_atomic(tmp_path, monkeypatch):
         random_gaussians(9, seed=3).save(target)
     assert target.read_bytes() == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["g.npz"]
+
+
+def test_pack_soft_ids_of_different_object_counts_pads_with_zero_membership():
+    a, b = random_gaussians(10, object_ids="soft", seed=1), random_gaussians(8, seed=2)
+    b = b.replace(object_ids=torch.softmax(torch.randn(8, 5), 1))
+    packed = wg.Gaussians.pack([a, b])
+    assert packed.object_ids.shape == (18, 5)
+    assert torch.equal(packed.object_ids[:10, :3], a.object_ids) and not packed.object_ids[:10, 3:].any()
+    torch.testing.assert_close(packed.object_ids.sum(1), torch.ones(18))

@@ -271,13 +271,16 @@ class Gaussians:
             kind0 = None if scenes[0].object_ids is None else scenes[0].object_ids.ndim
             if kind != kind0:
                 raise ValueError(f"scenes[{i}]: object_ids kind differs from scenes[0] (all hard, all soft or all none)")
-            if kind == 2 and g.object_ids.shape[1] != scenes[0].object_ids.shape[1]:
-                raise ValueError(f"scenes[{i}]: soft ids have {g.object_ids.shape[1]} objects, scenes[0] has "
-                                 f"{scenes[0].object_ids.shape[1]}")
         counts = torch.tensor([len(g) for g in scenes], dtype=torch.int64)
         offsets = torch.cat([torch.zeros(1, dtype=torch.int64), counts.cumsum(0)]).to(scenes[0].device)
         fields = {name: torch.cat([getattr(g, name) for g in scenes]) for name in cls._FLOAT_FIELDS}
-        ids = None if scenes[0].object_ids is None else torch.cat([g.object_ids for g in scenes])
+        ids = None
+        if kind0 == 1:
+            ids = torch.cat([g.object_ids for g in scenes])
+        elif kind0 == 2:
+            # Scenes with fewer objects get zero membership in the others' extra object columns.
+            m = max(g.object_ids.shape[1] for g in scenes)
+            ids = torch.cat([torch.nn.functional.pad(g.object_ids, (0, m - g.object_ids.shape[1])) for g in scenes])
         return cls(**fields, object_ids=ids, offsets=offsets)
 
     # -- files --------------------------------------------------------------------
