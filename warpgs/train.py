@@ -70,8 +70,10 @@ class TrainConfig:
 
 
 PRESETS = {
+    # quick: CPU-sized. With positions in metres the Huber term is ~1e-4 of the rendering term at
+    # lambda_pos=1; 100 makes the two comparable (measured: it then beats constant velocity on CD and delta_avg).
     "quick": dict(batch_size=4, epochs=5, samples_per_scene=4, hard_example_mining=False,
-                  rotation_augmentation=True),
+                  rotation_augmentation=True, lambda_pos=100.0),
     "paper": dict(batch_size=12, epochs=50, samples_per_scene=10, hard_example_mining=True,
                   rotation_augmentation=False),
 }
