@@ -14,7 +14,11 @@ def test_welch_test_marks_only_clear_differences():
     assert not _welch_worse(best, np.array([14.0, 14.3, 13.8]), higher_is_better=True)
     assert not _welch_worse(best, np.array([10.1, 9.8, 10.3]), higher_is_better=True)
     assert _welch_worse(np.array([1.0, 1.1, 0.9]), np.array([3.0, 3.2, 2.9]), higher_is_better=False)
-    assert not _welch_worse(best, np.array([5.0]), higher_is_better=True)  # one sample: no test
+    # A deterministic row (one value) is a constant: one-sample tests, either way round.
+    assert _welch_worse(best, np.array([5.0]), higher_is_better=True)
+    assert not _welch_worse(best, np.array([10.05]), higher_is_better=True)
+    assert _welch_worse(np.array([20.0]), best, higher_is_better=True)
+    assert _welch_worse(np.array([2.0]), np.array([3.0]), higher_is_better=True)
 
 
 def test_study_trains_each_row_and_seed_once_and_reports(tiny_root, tmp_path):  # noqa: F811

@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -98,14 +99,25 @@ def _slug(name: str) -> str:
 
 
 def _welch_worse(best: np.ndarray, other: np.ndarray, higher_is_better: bool) -> bool:
-    """Is ``other`` significantly worse than ``best`` (one-sided Welch t-test, p < 0.05)?"""
+    """Is ``other`` significantly worse than ``best`` (one-sided test, p < 0.05)?
+
+    Welch's unpaired t-test over seeds; a deterministic row (one value, e.g. a reference predictor)
+    is a constant, tested against the other row's seeds with a one-sample t-test; two constants
+    differ whenever their values do.
+    """
     from scipy import stats
 
-    if len(best) < 2 or len(other) < 2:
-        return False
-    alternative = "greater" if higher_is_better else "less"
-    with np.errstate(all="ignore"):
-        p = stats.ttest_ind(best, other, equal_var=False, alternative=alternative).pvalue
+    better = "greater" if higher_is_better else "less"
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # nearly identical seeds: scipy warns, p is still usable
+        if len(best) >= 2 and len(other) >= 2:
+            p = stats.ttest_ind(best, other, equal_var=False, alternative=better).pvalue
+        elif len(best) >= 2 and len(other) == 1:
+            p = stats.ttest_1samp(best, other[0], alternative=better).pvalue
+        elif len(best) == 1 and len(other) >= 2:
+            p = stats.ttest_1samp(other, best[0], alternative="less" if higher_is_better else "greater").pvalue
+        else:
+            return bool(best[0] != other[0])
     return bool(np.isfinite(p) and p < 0.05)
 
 
