@@ -94,3 +94,21 @@ def test_summary_over_runs_is_mean_and_std(tmp_path):
     assert "| constant velocity | 18.00 ± 0.00 |" in text and "warpgs (trained) 62%" in text
     with pytest.raises(ValueError, match="eval.json"):
         summarize_runs([tmp_path / "missing"])
+
+
+def test_eval_cli_summarises_several_runs(tmp_path, capsys):
+    import json
+
+    from warpgs.evaluate import main
+
+    runs = []
+    for i in range(2):
+        run = tmp_path / f"seed{i}"
+        run.mkdir()
+        (run / "eval.json").write_text(json.dumps({"cube_stacks": {"warpgs (trained)": {
+            "PSNR": 20.0, "SSIM": 0.5, "LPIPS": None, "CD": 10.0 + 2 * i, "delta_avg": 40.0}}}))
+        runs += ["--run", str(run)]
+    main(runs + ["--reuse", "--out", str(tmp_path / "summary.md")])
+    printed = capsys.readouterr().out
+    assert "mean ± std over 2 runs" in printed and "11.00 ± 1.41" in printed
+    assert (tmp_path / "summary.md").read_text().strip() == printed.strip()
