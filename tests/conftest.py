@@ -32,6 +32,20 @@ def fixture_scene() -> Path:
     return FIXTURE_SCENE
 
 
+def make_fixture_run(run: Path, evaluation: dict | None = None) -> Path:
+    """A run folder over the fixture scene: a small untrained model, config.json and, if given, eval.json."""
+    import json
+
+    import warpgs as wg
+
+    torch.manual_seed(0)
+    wg.DynamicsModel(wg.ModelConfig(widths=[8, 16, 16], k=8)).save(run / "model.pt")
+    (run / "config.json").write_text(json.dumps({"data": str(FIXTURE_ROOT), "scenarios": ["bowling"], "id_mode": "vote"}))
+    if evaluation is not None:
+        (run / "eval.json").write_text(json.dumps(evaluation))
+    return run
+
+
 def random_gaussians(n: int = 50, sh_degree: int = 3, seed: int = 0, dtype=torch.float32, object_ids=None,
                      device="cpu"):
     """A random, valid scene of ``n`` Gaussians."""

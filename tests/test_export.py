@@ -1,13 +1,12 @@
 """USD and .ply export of rollouts: every time code read back with pxr, the CLI, bad input."""
 
-import json
 import subprocess
 import sys
 
 import numpy as np
 import pytest
 import torch
-from conftest import DEVICES, FIXTURE_ROOT, random_gaussians
+from conftest import DEVICES, make_fixture_run, random_gaussians
 
 import warpgs as wg
 from warpgs.model.rotations import quat_multiply
@@ -160,8 +159,7 @@ def test_bad_input(tmp_path):
 def test_export_cli(tmp_path):
     run = tmp_path / "run"
     run.mkdir()
-    wg.DynamicsModel(wg.ModelConfig()).save(run / "model.pt")
-    (run / "config.json").write_text(json.dumps({"data": str(FIXTURE_ROOT), "scenarios": ["bowling"], "id_mode": "vote"}))
+    make_fixture_run(run)
     out = tmp_path / "rollout.usda"
     cmd = [sys.executable, "-m", "warpgs.export", "--run", str(run), "--scene", "scene_00000", "--out", str(out),
            "--steps", "2", "--ply-dir", str(tmp_path / "ply")]

@@ -1,5 +1,6 @@
 """The browser viewer: binary frame format, the 127.0.0.1 server and its API, the bundled front end."""
 
+import contextlib
 import json
 import shutil
 import subprocess
@@ -11,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from conftest import FIXTURE_ROOT
+from conftest import FIXTURE_ROOT, make_fixture_run
 
 import warpgs as wg
 from warpgs.view import RunData, decode_rollout, encode_rollout, make_server
@@ -43,20 +44,24 @@ def test_frame_format_round_trip():
         decode_rollout(b"XXXX" + encode_rollout(r)[4:])
 
 
+@contextlib.contextmanager
+def serving(run):
+    """The viewer's server for ``run`` on a free loopback port, in a background thread."""
+    server = make_server(RunData(run), port=0)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    try:
+        yield server
+    finally:
+        server.shutdown()
+        server.server_close()
+
+
 @pytest.fixture(scope="module")
 def served(tmp_path_factory):
-    run = tmp_path_factory.mktemp("run")
-    torch.manual_seed(0)
-    wg.DynamicsModel(wg.ModelConfig(widths=[8, 16, 16], k=8)).save(run / "model.pt")
-    (run / "config.json").write_text(json.dumps({"data": str(FIXTURE_ROOT), "scenarios": ["bowling"],
-                                                 "id_mode": "vote"}))
-    (run / "eval.json").write_text(json.dumps({"bowling": {"warpgs (trained)": {"psnr_per_frame": [[20.0] * 20]}}}))
-    server = make_server(RunData(run), port=0)
-    thread = threading.Thread(target=server.serve_forever, daemon=True)
-    thread.start()
-    yield server
-    server.shutdown()
-    server.server_close()
+    run = make_fixture_run(tmp_path_factory.mktemp("run"),
+                           {"bowling": {"warpgs (trained)": {"psnr_per_frame": [[20.0] * 20]}}})
+    with serving(run) as server:
+        yield server
 
 
 def _get(server, path):

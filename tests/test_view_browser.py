@@ -1,19 +1,16 @@
 """The viewer in a real browser: headless Chromium (installed by .ci/run) draws the splats where the objects are
 and scrubbing changes the picture."""
 
-import json
 import shutil
-import threading
 import time
 
 import cv2
 import numpy as np
 import pytest
-import torch
-from conftest import FIXTURE_ROOT
+from conftest import FIXTURE_ROOT, make_fixture_run
+from test_view import serving
 
 import warpgs as wg
-from warpgs.view import RunData, make_server
 
 selenium = pytest.importorskip("selenium")
 CHROMIUM, DRIVER = shutil.which("chromium"), shutil.which("chromedriver")
@@ -42,24 +39,16 @@ def browser_page(tmp_path_factory):
     from selenium import webdriver
     from selenium.webdriver.chrome.service import Service
 
-    run = tmp_path_factory.mktemp("run")
-    torch.manual_seed(0)
-    wg.DynamicsModel(wg.ModelConfig(widths=[8, 16, 16], k=8)).save(run / "model.pt")
-    (run / "config.json").write_text(json.dumps({"data": str(FIXTURE_ROOT), "scenarios": ["bowling"],
-                                                 "id_mode": "vote"}))
-    server = make_server(RunData(run), port=0)
-    threading.Thread(target=server.serve_forever, daemon=True).start()
     options = webdriver.ChromeOptions()
     options.binary_location = CHROMIUM
     for arg in ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage", "--use-angle=swiftshader",
                 "--enable-unsafe-swiftshader", "--window-size=1500,900"):
         options.add_argument(arg)
-    driver = webdriver.Chrome(service=Service(DRIVER), options=options)
-    driver.get(f"http://127.0.0.1:{server.server_address[1]}/")
-    yield driver
-    driver.quit()
-    server.shutdown()
-    server.server_close()
+    with serving(make_fixture_run(tmp_path_factory.mktemp("run"))) as server:
+        driver = webdriver.Chrome(service=Service(DRIVER), options=options)
+        driver.get(f"http://127.0.0.1:{server.server_address[1]}/")
+        yield driver
+        driver.quit()
 
 
 def _canvas(driver) -> np.ndarray:

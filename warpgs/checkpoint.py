@@ -20,7 +20,7 @@ import torch
 
 from .atomic import atomic_write
 
-__all__ = ["config_hash", "save_checkpoint", "load_checkpoint"]
+__all__ = ["config_hash", "digest", "save_checkpoint", "load_checkpoint"]
 
 
 def config_hash(config: dict) -> str:
@@ -51,10 +51,15 @@ def _update(h, value) -> None:
         h.update(repr(value).encode())
 
 
-def _checksum(state: dict) -> str:
+def digest(value) -> str:
+    """SHA-256 of a nested value (dicts, lists, tensors, arrays, scalars), by content."""
     h = hashlib.sha256()
-    _update(h, {k: v for k, v in state.items() if k != "checksum"})
+    _update(h, value)
     return h.hexdigest()
+
+
+def _checksum(state: dict) -> str:
+    return digest({k: v for k, v in state.items() if k != "checksum"})
 
 
 def save_checkpoint(path: str | os.PathLike, state: dict, config_digest: str) -> None:

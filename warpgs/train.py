@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import hashlib
 import json
 import math
 import random
@@ -33,7 +32,7 @@ from tqdm import tqdm
 
 from .atomic import atomic_write
 from .cameras import Cameras
-from .checkpoint import config_hash, load_checkpoint, save_checkpoint
+from .checkpoint import config_hash, digest, load_checkpoint, save_checkpoint
 from .data import Sample, SceneDataset, default_dataset_root
 from .distributed import World, init_world
 from .gaussians import Gaussians
@@ -167,14 +166,6 @@ def _epoch_plan(ds: SceneDataset, weights: list[np.ndarray], cfg: TrainConfig, r
     return plan
 
 
-def _parameter_digest(model: torch.nn.Module) -> str:
-    h = hashlib.sha256()
-    for name, p in model.state_dict().items():
-        h.update(name.encode())
-        h.update(p.detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy().tobytes())
-    return h.hexdigest()
-
-
 def _finite_gradients(model: torch.nn.Module) -> bool:
     grads = [p.grad for p in model.parameters() if p.grad is not None]
     return bool(torch.stack([torch.isfinite(g).all() for g in grads]).all()) if grads else True
@@ -207,12 +198,12 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, stop_after_step
         run_dir.mkdir(parents=True, exist_ok=True)
         world.barrier()
     resolved = {**dataclasses.asdict(cfg), "data": str(root)}
-    digest = config_hash(_resumable_config(resolved))
+    resumable = _resumable_config(resolved)
+    config_digest = config_hash(resumable)
     ckpt_path = run_dir / "checkpoint.pt"
     if resume and (run_dir / "config.json").exists():
         saved = _resumable_config(json.loads((run_dir / "config.json").read_text()))
-        differing = sorted(k for k in set(saved) | set(_resumable_config(resolved))
-                           if saved.get(k) != _resumable_config(resolved).get(k))
+        differing = sorted(k for k in set(saved) | set(resumable) if saved.get(k) != resumable.get(k))
         if differing:
             raise ValueError(f"--resume: {run_dir / 'config.json'} differs from this run's configuration in {differing}")
     if main_rank:
@@ -234,7 +225,7 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, stop_after_step
     weights = [[np.ones(len(sc.gs_frames) - cfg.future + 1) for sc in ds.scenes] for ds in datasets]
     start_epoch, step, bad_in_a_row, skipped = 0, 0, 0, 0
     if resume and ckpt_path.exists():
-        ckpt = load_checkpoint(ckpt_path, digest)
+        ckpt = load_checkpoint(ckpt_path, config_digest)
         model.load_state_dict(ckpt["model"])
         opt.load_state_dict(ckpt["optimizer"])
         sched.load_state_dict(ckpt["scheduler"])
@@ -304,7 +295,7 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, stop_after_step
         sched.step()
         if cfg.hard_example_mining:
             weights = _score_windows(model, datasets, cfg, world)
-        digests = world.gather(_parameter_digest(model))
+        digests = world.gather(digest(model.state_dict()))
         if len(set(digests)) != 1:
             raise RuntimeError(f"ranks hold different parameters after epoch {epoch + 1}: {digests}")
         write_log({"epoch": epoch, "step": step, "event": "epoch_end", "rank_parameter_digests": digests,
@@ -314,7 +305,7 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, stop_after_step
                                         "scheduler": sched.state_dict(),
                                         "weights": [[w.tolist() for w in per_ds] for per_ds in weights],
                                         "epoch": epoch + 1, "step": step, "skipped_steps": skipped,
-                                        "rng": _rng_state()}, digest)
+                                        "rng": _rng_state()}, config_digest)
     if board is not None:
         board.close()
     if main_rank:

@@ -12,9 +12,15 @@ from ..checks import check_tensor
 from ..gaussians import Gaussians
 from ..model import DynamicsModel, rollout
 
-__all__ = ["Rollout"]
+__all__ = ["Rollout", "usd_name"]
 
 _FLOATS = (torch.float32, torch.float64)
+
+
+def usd_name(text: str) -> str:
+    """``text`` as a valid USD prim name: other characters become '_', a leading digit gets a '_' before it."""
+    out = "".join(c if c.isalnum() or c == "_" else "_" for c in text)
+    return out if out and (out[0].isalpha() or out[0] == "_") else f"_{out}"
 
 
 @dataclass
@@ -105,6 +111,5 @@ class Rollout:
         x, q = scene.moved(g, 0, range(3))
         with torch.no_grad():
             pred_x, pred_q = rollout(model.eval(), x, q[2], g.object_ids, steps)
-        name = "".join(c if c.isalnum() else "_" for c in scene.name)
-        name = name if name[0].isalpha() else f"scene_{name}"
-        return cls(g, torch.cat([x, pred_x]), torch.cat([q, pred_q]), scene.cameras, name, input_frames=3)
+        return cls(g, torch.cat([x, pred_x]), torch.cat([q, pred_q]), scene.cameras, usd_name(scene.name),
+                   input_frames=3)

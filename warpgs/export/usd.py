@@ -35,7 +35,7 @@ from ..atomic import atomic_write
 from ..bridge import wxyz_to_xyzw, xyzw_to_wxyz
 from ..cameras import Cameras
 from ..gaussians import SH_C0, Gaussians, sh_coeffs_for_degree
-from .rollout import Rollout
+from .rollout import Rollout, usd_name
 
 __all__ = ["export_usd", "read_usd"]
 
@@ -68,7 +68,7 @@ def _write_cameras(stage, root: str, cameras: Cameras) -> None:
     names = cameras.names
     for c in range(len(cameras)):
         fx, fy, cx, cy = K[c, 0, 0], K[c, 1, 1], K[c, 0, 2], K[c, 1, 2]
-        cam = UsdGeom.Camera.Define(stage, f"{root}/cameras/{_prim_name(names[c])}")
+        cam = UsdGeom.Camera.Define(stage, f"{root}/cameras/{usd_name(names[c])}")
         cam.CreateFocalLengthAttr(float(fx * PIXEL_PITCH_MM))
         cam.CreateHorizontalApertureAttr(float(cameras.width * PIXEL_PITCH_MM))
         cam.CreateVerticalApertureAttr(float(cameras.height * PIXEL_PITCH_MM * fx / fy))
@@ -108,11 +108,6 @@ def _read_cameras(stage, root) -> Cameras | None:
         raise ValueError(f"{root.GetPath()}: cameras of different image sizes {sorted(sizes)}")
     (w, h), = sizes
     return Cameras(torch.tensor(np.array(Ks)), torch.tensor(np.array(w2cs)), w, h, names=names)
-
-
-def _prim_name(name: str) -> str:
-    out = "".join(c if c.isalnum() or c == "_" else "_" for c in name)
-    return out if out and (out[0].isalpha() or out[0] == "_") else f"_{out}"
 
 
 def _dc_colours(g: Gaussians) -> np.ndarray:
