@@ -8,60 +8,94 @@ search sphere; the kernels keep only those within ``radius``.
 
 import warp as wp
 
-__all__ = ["knn_kernel", "radius_count_kernel", "radius_fill_kernel"]
+__all__ = ["cell_order_kernel", "knn_kernel", "radius_count_kernel", "radius_fill_kernel"]
+
+
+@wp.kernel(enable_backward=False)
+def cell_order_kernel(grid: wp.uint64, order: wp.array(dtype=wp.int64)):
+    """order[t] = the index of the t-th point in the grid's cell order."""
+    t = wp.tid()
+    order[t] = wp.int64(wp.hash_grid_point_id(grid, t))
 
 
 @wp.kernel(enable_backward=False)
 def knn_kernel(
     grid: wp.uint64,
     points: wp.array(dtype=wp.vec3),
+    order: wp.array(dtype=wp.int64),
     queries: wp.array(dtype=wp.vec3),
     query_groups: wp.array(dtype=wp.int32),
     radius: float,
+    num_stages: int,
     k: int,
     queries_are_points: int,
     out_idx: wp.array2d(dtype=wp.int64),
     out_d2: wp.array2d(dtype=float),
 ):
-    """Row q of ``out_idx``/``out_d2``: the k nearest points within ``radius``, by (distance, index); -1 / inf padded.
+    """The k nearest points within ``radius``, by (distance, index); -1 / inf padded.
 
-    When the queries are the grid's own points, thread t takes the t-th point in
-    cell order, so neighbouring threads read neighbouring cells (memory coherence).
+    ``points`` lie in the grid's cell order and ``order`` maps them back to the caller's
+    indices, so the candidates of neighbouring threads are neighbouring memory. When the
+    queries are those points, thread t takes the t-th of them and fills row ``order[t]``.
+
+    The search grows through ``num_stages`` radii radius / 2^(num_stages-1), ..., radius and
+    stops at the first that holds >= k points: those k are then the nearest within
+    ``radius`` too (every point outside lies farther), so the result is exact while dense
+    regions scan only a small ball. A stage is skipped when the count found so far could
+    not reach k even growing with the volume (x8 per doubling).
     """
-    q = wp.tid()
+    t = wp.tid()
+    row = t
     if queries_are_points != 0:
-        q = wp.hash_grid_point_id(grid, q)
-    p = queries[q]
-    r2 = radius * radius
-    for j in range(k):
-        out_idx[q, j] = wp.int64(-1)
-        out_d2[q, j] = wp.inf
-    count = int(0)
-    query = wp.hash_grid_query(grid, p, radius, query_groups[q])
-    index = int(0)
-    while wp.hash_grid_query_next(query, index):
-        d2 = wp.length_sq(points[index] - p)
-        if d2 <= r2:
-            cand = wp.int64(index)
-            last_d = out_d2[q, k - 1]
-            last_i = out_idx[q, k - 1]
-            # The list is full and this candidate is not closer than its last entry.
-            if count == k and (d2 > last_d or (d2 == last_d and cand > last_i)):
-                continue
-            # Insertion into the sorted row: shift larger entries one place right.
-            j = wp.min(count, k - 1)
-            while j > 0:
-                pd = out_d2[q, j - 1]
-                pi = out_idx[q, j - 1]
-                if pd > d2 or (pd == d2 and pi > cand):
-                    out_d2[q, j] = pd
-                    out_idx[q, j] = pi
-                    j -= 1
-                else:
-                    break
-            out_d2[q, j] = d2
-            out_idx[q, j] = cand
-            count = wp.min(count + 1, k)
+        row = int(order[t])
+    p = queries[t]
+    group = query_groups[t]
+    rho = radius
+    for s in range(num_stages - 1):
+        rho *= 0.5
+    stage = int(0)
+    while stage < num_stages:
+        last = stage == num_stages - 1
+        if last:
+            rho = radius
+        r2 = rho * rho
+        for j in range(k):
+            out_idx[row, j] = wp.int64(-1)
+            out_d2[row, j] = wp.inf
+        count = int(0)
+        inside = int(0)
+        query = wp.hash_grid_query(grid, p, rho, group)
+        index = int(0)
+        while wp.hash_grid_query_next(query, index):
+            d2 = wp.length_sq(points[index] - p)
+            if d2 <= r2:
+                inside += 1
+                cand = order[index]
+                # The list is full and this candidate is not closer than its last entry.
+                if count == k and (d2 > out_d2[row, k - 1] or (d2 == out_d2[row, k - 1] and cand > out_idx[row, k - 1])):
+                    continue
+                # Insertion into the sorted row: shift larger entries one place right.
+                j = wp.min(count, k - 1)
+                while j > 0:
+                    pd = out_d2[row, j - 1]
+                    pi = out_idx[row, j - 1]
+                    if pd > d2 or (pd == d2 and pi > cand):
+                        out_d2[row, j] = pd
+                        out_idx[row, j] = pi
+                        j -= 1
+                    else:
+                        break
+                out_d2[row, j] = d2
+                out_idx[row, j] = cand
+                count = wp.min(count + 1, k)
+        if inside >= k or last:
+            break
+        stage += 1
+        rho *= 2.0
+        while stage < num_stages - 1 and inside * 8 < k:
+            stage += 1
+            rho *= 2.0
+            inside *= 8
 
 
 @wp.kernel(enable_backward=False)

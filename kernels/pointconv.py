@@ -15,11 +15,7 @@ from typing import Any
 
 import warp as wp
 
-__all__ = ["MAX_CMID", "aggregate_forward_kernel", "aggregate_backward_x_kernel", "aggregate_backward_wm_kernel"]
-
-
-MAX_CMID = 8  # kernel-MLP width limit: one thread keeps all Cmid sums in registers
-_sums_t = wp.types.vector(length=MAX_CMID, dtype=wp.float64)
+__all__ = ["aggregate_forward_kernel", "aggregate_backward_x_kernel", "aggregate_backward_wm_kernel"]
 
 
 @wp.kernel(enable_backward=False)
@@ -32,27 +28,28 @@ def aggregate_forward_kernel(
     out: wp.array2d(dtype=Any),
     denom: wp.array(dtype=Any),
 ):
-    """One thread per (n, c) computes all Cmid outputs, reading each neighbour's idx, m and x once.
+    """One thread per output (n, c*Cmid + j): a scalar float64 sum over the K neighbours.
 
-    Sums run in float64; thread (n, 0) also stores max(sum_k m[n,k], eps) for the backward.
+    Neighbouring threads share n (and c), so idx, m, w and x rows are read once per
+    warp from cache and the stores are coalesced; the accumulator stays in a
+    register. Thread (n, 0) also stores max(sum_k m[n,k], eps) for the backward.
     """
-    n, c = wp.tid()
+    n, o = wp.tid()
     num_k = idx.shape[1]
     cmid = w.shape[2]
-    sums = _sums_t()
+    c = o / cmid
+    j = o - c * cmid
+    acc = wp.float64(0.0)
     s = wp.float64(0.0)
     for kk in range(num_k):
         i = idx[n, kk]
         if i >= wp.int64(0):
             mk = wp.float64(m[n, kk])
             s += mk
-            xm = mk * wp.float64(x[i, c])
-            for j in range(cmid):
-                sums[j] += xm * wp.float64(w[n, kk, j])
+            acc += mk * wp.float64(x[i, c]) * wp.float64(w[n, kk, j])
     d = wp.max(s, wp.float64(eps))
-    for j in range(cmid):
-        out[n, c * cmid + j] = type(out[0, 0])(sums[j] / d)
-    if c == 0:
+    out[n, o] = type(out[0, 0])(acc / d)
+    if o == 0:
         denom[n] = type(denom[0])(d)
 
 

@@ -20,7 +20,7 @@ from typing import Any
 
 import warp as wp
 
-__all__ = ["rigid_moments_kernel", "rigid_covariance_kernel", "rigid_solve_kernel",
+__all__ = ["ROWS_PER_THREAD", "rigid_moments_kernel", "rigid_covariance_kernel", "rigid_solve_kernel",
            "rigid_backward_segment_kernel", "rigid_backward_point_kernel"]
 
 DEGENERATE_RATIO = 1.0e-6  # s_1 / s_0 below this: points (nearly) collinear, rotation undefined
@@ -29,6 +29,9 @@ DEGENERATE_RATIO = 1.0e-6  # s_1 / s_0 below this: points (nearly) collinear, ro
 @wp.func
 def _row3(a: wp.array2d(dtype=Any), i: int):
     return wp.vec3d(wp.float64(a[i, 0]), wp.float64(a[i, 1]), wp.float64(a[i, 2]))
+
+
+ROWS_PER_THREAD = 32  # moments and covariance: rows one thread sums before its atomic adds
 
 
 @wp.kernel(enable_backward=False)
@@ -42,15 +45,46 @@ def rigid_moments_kernel(
     dst_sum: wp.array(dtype=wp.vec3d),
     count: wp.array(dtype=wp.int32),
 ):
-    """Per-segment sums of w, w src, w dst and the number of points with w > 0."""
-    i = wp.tid()
-    s = int(segment[i])
-    wi = wp.float64(weights[i])
-    wp.atomic_add(wsum, s, wi)
-    wp.atomic_add(src_sum, s, wi * _row3(src, i))
-    wp.atomic_add(dst_sum, s, wi * _row3(dst, i))
-    if wi > wp.float64(0.0):
-        wp.atomic_add(count, s, 1)
+    """Per-segment sums of w, w src, w dst and the number of points with w > 0.
+
+    Thread t sums rows [t, t+1) * ROWS_PER_THREAD and adds its partial sums atomically
+    whenever the segment changes: a few segments (objects) receive one atomic per run of
+    rows instead of one per row, which would serialise on their totals.
+    """
+    t = wp.tid()
+    n = segment.shape[0]
+    begin = t * ROWS_PER_THREAD
+    end = wp.min(begin + ROWS_PER_THREAD, n)
+    current = int(-1)
+    w_acc = wp.float64(0.0)
+    s_acc = wp.vec3d()
+    d_acc = wp.vec3d()
+    c_acc = int(0)
+    for i in range(begin, end):
+        s = int(segment[i])
+        if s != current:
+            if current >= 0:
+                wp.atomic_add(wsum, current, w_acc)
+                wp.atomic_add(src_sum, current, s_acc)
+                wp.atomic_add(dst_sum, current, d_acc)
+                wp.atomic_add(count, current, c_acc)
+            current = s
+            w_acc = wp.float64(0.0)
+            s_acc = wp.vec3d()
+            d_acc = wp.vec3d()
+            c_acc = int(0)
+        wi = wp.float64(weights[i])
+        if wi != wp.float64(0.0):
+            w_acc += wi
+            s_acc += wi * _row3(src, i)
+            d_acc += wi * _row3(dst, i)
+            if wi > wp.float64(0.0):
+                c_acc += 1
+    if current >= 0:
+        wp.atomic_add(wsum, current, w_acc)
+        wp.atomic_add(src_sum, current, s_acc)
+        wp.atomic_add(dst_sum, current, d_acc)
+        wp.atomic_add(count, current, c_acc)
 
 
 @wp.kernel(enable_backward=False)
@@ -64,15 +98,31 @@ def rigid_covariance_kernel(
     dst_sum: wp.array(dtype=wp.vec3d),
     cov: wp.array(dtype=wp.mat33d),
 ):
-    """H[s] += w_i (src_i - cs)(dst_i - cd)^T, centred first for accuracy."""
-    i = wp.tid()
-    s = int(segment[i])
-    W = wsum[s]
-    if W <= wp.float64(0.0):
-        return
-    cs = src_sum[s] / W
-    cd = dst_sum[s] / W
-    wp.atomic_add(cov, s, wp.float64(weights[i]) * wp.outer(_row3(src, i) - cs, _row3(dst, i) - cd))
+    """H[s] += w_i (src_i - cs)(dst_i - cd)^T, centred first for accuracy; rows summed per thread as above."""
+    t = wp.tid()
+    n = segment.shape[0]
+    begin = t * ROWS_PER_THREAD
+    end = wp.min(begin + ROWS_PER_THREAD, n)
+    current = int(-1)
+    cs = wp.vec3d()
+    cd = wp.vec3d()
+    acc = wp.mat33d()
+    for i in range(begin, end):
+        s = int(segment[i])
+        if s != current:
+            if current >= 0:
+                wp.atomic_add(cov, current, acc)
+            current = s
+            acc = wp.mat33d()
+            W = wsum[s]
+            if W > wp.float64(0.0):
+                cs = src_sum[s] / W
+                cd = dst_sum[s] / W
+        wi = wp.float64(weights[i])
+        if wi != wp.float64(0.0):
+            acc += wi * wp.outer(_row3(src, i) - cs, _row3(dst, i) - cd)
+    if current >= 0:
+        wp.atomic_add(cov, current, acc)
 
 
 @wp.kernel(enable_backward=False)

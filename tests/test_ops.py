@@ -132,14 +132,14 @@ def _aggregate_inputs(device, dtype=torch.float64, n=60, p=80, k=7, cin=5, cmid=
 
 
 @pytest.mark.parametrize("device", DEVICES)
-@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_masked_aggregate_matches_reference(device, dtype):
-    x, w, idx, m = _aggregate_inputs(device, dtype)
+@pytest.mark.parametrize("dtype,cmid", [(torch.float32, 4), (torch.float64, 4), (torch.float32, 13)])
+def test_masked_aggregate_matches_reference(device, dtype, cmid):
+    x, w, idx, m = _aggregate_inputs(device, dtype, cmid=cmid)
     xs = [t.clone().requires_grad_() for t in (x, w, m)]
     rs = [t.clone().requires_grad_() for t in (x, w, m)]
     out = ops.masked_pointconv_aggregate(xs[0], xs[1], idx, xs[2])
     rout = ref.masked_pointconv_aggregate(rs[0], rs[1], idx, rs[2])
-    assert out.shape == (60, 20)
+    assert out.shape == (60, 5 * cmid)
     rel = 1e-4 if dtype == torch.float32 else 1e-10
     assert (out - rout).abs().max() <= rel * (1 + rout.abs().max())
     assert bool((out[:3] == 0).all())
@@ -253,8 +253,6 @@ def test_fit_rigid_fallbacks():
                                             torch.rand(2, 2)), TypeError, "idx: expected dtype"),
     (lambda: ops.masked_pointconv_aggregate(torch.full((4, 3), float("nan")), torch.rand(2, 2, 4), torch.zeros(2, 2).long(),
                                             torch.rand(2, 2)), ValueError, "x: contains NaN"),
-    (lambda: ops.masked_pointconv_aggregate(torch.rand(4, 3), torch.rand(2, 2, 9), torch.zeros(2, 2).long(),
-                                            torch.rand(2, 2)), ValueError, "at most 8"),
     (lambda: ops.fit_rigid(torch.rand(5, 3), torch.rand(4, 3), torch.zeros(5).long(), 1), ValueError, "dst: expected shape"),
     (lambda: ops.fit_rigid(torch.rand(5, 3), torch.rand(5, 3), torch.zeros(5).long(), 0), ValueError, "num_segments"),
     (lambda: ops.fit_rigid(torch.rand(5, 3), torch.rand(5, 3), torch.full((5,), 2), 2), ValueError, "segment_ids: values"),

@@ -2,10 +2,37 @@
 
 from __future__ import annotations
 
+import contextlib
+import threading
+from collections.abc import Iterator
+
 import numpy as np
 import torch
 
-__all__ = ["as_tensor", "check_tensor", "check_offsets"]
+__all__ = ["as_tensor", "check_tensor", "check_offsets", "trusted_values", "values_trusted"]
+
+_state = threading.local()
+
+
+@contextlib.contextmanager
+def trusted_values() -> Iterator[None]:
+    """Skip the checks that read tensor values (NaN / Inf scans, index ranges, offsets) inside.
+
+    Each such check copies a result to the host, which waits for the device. The dynamics
+    model validates its own inputs once and runs its internal ops (on tensors it built)
+    inside this. Shapes, dtypes and devices are still checked.
+    """
+    previous = values_trusted()
+    _state.trusted = True
+    try:
+        yield
+    finally:
+        _state.trusted = previous
+
+
+def values_trusted() -> bool:
+    """True inside :func:`trusted_values` (on this thread)."""
+    return getattr(_state, "trusted", False)
 
 
 def as_tensor(name: str, value) -> torch.Tensor:
@@ -30,7 +57,7 @@ def check_tensor(name: str, value, shape: tuple, dtypes: tuple = (torch.float32,
         raise ValueError(f"{name}: expected shape {want}, got {tuple(t.shape)}")
     if device is not None and t.device != torch.device(device):
         raise ValueError(f"{name}: on device {t.device}, expected {device}")
-    if finite and t.is_floating_point() and not bool(torch.isfinite(t).all()):
+    if finite and t.is_floating_point() and not values_trusted() and not bool(torch.isfinite(t).all()):
         raise ValueError(f"{name}: contains NaN or Inf")
     return t
 
@@ -42,6 +69,8 @@ def check_offsets(name: str, offsets, n: int, device=None) -> torch.Tensor:
         raise ValueError(f"{name}: expected int64 of shape (B+1,) with B >= 1, got {off.dtype} {tuple(off.shape)}")
     if device is not None and off.device != torch.device(device):
         raise ValueError(f"{name}: on device {off.device}, expected {device}")
+    if values_trusted():
+        return off
     off_cpu = off.cpu()
     if int(off_cpu[0]) != 0 or int(off_cpu[-1]) != n or bool((off_cpu[1:] < off_cpu[:-1]).any()):
         raise ValueError(f"{name}: must start at 0, end at N={n} and never decrease, got {off_cpu.tolist()}")

@@ -44,7 +44,7 @@ def scene_index(offsets: torch.Tensor | None, n: int, device=None) -> torch.Tens
     """Scene of every packed row, (n,) int64, from (B+1,) ``offsets`` (all 0 without offsets)."""
     if offsets is None:
         return torch.zeros(n, dtype=torch.int64, device=device)
-    return torch.repeat_interleave(torch.arange(len(offsets) - 1, device=offsets.device), offsets.diff())
+    return torch.repeat_interleave(torch.arange(len(offsets) - 1, device=offsets.device), offsets.diff(), output_size=n)
 
 
 def sh_degree_for_coeffs(num_coeffs: int) -> int:

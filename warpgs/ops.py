@@ -19,7 +19,7 @@ import torch
 import warp as wp
 
 from .bridge import to_warp, torch_stream
-from .checks import check_offsets, check_tensor
+from .checks import check_offsets, check_tensor, values_trusted
 from .gaussians import scene_index
 from .kernels import neighbors, pointconv, umeyama, voxel
 
@@ -71,10 +71,17 @@ def _prepare_search(points, radius, offsets, queries, query_offsets):
     return pts, qs, groups, qgroups
 
 
-def _built_grid(pts, groups, radius, wd):
+def _built_grid(pts, groups, cell_size, wd):
     grid = _hash_grid(wd)
-    grid.build(to_warp(pts, wp.vec3, "points"), float(radius), groups=to_warp(groups, wp.int32, "groups"))
+    grid.build(to_warp(pts, wp.vec3, "points"), float(cell_size), groups=to_warp(groups, wp.int32, "groups"))
     return grid
+
+
+# knn's grid cells are radius / KNN_CELL_DIVISOR wide and its search grows through KNN_STAGES radii
+# (see neighbors.knn_kernel): dense neighbourhoods, where the radius holds far more than k points,
+# then scan a small ball instead of the 27 radius-sized cells around each query.
+KNN_CELL_DIVISOR = 2
+KNN_STAGES = 3
 
 
 def knn(points, k: int, radius: float, offsets=None, queries=None, query_offsets=None):
@@ -99,11 +106,20 @@ def knn(points, k: int, radius: float, offsets=None, queries=None, query_offsets
     pts, qs, groups, qgroups = _prepare_search(points, radius, offsets, queries, query_offsets)
     idx = torch.empty(len(qs), k, dtype=torch.int64, device=pts.device)
     d2 = torch.empty(len(qs), k, dtype=torch.float32, device=pts.device)
+    cell = radius / KNN_CELL_DIVISOR
     with torch_stream(pts.device) as wd:
-        grid = _built_grid(pts, groups, radius, wd)
+        # Points in cell order (a second build on the sorted copy) make the candidate reads coherent.
+        grid = _built_grid(pts, groups, cell, wd)
+        order = torch.empty(len(pts), dtype=torch.int64, device=pts.device)
+        wp.launch(neighbors.cell_order_kernel, dim=len(pts), inputs=[grid.id], outputs=[to_warp(order)], device=wd)
+        sorted_pts, sorted_groups = pts[order].contiguous(), groups[order].contiguous()
+        grid = _built_grid(sorted_pts, sorted_groups, cell, wd)
+        self_query = queries is None
+        if self_query:
+            qs, qgroups = sorted_pts, sorted_groups
         wp.launch(neighbors.knn_kernel, dim=len(qs),
-                  inputs=[grid.id, to_warp(pts, wp.vec3), to_warp(qs, wp.vec3), to_warp(qgroups, wp.int32),
-                          float(radius), k, int(queries is None)],
+                  inputs=[grid.id, to_warp(sorted_pts, wp.vec3), to_warp(order), to_warp(qs, wp.vec3),
+                          to_warp(qgroups, wp.int32), float(radius), KNN_STAGES, k, int(self_query)],
                   outputs=[to_warp(idx), to_warp(d2)], device=wd)
     return idx, d2
 
@@ -153,12 +169,11 @@ def voxel_clusters(points, cell_size: float, groups=None):
     if n == 0:
         return torch.zeros(0, dtype=torch.int64, device=points.device), 0
     half = 1 << (voxel.CELL_BITS - 1)
-    lo = math.floor(float(points.detach().min()) / cell_size)
-    hi = math.floor(float(points.detach().max()) / cell_size)
+    lo, hi = (math.floor(v / cell_size) for v in torch.stack(torch.aminmax(points.detach())).tolist())
     if lo < -half or hi >= half:
         raise ValueError(f"points: span cells {lo}..{hi} at cell_size {cell_size}, more than the {2 * half} "
                          f"cells per axis a voxel key holds")
-    if int(groups.min()) < 0 or int(groups.max()) >= half:
+    if not values_trusted() and (int(groups.min()) < 0 or int(groups.max()) >= half):
         raise ValueError(f"groups: expected values in [0, {half}), got {int(groups.min())}..{int(groups.max())}")
     keys = torch.empty(n, dtype=torch.int64, device=points.device)
     pts = points.detach().contiguous()
@@ -215,7 +230,7 @@ class _VoxelUnpool(torch.autograd.Function):
 
 def _check_cluster(cluster, n: int, num_clusters: int, device) -> torch.Tensor:
     cluster = check_tensor("cluster", cluster, (n,), dtypes=(torch.int64,), device=device)
-    if n and (int(cluster.min()) < 0 or int(cluster.max()) >= num_clusters):
+    if n and not values_trusted() and (int(cluster.min()) < 0 or int(cluster.max()) >= num_clusters):
         raise ValueError(f"cluster: values must lie in [0, num_clusters={num_clusters})")
     return cluster.contiguous()
 
@@ -244,7 +259,7 @@ class _MaskedAggregate(torch.autograd.Function):
         denom = torch.empty(n, dtype=x.dtype, device=x.device)
         if n:
             with torch_stream(x.device) as wd:
-                wp.launch(pointconv.aggregate_forward_kernel, dim=(n, x.shape[1]),
+                wp.launch(pointconv.aggregate_forward_kernel, dim=(n, x.shape[1] * cmid),
                           inputs=[to_warp(x), to_warp(w), to_warp(idx), to_warp(m), eps],
                           outputs=[to_warp(out), to_warp(denom)], device=wd)
         ctx.save_for_backward(x, w, idx, m, out, denom)
@@ -290,11 +305,9 @@ def masked_pointconv_aggregate(x, w, idx, m, eps: float = 1e-6) -> torch.Tensor:
     x = check_tensor("x", x, (None, None), dtypes=_FLOATS)
     w = check_tensor("w", w, (None, None, None), dtypes=(x.dtype,), device=x.device)
     n, k, cmid = w.shape
-    if cmid > pointconv.MAX_CMID:
-        raise ValueError(f"w: Cmid = {cmid} kernel weights per neighbour, at most {pointconv.MAX_CMID} are supported")
     idx = check_tensor("idx", idx, (n, k), dtypes=(torch.int64,), device=x.device)
     m = check_tensor("m", m, (n, k), dtypes=(x.dtype,), device=x.device)
-    if idx.numel() and (int(idx.min()) < -1 or int(idx.max()) >= len(x)):
+    if idx.numel() and not values_trusted() and (int(idx.min()) < -1 or int(idx.max()) >= len(x)):
         raise ValueError(f"idx: values must be -1 (padding) or lie in [0, {len(x)}) (rows of x), "
                          f"got {int(idx.min())}..{int(idx.max())}")
     if not (isinstance(eps, float) and eps > 0):
@@ -322,9 +335,10 @@ class _FitRigid(torch.autograd.Function):
         sums = [to_warp(wsum), to_warp(src_sum, wp.vec3d), to_warp(dst_sum, wp.vec3d)]
         with torch_stream(dev) as wd:
             if len(src):
-                wp.launch(umeyama.rigid_moments_kernel, dim=len(src), inputs=point_args,
+                threads = -(-len(src) // umeyama.ROWS_PER_THREAD)
+                wp.launch(umeyama.rigid_moments_kernel, dim=threads, inputs=point_args,
                           outputs=[*sums, to_warp(count)], device=wd)
-                wp.launch(umeyama.rigid_covariance_kernel, dim=len(src), inputs=[*point_args, *sums],
+                wp.launch(umeyama.rigid_covariance_kernel, dim=threads, inputs=[*point_args, *sums],
                           outputs=[to_warp(cov, wp.mat33d)], device=wd)
             wp.launch(umeyama.rigid_solve_kernel, dim=num_segments,
                       inputs=[to_warp(cov, wp.mat33d), *sums, to_warp(count)],
@@ -378,12 +392,12 @@ def fit_rigid(src, dst, segment_ids, num_segments: int, weights=None):
     segment_ids = check_tensor("segment_ids", segment_ids, (n,), dtypes=(torch.int64,), device=src.device)
     if isinstance(num_segments, bool) or not isinstance(num_segments, int) or num_segments < 1:
         raise ValueError(f"num_segments: expected an int >= 1, got {num_segments!r}")
-    if n and (int(segment_ids.min()) < 0 or int(segment_ids.max()) >= num_segments):
+    if n and not values_trusted() and (int(segment_ids.min()) < 0 or int(segment_ids.max()) >= num_segments):
         raise ValueError(f"segment_ids: values must lie in [0, num_segments={num_segments})")
     if weights is None:
         weights = torch.ones(n, dtype=src.dtype, device=src.device)
     weights = check_tensor("weights", weights, (n,), dtypes=(src.dtype,), device=src.device)
-    if n and float(weights.detach().min()) < 0:
+    if n and not values_trusted() and float(weights.detach().min()) < 0:
         raise ValueError("weights: must be >= 0")
     return _FitRigid.apply(src.contiguous(), dst.contiguous(), weights.contiguous(), segment_ids.contiguous(),
                            num_segments)

@@ -10,6 +10,7 @@ Gaussians. Training, ``rollout`` and ``warpgs.step`` all go through
 
 from __future__ import annotations
 
+import math
 import os
 from importlib import resources
 from pathlib import Path
@@ -19,7 +20,7 @@ from torch import nn
 
 from .. import ops
 from ..atomic import atomic_write
-from ..checks import check_tensor
+from ..checks import check_offsets, check_tensor, trusted_values, values_trusted
 from ..gaussians import scene_index
 from .config import ModelConfig
 from .hierarchy import build_hierarchy
@@ -38,10 +39,16 @@ def membership(object_ids: torch.Tensor, num_gaussians: int, object_centric: boo
     if object_ids.ndim == 1:
         if object_ids.dtype != torch.int64:
             raise TypeError(f"object_ids: hard ids must be int64, got {object_ids.dtype}")
-        if num_gaussians and int(object_ids.min()) < 0:
+        if not num_gaussians:
+            return torch.zeros(0, 1, device=object_ids.device)
+        lo, hi = torch.stack(torch.aminmax(object_ids)).tolist()
+        if lo < 0:
             raise ValueError("object_ids: hard ids must be >= 0")
-        m = int(object_ids.max()) + 1 if num_gaussians else 1
-        return torch.nn.functional.one_hot(object_ids, m).float()
+        return torch.nn.functional.one_hot(object_ids, hi + 1).float()
+    if object_ids.is_floating_point() and num_gaussians and not values_trusted():
+        lo, hi = torch.stack(torch.aminmax(object_ids)).tolist()
+        if not (math.isfinite(lo) and math.isfinite(hi) and lo >= 0):
+            raise ValueError(f"object_ids: soft ids must be finite and >= 0, got values in {lo}..{hi}")
     return object_ids.float()
 
 
@@ -85,11 +92,16 @@ class DynamicsModel(nn.Module):
         if n == 0:
             raise ValueError("positions: the scene is empty (N=0)")
         quats = check_tensor("quats", quats, (n, 4), dtypes=(positions.dtype,), device=positions.device)
-        if offsets is None:
-            offsets = torch.tensor([0, n], device=positions.device)
+        offsets = (torch.tensor([0, n], device=positions.device) if offsets is None
+                   else check_offsets("offsets", offsets, n, positions.device))
         ids = membership(object_ids, n, cfg.object_centric).to(positions.dtype)
         if ids.shape[0] != n:
             raise ValueError(f"object_ids: expected {n} rows, got {ids.shape[0]}")
+        with trusted_values():  # inputs checked above; the internal ops skip their host-side value checks
+            return self._step(positions, quats, object_ids, ids, offsets)
+
+    def _step(self, positions, quats, object_ids, ids, offsets):
+        cfg = self.config
         q_t = quats / quats.norm(dim=1, keepdim=True)
         if cfg.architecture == "gs_dynamics":
             next_x, delta = self.net(positions, ids, offsets, self._features, self._predict)
@@ -99,7 +111,7 @@ class DynamicsModel(nn.Module):
         out = self.net(self._features(positions), hierarchy)
         predicted = self._predict(x_t, v_t, out[:, :3])
         if cfg.pose_fitting:
-            next_x, delta = self._fit_objects(x_t, predicted, ids, offsets)
+            next_x, delta = self._fit_objects(x_t, predicted, ids, offsets, hard=object_ids.ndim == 1)
         else:
             next_x = predicted
             identity = torch.tensor([1.0, 0, 0, 0, 1.0, 0], device=out.device, dtype=out.dtype)
@@ -119,19 +131,23 @@ class DynamicsModel(nn.Module):
         return x_t + motion if self.config.parameterisation == "velocity" else x_t + v_t + motion
 
     @staticmethod
-    def _fit_objects(x_t, predicted, ids, offsets):
+    def _fit_objects(x_t, predicted, ids, offsets, hard: bool):
         """Best rigid motion of every (scene, object) from the predicted one, weighted by membership.
 
-        Each Gaussian then moves with the rigid motion of its most likely object.
+        Each Gaussian then moves with the rigid motion of its most likely object. Hard ids
+        fit each Gaussian into its own object only (the same sums, without the zero weights).
         """
         num_scenes, m = len(offsets) - 1, ids.shape[1]
         scene = scene_index(offsets, len(x_t))
-        # Every Gaussian enters the fit of each object with its membership as weight.
-        segments = (scene[:, None] * m + torch.arange(m, device=x_t.device)).reshape(-1)
-        src = x_t[:, None, :].expand(-1, m, -1).reshape(-1, 3)
-        dst = predicted[:, None, :].expand(-1, m, -1).reshape(-1, 3)
-        R, t = ops.fit_rigid(src, dst, segments, num_scenes * m, weights=ids.reshape(-1))
         own = scene * m + ids.argmax(1)
+        if hard:
+            R, t = ops.fit_rigid(x_t, predicted, own, num_scenes * m)
+        else:
+            # Every Gaussian enters the fit of each object with its membership as weight.
+            segments = (scene[:, None] * m + torch.arange(m, device=x_t.device)).reshape(-1)
+            src = x_t[:, None, :].expand(-1, m, -1).reshape(-1, 3)
+            dst = predicted[:, None, :].expand(-1, m, -1).reshape(-1, 3)
+            R, t = ops.fit_rigid(src, dst, segments, num_scenes * m, weights=ids.reshape(-1))
         return torch.einsum("nij,nj->ni", R[own], x_t) + t[own], R[own]
 
     # -- checkpoints ---------------------------------------------------------------------------
