@@ -54,6 +54,29 @@ def test_knn_matches_kdtree(device, kind):
 
 
 @pytest.mark.parametrize("device", DEVICES)
+def test_knn_staged_search_is_exact_where_the_radius_holds_many_points(device, monkeypatch):
+    """A dense surface (each radius / 2 holds hundreds of points) takes the staged search, a sparse
+    cloud one stage. Every stage count gives the same lists (ties broken by index) as cKDTree."""
+    gen = torch.Generator().manual_seed(5)
+    grid = torch.stack(torch.meshgrid(torch.arange(60.0), torch.arange(60.0), indexing="ij"), -1).reshape(-1, 2)
+    surface = torch.cat([grid * 0.002, torch.zeros(len(grid), 1)], 1)  # 2 mm lattice: ties everywhere
+    sparse = torch.rand(800, 3, generator=gen)
+    for points, radius, staged in [(surface, 0.03, True), (sparse, 0.12, False)]:
+        points = points.to(device)
+        pts, qs, groups, qgroups = ops._prepare_search(points, radius, None, None, None)
+        with ops.torch_stream(points.device) as wd:
+            grid_ = ops._built_grid(pts, groups, radius, wd)
+            assert (ops._knn_stages(grid_, pts, qs, qgroups, radius, 16, wd) > 1) == staged
+        idx, d2 = ops.knn(points, 16, radius)
+        _assert_same_neighbour_sets(idx, d2, points, points, 16, radius)
+        for stages in range(1, ops.KNN_MAX_STAGES + 1):
+            with monkeypatch.context() as m:
+                m.setattr(ops, "_knn_stages", lambda *args, s=stages: s)
+                other = ops.knn(points, 16, radius)
+            assert torch.equal(other[0], idx) and torch.equal(other[1], d2), stages
+
+
+@pytest.mark.parametrize("device", DEVICES)
 def test_knn_keeps_packed_scenes_apart_and_takes_queries(device):
     a = torch.rand(100, 3) * 0.2
     points = torch.cat([a, a + 0.001]).to(device)  # scene 1 overlaps scene 0 in space

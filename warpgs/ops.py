@@ -77,11 +77,26 @@ def _built_grid(pts, groups, cell_size, wd):
     return grid
 
 
-# knn's grid cells are radius / KNN_CELL_DIVISOR wide and its search grows through KNN_STAGES radii
-# (see neighbors.knn_kernel): dense neighbourhoods, where the radius holds far more than k points,
-# then scan a small ball instead of the 27 radius-sized cells around each query.
-KNN_CELL_DIVISOR = 2
-KNN_STAGES = 3
+KNN_MAX_STAGES = 4  # knn's search radii: radius / 2^(stages-1), ..., radius (see neighbors.knn_kernel)
+KNN_DENSITY_SAMPLE = 1024  # queries whose neighbour counts pick the stages
+
+
+def _knn_stages(grid, pts, qs, qgroups, radius: float, k: int, wd) -> int:
+    """How many search stages pay off, from the mean count within radius / 2 of a sample of queries.
+
+    Where a query's radius / 2 holds far more than k points (dense surfaces, coarse queries into
+    dense levels), the search starts at a smaller ball that still holds about 2k points on a
+    surface (counts fall 4x per halving); where it holds fewer than 2k, one stage at the full
+    radius is fastest (a staged search would rescan, and divergent threads wait for each other).
+    """
+    sample = qs[:: max(1, len(qs) // KNN_DENSITY_SAMPLE)].contiguous()
+    sample_groups = qgroups[:: max(1, len(qs) // KNN_DENSITY_SAMPLE)].contiguous()
+    counts = torch.empty(len(sample), dtype=torch.int64, device=pts.device)
+    wp.launch(neighbors.radius_count_kernel, dim=len(sample),
+              inputs=[grid.id, to_warp(pts, wp.vec3), to_warp(sample, wp.vec3), to_warp(sample_groups, wp.int32),
+                      0.5 * radius], outputs=[to_warp(counts)], device=wd)
+    ratio = float(counts.double().mean()) / (2 * k)
+    return 1 if ratio < 1 else min(KNN_MAX_STAGES, 2 + int(math.log(ratio, 4)))
 
 
 def knn(points, k: int, radius: float, offsets=None, queries=None, query_offsets=None):
@@ -106,20 +121,21 @@ def knn(points, k: int, radius: float, offsets=None, queries=None, query_offsets
     pts, qs, groups, qgroups = _prepare_search(points, radius, offsets, queries, query_offsets)
     idx = torch.empty(len(qs), k, dtype=torch.int64, device=pts.device)
     d2 = torch.empty(len(qs), k, dtype=torch.float32, device=pts.device)
-    cell = radius / KNN_CELL_DIVISOR
     with torch_stream(pts.device) as wd:
-        # Points in cell order (a second build on the sorted copy) make the candidate reads coherent.
-        grid = _built_grid(pts, groups, cell, wd)
+        grid = _built_grid(pts, groups, radius, wd)
+        stages = _knn_stages(grid, pts, qs, qgroups, radius, k, wd)
+        # Points in cell order (then a grid over that sorted copy) make the candidate reads coherent.
         order = torch.empty(len(pts), dtype=torch.int64, device=pts.device)
         wp.launch(neighbors.cell_order_kernel, dim=len(pts), inputs=[grid.id], outputs=[to_warp(order)], device=wd)
         sorted_pts, sorted_groups = pts[order].contiguous(), groups[order].contiguous()
-        grid = _built_grid(sorted_pts, sorted_groups, cell, wd)
+        # Cells twice the first stage radius: that stage visits at most 2 cells per axis.
+        grid = _built_grid(sorted_pts, sorted_groups, radius / 2 ** max(stages - 2, 0), wd)
         self_query = queries is None
         if self_query:
             qs, qgroups = sorted_pts, sorted_groups
         wp.launch(neighbors.knn_kernel, dim=len(qs),
                   inputs=[grid.id, to_warp(sorted_pts, wp.vec3), to_warp(order), to_warp(qs, wp.vec3),
-                          to_warp(qgroups, wp.int32), float(radius), KNN_STAGES, k, int(self_query)],
+                          to_warp(qgroups, wp.int32), float(radius), stages, k, int(self_query)],
                   outputs=[to_warp(idx), to_warp(d2)], device=wd)
     return idx, d2
 
