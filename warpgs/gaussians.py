@@ -211,6 +211,15 @@ class Gaussians:
     def _fields(self) -> dict:
         return {name: getattr(self, name) for name in (*self._FLOAT_FIELDS, "object_ids", "offsets")}
 
+    def subset(self, keep) -> "Gaussians":
+        """The Gaussians selected by ``keep`` (boolean mask (N,) or indices), of one scene."""
+        if self.offsets is not None:
+            raise ValueError("subset: selects rows of one scene; this container packs several (offsets)")
+        keep = as_tensor("keep", keep).to(self.device)
+        ids = None if self.object_ids is None else self.object_ids[keep]
+        return Gaussians(self.means[keep], self.quats[keep], self.log_scales[keep], self.logit_opacities[keep],
+                         self.sh[keep], object_ids=ids)
+
     def replace(self, **changes) -> "Gaussians":
         """A new container with some fields replaced (validated like a new one)."""
         unknown = set(changes) - set(self._fields())

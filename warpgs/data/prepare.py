@@ -1,0 +1,453 @@
+"""From multi-view video to training data: ``python -m warpgs.prepare RAW_SCENE --out SCENE``.
+
+The paper's pre-processing (Sec. 4.2 and supplementary "Data Pre-processing") on the
+outputs of the learned front ends (a raw scene, see :mod:`warpgs.data.raw`):
+
+1. Mask association: every camera's masks are lifted to 3D with depth; per camera and
+   mask id, the 3D centroid of every frame. Cameras are matched one by one (most masks
+   first) to the objects found so far by Hungarian matching on the mean centroid distance
+   over the frames both see, giving ids consistent across cameras and time.
+2. Per-frame Gaussian Splatting with :func:`warpgs.render`: Gaussians start at the
+   depth-lifted foreground pixels (their colour, a pixel-footprint size) and Adam fits
+   every parameter to the foreground-masked images (L1) and the masks (alpha L1); nearly
+   transparent Gaussians are pruned, Gaussians seen by fewer than 3 cameras or rendering
+   mostly onto background pixels (floaters) are dropped.
+3. Object ids per Gaussian from rendering contributions (:func:`warpgs.rendering_contributions`),
+   stored as the layout's Gamma scores.
+4. Object poses: per camera, frame-to-frame motions start from :func:`warpgs.ops.fit_rigid`
+   on 3D-lifted point tracks (robust, outliers trimmed), and ICP (open3d, point-to-plane)
+   refines each against the object's frame-0 point cloud fused from every camera, so the
+   poses do not drift. The ICP residual is the camera's pose error; the scene reader takes
+   the lowest-error camera per frame and moves the reference frame's Gaussians by it.
+
+The output is the scene layout (``warpgs.data.scene``) plus ``depth/`` and
+``prepare_report.json`` (timings, PSNR per view, warnings). It is written to a temporary
+folder and renamed when complete.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import time
+import warnings
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from scipy.optimize import linear_sum_assignment
+from tqdm import tqdm
+
+from .. import ops
+from ..cameras import Cameras
+from ..gaussians import SH_C0, Gaussians
+from ..render import assign_object_ids, render, rendering_contributions
+from .generate import SEG_PALETTE
+from .raw import RawScene
+from .scene import colour_key
+
+__all__ = ["PrepareConfig", "prepare_scene", "associate_masks"]
+
+
+@dataclass(kw_only=True)
+class PrepareConfig:
+    """Settings of :func:`prepare_scene`.
+
+    Attributes:
+        max_gaussians: Gaussians a frame starts from (lifted pixels, subsampled evenly).
+        iterations: Adam steps of each frame's Gaussian Splatting fit.
+        min_views: a Gaussian must contribute to at least this many cameras (or all, if fewer).
+        min_mask_fraction: masks smaller than this fraction of the image are ignored.
+        association_radius: [m] mask centroids farther apart than this never match.
+        icp_distance: [m] ICP correspondence distance (halved in a second, finer pass).
+        min_track_points: with fewer track correspondences a frame's motion starts from rest (ICP alone).
+        device: "auto" (CUDA when available), "cpu" or "cuda[:i]" for the splatting fits.
+    """
+
+    max_gaussians: int = 6000
+    iterations: int = 60
+    min_views: int = 3
+    min_mask_fraction: float = 30 / (640 * 480)
+    association_radius: float = 0.15
+    icp_distance: float = 0.01
+    min_track_points: int = 6
+    device: str = "auto"
+
+
+@dataclass
+class _Report:
+    timings: dict = field(default_factory=dict)
+    psnr: dict = field(default_factory=dict)
+    gaussians: dict = field(default_factory=dict)
+    warnings: list = field(default_factory=list)
+
+
+def _warn(report: _Report, message: str) -> None:
+    report.warnings.append(message)
+    warnings.warn(message, stacklevel=3)
+
+
+def _lift(cam: Cameras, depth: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
+    """World points of pixel centres (xs, ys) at their depth (camera ``cam``, one camera)."""
+    K = cam.K[0].double().numpy()
+    c2w = np.linalg.inv(cam.w2c[0].double().numpy())
+    z = depth[ys, xs].astype(np.float64)
+    local = np.stack([(xs + 0.5 - K[0, 2]) / K[0, 0] * z, (ys + 0.5 - K[1, 2]) / K[1, 1] * z, z], 1)
+    return local @ c2w[:3, :3].T + c2w[:3, 3]
+
+
+class _Frames:
+    """The raw scene's frames, read once: rgb, depth, camera-local masks (None where missing)."""
+
+    def __init__(self, raw: RawScene, report: _Report):
+        c, t = len(raw.cameras), raw.num_frames
+        self.rgb = [[raw.rgb(v, f) for v in range(c)] for f in range(t)]
+        self.depth = [[raw.depth(v, f) for v in range(c)] for f in range(t)]
+        self.masks = [[raw.masks(v, f) for v in range(c)] for f in range(t)]
+        self.available = np.array([[self.rgb[f][v] is not None and self.depth[f][v] is not None
+                                    and self.masks[f][v] is not None for v in range(c)] for f in range(t)])
+        for f in range(t):
+            missing = [raw.cameras.names[v] for v in range(c) if not self.available[f, v]]
+            if missing:
+                _warn(report, f"frame {f}: cameras {missing} lack rgb, depth or masks; left out there")
+
+
+def associate_masks(cameras: Cameras, depths, masks, min_pixels: int, radius: float) -> tuple[list[dict], int]:
+    """Camera-local mask ids -> global object ids 1..M, consistent across cameras.
+
+    Args:
+        depths, masks: per frame, per camera (H, W) arrays or None.
+        min_pixels: masks with fewer valid pixels are ignored.
+        radius: [m] largest mean centroid distance of a match.
+
+    Returns:
+        per camera a dict local id -> global id, and M.
+    """
+    c = len(cameras)
+    tracks = []  # per camera: local id -> {frame: centroid}
+    for v in range(c):
+        per_id: dict[int, dict[int, np.ndarray]] = {}
+        for f in range(len(masks)):
+            mask, depth = masks[f][v], depths[f][v]
+            if mask is None or depth is None:
+                continue
+            for local in np.unique(mask[mask > 0]):
+                ys, xs = np.nonzero((mask == local) & (depth > 0))
+                if len(ys) >= min_pixels:
+                    per_id.setdefault(int(local), {})[f] = _lift(cameras[v], depth, xs, ys).mean(0)
+        tracks.append(per_id)
+    order = sorted(range(c), key=lambda v: -len(tracks[v]))
+    objects: list[dict[int, list[np.ndarray]]] = []  # global object -> {frame: centroids from matched cameras}
+    mapping = [dict() for _ in range(c)]
+    for v in order:
+        local_ids = sorted(tracks[v])
+        cost = np.full((len(local_ids), max(len(objects), 1)), 1e6)
+        for i, local in enumerate(local_ids):
+            for j, obj in enumerate(objects):
+                common = [f for f in tracks[v][local] if f in obj]
+                if common:
+                    cost[i, j] = np.mean([np.linalg.norm(tracks[v][local][f] - np.mean(obj[f], 0)) for f in common])
+        rows, cols = linear_sum_assignment(cost) if objects else (np.array([], int), np.array([], int))
+        matched = {int(r): int(col) for r, col in zip(rows, cols) if cost[r, col] <= radius}
+        for i, local in enumerate(local_ids):
+            j = matched.get(i)
+            if j is None:
+                objects.append({})
+                j = len(objects) - 1
+            for f, centroid in tracks[v][local].items():
+                objects[j].setdefault(f, []).append(centroid)
+            mapping[v][local] = j + 1
+    return mapping, len(objects)
+
+
+def _global_labels(masks, mapping) -> np.ndarray:
+    lookup = np.zeros(int(max(masks.max(), max(mapping, default=0))) + 1, dtype=np.int64)
+    for local, g in mapping.items():
+        lookup[local] = g
+    return lookup[masks]
+
+
+def _initial_gaussians(frames: _Frames, cameras: Cameras, labels, frame: int, views, budget: int) -> Gaussians:
+    """Gaussians at the depth-lifted foreground pixels of every view, ~``budget`` of them."""
+    pixels = [np.nonzero((labels[v] > 0) & (frames.depth[frame][v] > 0)) for v in views]
+    total = sum(len(ys) for ys, _ in pixels)
+    stride = max(1, math.ceil(math.sqrt(total / budget)))  # every stride-th pixel along both axes
+    means, colours, sizes = [], [], []
+    for v, (ys, xs) in zip(views, pixels):
+        keep = (ys % stride == 0) & (xs % stride == 0)
+        ys, xs = ys[keep], xs[keep]
+        means.append(_lift(cameras[v], frames.depth[frame][v], xs, ys))
+        colours.append(frames.rgb[frame][v][ys, xs] / 255.0)
+        # About the footprint of the stride x stride pixels the Gaussian stands for.
+        sizes.append(frames.depth[frame][v][ys, xs] / float(cameras.K[v, 0, 0]) * stride * 0.6)
+    means, colours, sizes = (np.concatenate(a) for a in (means, colours, sizes))
+    if len(means) == 0:
+        raise ValueError(f"frame {frame}: no foreground pixel with depth in any camera")
+    n = len(means)
+    sh = np.zeros((n, 16, 3))
+    sh[:, 0] = (colours - 0.5) / SH_C0
+    f32 = lambda a: torch.from_numpy(np.asarray(a, dtype=np.float32))  # noqa: E731
+    return Gaussians(f32(means), f32(np.tile([1.0, 0, 0, 0], (n, 1))), f32(np.log(np.repeat(sizes[:, None], 3, 1))),
+                     torch.full((n,), 2.0), f32(sh))
+
+
+def _psnr(a: torch.Tensor, b: torch.Tensor) -> float:
+    mse = float(((a - b) ** 2).mean())
+    return 10 * math.log10(1.0 / max(mse, 1e-12))
+
+
+def _fit_frame(g: Gaussians, cams: Cameras, images: torch.Tensor, masks: torch.Tensor, iterations: int) -> Gaussians:
+    """Adam on every Gaussian parameter against masked images (L1) and masks (alpha L1)."""
+    params = {name: getattr(g, name).clone().requires_grad_() for name in
+              ("means", "quats", "log_scales", "logit_opacities", "sh")}
+    # Learning rates of 3DGS (positions for a ~1 m scene); SH beyond degree 0 learn 20x slower.
+    opt = torch.optim.Adam([{"params": [params["means"]], "lr": 1.6e-4},
+                            {"params": [params["quats"]], "lr": 1e-3},
+                            {"params": [params["log_scales"]], "lr": 5e-3},
+                            {"params": [params["logit_opacities"]], "lr": 5e-2},
+                            {"params": [params["sh"]], "lr": 2.5e-3}])
+    for it in range(iterations):
+        out = render(Gaussians(**params), cams, sh_degree=0 if it < iterations // 3 else None)
+        loss = (out.rgb - images).abs().mean() + 0.2 * (out.alpha - masks).abs().mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        params["sh"].grad[:, 1:] *= 0.05
+        opt.step()
+    return Gaussians(**{k: v.detach() for k, v in params.items()})
+
+
+def _robust_fit(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """4x4 rigid motion src -> dst, refit twice without correspondences > 3 median residuals."""
+    keep = np.ones(len(src), bool)
+    T = np.eye(4)
+    for _ in range(3):
+        R, t = ops.fit_rigid(torch.from_numpy(src[keep]), torch.from_numpy(dst[keep]),
+                             torch.zeros(int(keep.sum()), dtype=torch.int64), 1)
+        T[:3, :3], T[:3, 3] = R[0].numpy(), t[0].numpy()
+        residual = np.linalg.norm(src @ T[:3, :3].T + T[:3, 3] - dst, axis=1)
+        keep = residual <= max(3 * np.median(residual[keep]), 0.003)
+        if keep.sum() < 3:
+            break
+    return T
+
+
+def _track_correspondences(raw: RawScene, frames: _Frames, labels, view: int, obj: int, f: int):
+    """3D points of object ``obj`` at frames f-1 and f from camera ``view``'s tracks (both (P, 3))."""
+    none = (np.zeros((0, 3)), np.zeros((0, 3)))
+    if raw.tracks[view] is None or not (frames.available[f, view] and frames.available[f - 1, view]):
+        return none
+    xy, visible = raw.tracks[view]
+    if f >= xy.shape[1]:
+        return none
+    h, w = labels[f - 1][view].shape
+    ok = visible[:, f - 1] & visible[:, f]
+    a, b = np.floor(xy[ok, f - 1]).astype(int), np.floor(xy[ok, f]).astype(int)
+    inside = (a >= 0).all(1) & (a[:, 0] < w) & (a[:, 1] < h) & (b >= 0).all(1) & (b[:, 0] < w) & (b[:, 1] < h)
+    a, b = a[inside], b[inside]
+    da, db = frames.depth[f - 1][view], frames.depth[f][view]
+    on = (labels[f - 1][view][a[:, 1], a[:, 0]] == obj) & (labels[f][view][b[:, 1], b[:, 0]] == obj) & \
+        (da[a[:, 1], a[:, 0]] > 0) & (db[b[:, 1], b[:, 0]] > 0)
+    cam = raw.cameras[view]
+    return _lift(cam, da, a[on, 0], a[on, 1]), _lift(cam, db, b[on, 0], b[on, 1])
+
+
+def _object_clouds(cameras: Cameras, frames: _Frames, labels, frame: int, obj: int, views, limit: int = 6000):
+    """Depth-lifted points of object ``obj`` at ``frame`` from ``views`` (evenly thinned to ``limit``)."""
+    pts = []
+    for v in views:
+        if not frames.available[frame, v]:
+            continue
+        ys, xs = np.nonzero((labels[frame][v] == obj) & (frames.depth[frame][v] > 0))
+        if len(ys):
+            pts.append(_lift(cameras[v], frames.depth[frame][v], xs, ys))
+    if not pts:
+        return np.zeros((0, 3))
+    pts = np.concatenate(pts)
+    return pts[np.linspace(0, len(pts) - 1, min(limit, len(pts))).astype(int)]
+
+
+def _rotation_angle(R: np.ndarray) -> float:
+    return math.degrees(math.acos(float(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0))))
+
+
+def _estimate_poses(raw: RawScene, frames: _Frames, labels, m: int, cfg: PrepareConfig, min_pixels: int,
+                    report: _Report, progress: bool):
+    """Per camera {colour key: {frame: 4x4}} poses and errors; object frames at their frame-0 centroids.
+
+    Frame f's motion from f-1: one robust fit over the track correspondences of every camera;
+    then point-to-point ICP of every camera's points at f against the object's frame-0 cloud
+    refines it (kept where ICP converges near the tracks' answer: a symmetric object lets ICP
+    slide). Each camera that sees the object gets that pose with its own residual as error.
+    """
+    import open3d as o3d
+    from scipy.spatial import cKDTree
+
+    cams, total = raw.cameras, raw.num_frames
+    c = len(cams)
+    tables = [{colour_key(SEG_PALETTE[o]): {} for o in range(m)} for _ in range(c)]
+    errors = [{colour_key(SEG_PALETTE[o]): {} for o in range(m)} for _ in range(c)]
+    icp = o3d.pipelines.registration
+    for o in tqdm(range(m), desc="object poses", disable=not progress):
+        key, obj = colour_key(SEG_PALETTE[o]), o + 1
+        seen0 = [v for v in range(c) if frames.available[0, v] and (labels[0][v] == obj).sum() >= min_pixels]
+        if not seen0:
+            _warn(report, f"object {obj}: not seen at frame 0; it keeps one pose throughout")
+            continue
+        model = _object_clouds(cams, frames, labels, 0, obj, seen0)
+        tree = cKDTree(model)
+        target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(model))
+        P0 = np.eye(4)
+        P0[:3, 3] = model.mean(0)
+        for v in seen0:
+            tables[v][key][0], errors[v][key][0] = P0, 0.0
+        rel = np.eye(4)  # frame 0 -> the latest frame with a pose
+        lost = []
+        for f in range(1, total):
+            views = [v for v in range(c) if frames.available[f, v] and (labels[f][v] == obj).sum() >= min_pixels]
+            if not views:
+                lost.append(f)
+                continue
+            pairs = [_track_correspondences(raw, frames, labels, v, obj, f) for v in range(c)]
+            src, dst = np.concatenate([p[0] for p in pairs]), np.concatenate([p[1] for p in pairs])
+            step = _robust_fit(src, dst) if len(src) >= cfg.min_track_points else np.eye(4)
+            estimate = step @ rel
+            obs = _object_clouds(cams, frames, labels, f, obj, views)
+            result = icp.registration_icp(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(obs)), target,
+                                          cfg.icp_distance, np.linalg.inv(estimate),
+                                          icp.TransformationEstimationPointToPoint(),
+                                          icp.ICPConvergenceCriteria(max_iteration=50))
+            refined = np.linalg.inv(np.asarray(result.transformation))
+            change = refined @ np.linalg.inv(estimate)
+            if (result.fitness >= 0.8 and np.linalg.norm(change[:3, 3]) <= 2 * cfg.icp_distance
+                    and _rotation_angle(change[:3, :3]) <= 5.0):
+                estimate = refined
+            rel = estimate
+            back = np.linalg.inv(rel)
+            for v in views:
+                pts = _object_clouds(cams, frames, labels, f, obj, [v], limit=2000)
+                residual, _ = tree.query(pts @ back[:3, :3].T + back[:3, 3])
+                tables[v][key][f], errors[v][key][f] = rel @ P0, float(np.sqrt(np.mean(residual ** 2)))
+        if lost:
+            _warn(report, f"object {obj}: no camera sees it at frames {lost}; the nearest pose holds there")
+    return tables, errors
+
+
+def _resolve_device(name: str) -> str:
+    if name == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    return name
+
+
+def prepare_scene(raw_dir: str | os.PathLike, out_dir: str | os.PathLike, config: PrepareConfig | None = None,
+                  progress: bool = True) -> dict:
+    """Turn the raw scene ``raw_dir`` into the scene layout at ``out_dir``; returns the report dict."""
+    cfg = config or PrepareConfig()
+    device = _resolve_device(cfg.device)
+    report = _Report()
+    clock = time.perf_counter()
+
+    def lap(name: str) -> None:
+        nonlocal clock
+        now = time.perf_counter()
+        report.timings[name] = round(now - clock, 3)
+        clock = now
+
+    raw = RawScene(raw_dir)
+    cams, total = raw.cameras, raw.num_frames
+    if total < 4:
+        raise ValueError(f"{raw_dir}: {total} frames; the scene layout needs at least 4 (gs/ has 3 fewer)")
+    c = len(cams)
+    frames = _Frames(raw, report)
+    min_pixels = max(5, int(round(cfg.min_mask_fraction * cams.width * cams.height)))
+    lap("read")
+
+    mapping, m = associate_masks(cams, frames.depth, frames.masks, min_pixels, cfg.association_radius)
+    if m == 0:
+        raise ValueError(f"{raw_dir}: no object mask with depth in any camera")
+    if m > len(SEG_PALETTE):
+        raise ValueError(f"{raw_dir}: {m} objects found, the seg palette has {len(SEG_PALETTE)} colours")
+    empty = np.zeros((cams.height, cams.width), np.int64)
+    # A camera missing a frame's rgb, depth or masks is written empty there (black rgb, no labels).
+    labels = [[_global_labels(frames.masks[f][v], mapping[v]) if frames.available[f, v] else empty
+               for v in range(c)] for f in range(total)]
+    lap("associate masks")
+
+    out = Path(out_dir)
+    tmp = out.with_name(out.name + f".tmp-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    for v, cam in enumerate(cams.names):
+        for kind in ("rgb", "seg", "depth"):
+            (tmp / kind / cam).mkdir(parents=True, exist_ok=True)
+        for f in range(total):
+            lab = labels[f][v]
+            rgb = frames.rgb[f][v] if frames.rgb[f][v] is not None else np.zeros((cams.height, cams.width, 3), np.uint8)
+            depth = frames.depth[f][v] if frames.depth[f][v] is not None else np.zeros(lab.shape, np.float32)
+            seg = np.zeros((*lab.shape, 3), np.uint8)
+            seg[lab > 0] = SEG_PALETTE[lab[lab > 0] - 1]
+            name = f"{f:05d}.png"
+            cv2.imwrite(str(tmp / "rgb" / cam / name), cv2.cvtColor(rgb * (lab > 0)[..., None].astype(np.uint8),
+                                                                   cv2.COLOR_RGB2BGR))
+            cv2.imwrite(str(tmp / "seg" / cam / name), cv2.cvtColor(seg, cv2.COLOR_RGB2BGR))
+            cv2.imwrite(str(tmp / "depth" / cam / name),
+                        np.clip(np.round(depth * 1000.0), 0, 65535).astype(np.uint16) * (lab > 0))
+    cams.to_json(tmp / "camera_meta.json")
+    lap("write images")
+
+    id_table = {name: [(i + 1, [int(x) for x in SEG_PALETTE[i]]) for i in range(m)] for name in cams.names}
+    previous = None
+    for f in tqdm(range(total - 3), desc="Gaussian Splatting per frame", disable=not progress):
+        folder = tmp / "gs" / str(f)
+        folder.mkdir(parents=True)
+        views = [v for v in range(c) if frames.available[f, v] and (labels[f][v] > 0).any()]
+        if not views:
+            if previous is None:
+                raise ValueError(f"{raw_dir}: frame {f} has no camera with an object in view, nor an earlier frame")
+            _warn(report, f"frame {f}: no camera sees an object; its Gaussians repeat frame {f - 1}'s")
+            for name in ("params_coarse.npz", "gs_soft_ids_coarse.npz"):
+                shutil.copyfile(previous / name, folder / name)
+            previous = folder
+            continue
+        sub = cams[views].to(device)
+        images = torch.from_numpy(np.stack([frames.rgb[f][v] * (labels[f][v] > 0)[..., None] for v in views]))
+        images = images.float().div(255.0).to(device)
+        masks = torch.from_numpy(np.stack([labels[f][v] > 0 for v in views])).float().to(device)
+        g = _initial_gaussians(frames, cams, [labels[f][v] for v in range(c)], f, views, cfg.max_gaussians).to(device)
+        g = _fit_frame(g, sub, images, masks, cfg.iterations)
+        g = g.subset(torch.sigmoid(g.logit_opacities) > 0.02)
+        # Gamma over the objects and, as label M + 1, the background of each view.
+        lab = torch.from_numpy(np.stack([np.where(labels[f][v] > 0, labels[f][v], m + 1) for v in views])).to(device)
+        gamma = rendering_contributions(g, sub, lab, m + 1)
+        seen = (gamma.amax(2) > 1e-3).sum(1)
+        floater = gamma[..., m].sum(1) > gamma[..., :m].amax(2).sum(1)
+        keep = (seen >= min(cfg.min_views, len(views))) & ~floater
+        g, gamma = g.subset(keep), gamma[keep, :, :m]
+        with torch.no_grad():
+            rendered = render(g, sub).rgb
+        report.psnr[str(f)] = {cams.names[v]: round(_psnr(rendered[i], images[i]), 2) for i, v in enumerate(views)}
+        report.gaussians[str(f)] = {"fitted": int(keep.numel()), "kept": int(keep.sum())}
+        full = torch.zeros(len(g), c, m)
+        full[:, views] = gamma.cpu()
+        g.to("cpu").save(folder / "params_coarse.npz")
+        np.savez(folder / "gs_soft_ids_coarse.npz", gaussian_ids_to_object_ids=full.numpy(),
+                 obj_id_to_color=np.array(id_table, dtype=object))
+        previous = folder
+    lap("gaussian splatting + object ids")
+
+    tables, errors = _estimate_poses(raw, frames, labels, m, cfg, min_pixels, report, progress)
+    for v, cam in enumerate(cams.names):
+        (tmp / "obj_poses" / cam).mkdir(parents=True)
+        np.savez(tmp / "obj_poses" / cam / "obj_poses.npz", obj_poses=np.array(tables[v], dtype=object),
+                 obj_poses_error=np.array(errors[v], dtype=object))
+    lap("object poses")
+
+    result = {"raw_scene": str(raw_dir), "objects": m, "frames": total, "cameras": cams.names,
+              "mask_ids": {cams.names[v]: {str(k): g for k, g in mapping[v].items()} for v in range(c)},
+              "config": asdict(cfg), **asdict(report)}
+    (tmp / "prepare_report.json").write_text(json.dumps(result, indent=1))
+    shutil.rmtree(out, ignore_errors=True)
+    os.replace(tmp, out)
+    return result
