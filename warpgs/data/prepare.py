@@ -220,14 +220,14 @@ def _fit_frame(g: Gaussians, cams: Cameras, images: torch.Tensor, masks: torch.T
     return Gaussians(**{k: v.detach() for k, v in params.items()})
 
 
-def _robust_fit(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+def _robust_fit(src: np.ndarray, dst: np.ndarray, device: str) -> np.ndarray:
     """4x4 rigid motion src -> dst, refit twice without correspondences > 3 median residuals."""
     keep = np.ones(len(src), bool)
     T = np.eye(4)
     for _ in range(3):
-        R, t = ops.fit_rigid(torch.from_numpy(src[keep]), torch.from_numpy(dst[keep]),
-                             torch.zeros(int(keep.sum()), dtype=torch.int64), 1)
-        T[:3, :3], T[:3, 3] = R[0].numpy(), t[0].numpy()
+        R, t = ops.fit_rigid(torch.from_numpy(src[keep]).to(device), torch.from_numpy(dst[keep]).to(device),
+                             torch.zeros(int(keep.sum()), dtype=torch.int64, device=device), 1)
+        T[:3, :3], T[:3, 3] = R[0].cpu().numpy(), t[0].cpu().numpy()
         residual = np.linalg.norm(src @ T[:3, :3].T + T[:3, 3] - dst, axis=1)
         keep = residual <= max(3 * np.median(residual[keep]), 0.003)
         if keep.sum() < 3:
@@ -291,6 +291,7 @@ def _estimate_poses(raw: RawScene, frames: _Frames, labels, m: int, cfg: Prepare
     tables = [{colour_key(SEG_PALETTE[o]): {} for o in range(m)} for _ in range(c)]
     errors = [{colour_key(SEG_PALETTE[o]): {} for o in range(m)} for _ in range(c)]
     icp = o3d.pipelines.registration
+    device = _resolve_device(cfg.device)
     for o in tqdm(range(m), desc="object poses", disable=not progress):
         key, obj = colour_key(SEG_PALETTE[o]), o + 1
         seen0 = [v for v in range(c) if frames.available[0, v] and (labels[0][v] == obj).sum() >= min_pixels]
@@ -313,7 +314,7 @@ def _estimate_poses(raw: RawScene, frames: _Frames, labels, m: int, cfg: Prepare
                 continue
             pairs = [_track_correspondences(raw, frames, labels, v, obj, f) for v in range(c)]
             src, dst = np.concatenate([p[0] for p in pairs]), np.concatenate([p[1] for p in pairs])
-            step = _robust_fit(src, dst) if len(src) >= cfg.min_track_points else np.eye(4)
+            step = _robust_fit(src, dst, device) if len(src) >= cfg.min_track_points else np.eye(4)
             estimate = step @ rel
             obs = _object_clouds(cams, frames, labels, f, obj, views)
             result = icp.registration_icp(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(obs)), target,
