@@ -96,6 +96,7 @@ def main() -> None:
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--sizes", type=int, nargs="+", default=[100_000, 1_000_000])
     parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--ops", nargs="+", choices=["knn", "aggregate"], default=["knn", "aggregate"])
     args = parser.parse_args()
     name = torch.cuda.get_device_name() if args.device.startswith("cuda") else "CPU (Warp runs one thread)"
     print(f"# point kernels on {args.device}: {name}\n")
@@ -104,6 +105,8 @@ def main() -> None:
     for n in args.sizes:
         base = {}
         for op, impl, setup, call in cases(n, args.device):
+            if op.split()[0] not in args.ops:
+                continue
             inputs = setup()
             t = median_time(lambda: call(*inputs), args.device, args.repeats)
             mem = peak_memory(lambda: call(*inputs), args.device)

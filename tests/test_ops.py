@@ -173,6 +173,17 @@ def test_masked_aggregate_matches_reference(device, dtype, cmid):
         assert (a - b).abs().max() <= (1e-3 if dtype == torch.float32 else 1e-8) * (1 + b.abs().max()), name
 
 
+def test_masked_aggregate_ignores_whatever_padding_holds():
+    """Padded slots (idx = -1) never reach the sums, even holding NaN (the model skips NaN checks)."""
+    x, w, idx, m = _aggregate_inputs("cpu", torch.float32, k=9)
+    idx[:, 2] = -1
+    clean = ops.masked_pointconv_aggregate(x, w, idx, m)
+    w[:, 2], m[:, 2] = float("nan"), float("inf")
+    with wg.checks.trusted_values():
+        dirty = ops.masked_pointconv_aggregate(x, w, idx, m)
+    assert torch.equal(clean, dirty)
+
+
 def test_masked_aggregate_gradcheck_float64():
     x, w, idx, m = _aggregate_inputs("cpu", n=8, p=10, k=4, cin=3, cmid=2)
     m = m + 0.05  # keep the normaliser away from its eps kink
