@@ -41,38 +41,12 @@ def aggregate_forward_kernel(
     j = o - c * cmid
     acc = wp.float64(0.0)
     s = wp.float64(0.0)
-    # Four neighbours per iteration, branch-free (padding reads row 0, then is dropped): their
-    # loads are independent, so the gather latency overlaps instead of adding up.
-    kk = int(0)
-    while kk + 4 <= num_k:
-        i0 = idx[n, kk]
-        i1 = idx[n, kk + 1]
-        i2 = idx[n, kk + 2]
-        i3 = idx[n, kk + 3]
-        zero = wp.float64(0.0)
-        m0 = wp.float64(m[n, kk]) * wp.float64(w[n, kk, j])
-        m1 = wp.float64(m[n, kk + 1]) * wp.float64(w[n, kk + 1, j])
-        m2 = wp.float64(m[n, kk + 2]) * wp.float64(w[n, kk + 2, j])
-        m3 = wp.float64(m[n, kk + 3]) * wp.float64(w[n, kk + 3, j])
-        x0 = wp.float64(x[wp.max(i0, wp.int64(0)), c])
-        x1 = wp.float64(x[wp.max(i1, wp.int64(0)), c])
-        x2 = wp.float64(x[wp.max(i2, wp.int64(0)), c])
-        x3 = wp.float64(x[wp.max(i3, wp.int64(0)), c])
-        # Selects, not products with 0: a padded slot's NaN never reaches the sums.
-        acc += wp.where(i0 >= wp.int64(0), m0 * x0, zero) + wp.where(i1 >= wp.int64(0), m1 * x1, zero)
-        acc += wp.where(i2 >= wp.int64(0), m2 * x2, zero) + wp.where(i3 >= wp.int64(0), m3 * x3, zero)
-        s += wp.where(i0 >= wp.int64(0), wp.float64(m[n, kk]), zero) + wp.where(
-            i1 >= wp.int64(0), wp.float64(m[n, kk + 1]), zero)
-        s += wp.where(i2 >= wp.int64(0), wp.float64(m[n, kk + 2]), zero) + wp.where(
-            i3 >= wp.int64(0), wp.float64(m[n, kk + 3]), zero)
-        kk += 4
-    while kk < num_k:
+    for kk in range(num_k):
         i = idx[n, kk]
         if i >= wp.int64(0):
             mk = wp.float64(m[n, kk])
             s += mk
             acc += mk * wp.float64(x[i, c]) * wp.float64(w[n, kk, j])
-        kk += 1
     d = wp.max(s, wp.float64(eps))
     out[n, o] = type(out[0, 0])(acc / d)
     if o == 0:
