@@ -14,11 +14,12 @@ outputs of the learned front ends (a raw scene, see :mod:`warpgs.data.raw`):
    mostly onto background pixels (floaters) are dropped.
 3. Object ids per Gaussian from rendering contributions (:func:`warpgs.rendering_contributions`),
    stored as the layout's Gamma scores.
-4. Object poses: per camera, frame-to-frame motions start from :func:`warpgs.ops.fit_rigid`
-   on 3D-lifted point tracks (robust, outliers trimmed), and ICP (open3d, point-to-plane)
-   refines each against the object's frame-0 point cloud fused from every camera, so the
-   poses do not drift. The ICP residual is the camera's pose error; the scene reader takes
-   the lowest-error camera per frame and moves the reference frame's Gaussians by it.
+4. Object poses: :func:`warpgs.ops.fit_rigid` (robust, outliers trimmed) on 3D-lifted point
+   tracks of every camera from frame 0 to each frame, so poses do not drift; where too few
+   tracks reach back, frame-to-frame fits are chained and ICP (open3d) against the object's
+   frame-0 point cloud fused from every camera refines them. Each camera's residual against
+   that cloud is its pose error; the scene reader takes the lowest-error camera per frame and
+   moves the reference frame's Gaussians by it.
 
 The output is the scene layout (``warpgs.data.scene``) plus ``depth/`` and
 ``prepare_report.json`` (timings, PSNR per view, warnings). It is written to a temporary
@@ -64,7 +65,8 @@ class PrepareConfig:
         min_mask_fraction: masks smaller than this fraction of the image are ignored.
         association_radius: [m] mask centroids farther apart than this never match.
         icp_distance: [m] ICP correspondence distance (halved in a second, finer pass).
-        min_track_points: with fewer track correspondences a frame's motion starts from rest (ICP alone).
+        min_track_points: correspondences a track fit needs; with fewer from frame 0 the frame-to-frame
+            fit is chained and refined by ICP (with fewer of those too, ICP starts from the last pose).
         device: "auto" (CUDA when available), "cpu" or "cuda[:i]" for the splatting fits.
     """
 
@@ -74,7 +76,7 @@ class PrepareConfig:
     min_mask_fraction: float = 30 / (640 * 480)
     association_radius: float = 0.15
     icp_distance: float = 0.01
-    min_track_points: int = 6
+    min_track_points: int = 20
     device: str = "auto"
 
 
@@ -91,12 +93,17 @@ def _warn(report: _Report, message: str) -> None:
     warnings.warn(message, stacklevel=3)
 
 
-def _lift(cam: Cameras, depth: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
-    """World points of pixel centres (xs, ys) at their depth (camera ``cam``, one camera)."""
+def _lift(cam: Cameras, depth: np.ndarray, xs: np.ndarray, ys: np.ndarray, uv: np.ndarray | None = None) -> np.ndarray:
+    """World points of pixels (xs, ys) at their depth (camera ``cam``, one camera).
+
+    The rays go through the pixel centres, or through ``uv`` (P, 2) sub-pixel positions
+    (OpenCV convention, e.g. tracks) with the depth of the pixel holding them.
+    """
     K = cam.K[0].double().numpy()
     c2w = np.linalg.inv(cam.w2c[0].double().numpy())
     z = depth[ys, xs].astype(np.float64)
-    local = np.stack([(xs + 0.5 - K[0, 2]) / K[0, 0] * z, (ys + 0.5 - K[1, 2]) / K[1, 1] * z, z], 1)
+    u, v = (xs + 0.5, ys + 0.5) if uv is None else (uv[:, 0], uv[:, 1])
+    local = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], 1)
     return local @ c2w[:3, :3].T + c2w[:3, 3]
 
 
@@ -235,24 +242,32 @@ def _robust_fit(src: np.ndarray, dst: np.ndarray, device: str) -> np.ndarray:
     return T
 
 
-def _track_correspondences(raw: RawScene, frames: _Frames, labels, view: int, obj: int, f: int):
-    """3D points of object ``obj`` at frames f-1 and f from camera ``view``'s tracks (both (P, 3))."""
+def _track_correspondences(raw: RawScene, frames: _Frames, labels, view: int, obj: int, fa: int, fb: int):
+    """3D points of object ``obj`` at frames ``fa`` and ``fb`` from camera ``view``'s tracks (both (P, 3))."""
     none = (np.zeros((0, 3)), np.zeros((0, 3)))
-    if raw.tracks[view] is None or not (frames.available[f, view] and frames.available[f - 1, view]):
+    if raw.tracks[view] is None or not (frames.available[fa, view] and frames.available[fb, view]):
         return none
     xy, visible = raw.tracks[view]
-    if f >= xy.shape[1]:
+    if max(fa, fb) >= xy.shape[1]:
         return none
-    h, w = labels[f - 1][view].shape
-    ok = visible[:, f - 1] & visible[:, f]
-    a, b = np.floor(xy[ok, f - 1]).astype(int), np.floor(xy[ok, f]).astype(int)
+    h, w = labels[fa][view].shape
+    ok = visible[:, fa] & visible[:, fb]
+    ua, ub = xy[ok, fa], xy[ok, fb]
+    a, b = np.floor(ua).astype(int), np.floor(ub).astype(int)
     inside = (a >= 0).all(1) & (a[:, 0] < w) & (a[:, 1] < h) & (b >= 0).all(1) & (b[:, 0] < w) & (b[:, 1] < h)
-    a, b = a[inside], b[inside]
-    da, db = frames.depth[f - 1][view], frames.depth[f][view]
-    on = (labels[f - 1][view][a[:, 1], a[:, 0]] == obj) & (labels[f][view][b[:, 1], b[:, 0]] == obj) & \
+    a, b, ua, ub = a[inside], b[inside], ua[inside], ub[inside]
+    da, db = frames.depth[fa][view], frames.depth[fb][view]
+    on = (labels[fa][view][a[:, 1], a[:, 0]] == obj) & (labels[fb][view][b[:, 1], b[:, 0]] == obj) & \
         (da[a[:, 1], a[:, 0]] > 0) & (db[b[:, 1], b[:, 0]] > 0)
     cam = raw.cameras[view]
-    return _lift(cam, da, a[on, 0], a[on, 1]), _lift(cam, db, b[on, 0], b[on, 1])
+    return _lift(cam, da, a[on, 0], a[on, 1], ua[on]), _lift(cam, db, b[on, 0], b[on, 1], ub[on])
+
+
+def _track_fit(raw, frames, labels, obj: int, fa: int, fb: int, device: str):
+    """(motion fa -> fb from every camera's tracks, correspondence count)."""
+    pairs = [_track_correspondences(raw, frames, labels, v, obj, fa, fb) for v in range(len(raw.cameras))]
+    src, dst = np.concatenate([p[0] for p in pairs]), np.concatenate([p[1] for p in pairs])
+    return (_robust_fit(src, dst, device) if len(src) >= 3 else np.eye(4)), len(src)
 
 
 def _object_clouds(cameras: Cameras, frames: _Frames, labels, frame: int, obj: int, views, limit: int = 6000):
@@ -278,10 +293,12 @@ def _estimate_poses(raw: RawScene, frames: _Frames, labels, m: int, cfg: Prepare
                     report: _Report, progress: bool):
     """Per camera {colour key: {frame: 4x4}} poses and errors; object frames at their frame-0 centroids.
 
-    Frame f's motion from f-1: one robust fit over the track correspondences of every camera;
-    then point-to-point ICP of every camera's points at f against the object's frame-0 cloud
-    refines it (kept where ICP converges near the tracks' answer: a symmetric object lets ICP
-    slide). Each camera that sees the object gets that pose with its own residual as error.
+    Frame f's pose: one robust fit over every camera's track correspondences between frame 0
+    and f. Where too few tracks reach back to frame 0, the fit from f-1 to f is chained on and
+    point-to-point ICP of the cameras' points at f against the object's frame-0 cloud refines
+    it. (With plenty of tracks ICP made poses worse on simulated scenes, 640x480 cubes: 1.15 cm
+    / 5.5 degrees worst with it, 0.12 cm / 4.4 without.) Each camera that sees the object gets
+    that pose with its own residual against the frame-0 cloud as error.
     """
     import open3d as o3d
     from scipy.spatial import cKDTree
@@ -312,20 +329,26 @@ def _estimate_poses(raw: RawScene, frames: _Frames, labels, m: int, cfg: Prepare
             if not views:
                 lost.append(f)
                 continue
-            pairs = [_track_correspondences(raw, frames, labels, v, obj, f) for v in range(c)]
-            src, dst = np.concatenate([p[0] for p in pairs]), np.concatenate([p[1] for p in pairs])
-            step = _robust_fit(src, dst, device) if len(src) >= cfg.min_track_points else np.eye(4)
-            estimate = step @ rel
-            obs = _object_clouds(cams, frames, labels, f, obj, views)
-            result = icp.registration_icp(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(obs)), target,
-                                          cfg.icp_distance, np.linalg.inv(estimate),
-                                          icp.TransformationEstimationPointToPoint(),
-                                          icp.ICPConvergenceCriteria(max_iteration=50))
-            refined = np.linalg.inv(np.asarray(result.transformation))
-            change = refined @ np.linalg.inv(estimate)
-            if (result.fitness >= 0.8 and np.linalg.norm(change[:3, 3]) <= 2 * cfg.icp_distance
-                    and _rotation_angle(change[:3, :3]) <= 5.0):
-                estimate = refined
+            # Long tracks from frame 0 fit frame f directly (no drift); where too few survive,
+            # the step from the previous frame is chained on.
+            direct, count = _track_fit(raw, frames, labels, obj, 0, f, device)
+            if count >= cfg.min_track_points:
+                estimate = direct
+            else:
+                step, steps = _track_fit(raw, frames, labels, obj, f - 1, f, device)
+                estimate = (step if steps >= cfg.min_track_points else np.eye(4)) @ rel
+                # Too few tracks reach back to frame 0: ICP against the frame-0 cloud refines the
+                # chained estimate (kept where it converges near it: a symmetric object lets ICP slide).
+                obs = _object_clouds(cams, frames, labels, f, obj, views)
+                result = icp.registration_icp(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(obs)), target,
+                                              cfg.icp_distance, np.linalg.inv(estimate),
+                                              icp.TransformationEstimationPointToPoint(),
+                                              icp.ICPConvergenceCriteria(max_iteration=50))
+                refined = np.linalg.inv(np.asarray(result.transformation))
+                change = refined @ np.linalg.inv(estimate)
+                if (result.fitness >= 0.8 and np.linalg.norm(change[:3, 3]) <= 2 * cfg.icp_distance
+                        and _rotation_angle(change[:3, :3]) <= 5.0):
+                    estimate = refined
             rel = estimate
             back = np.linalg.inv(rel)
             for v in views:
