@@ -124,7 +124,7 @@ def _write_png(path: Path, image: np.ndarray) -> None:
 
 
 def simulate_raw_scene(scene_dir: str | os.PathLike, out_dir: str | os.PathLike, seed: int = 0,
-                       tracks_per_camera: int = 600, track_noise_px: float = 0.5, track_drift_px: float = 0.05,
+                       tracks_per_camera: int = 3000, track_noise_px: float = 0.5, track_drift_px: float = 0.05,
                        track_outliers: float = 0.02, colour_masks: tuple[int, ...] = (0,)) -> Path:
     """A raw scene from a simulated one (``warpgs.data.generate``), as the front ends would give it.
 
