@@ -19,6 +19,36 @@ from warpgs.data.scene import Scene, SceneDataset
 FAST = PrepareConfig(iterations=40, max_gaussians=2500, device="cpu")
 
 
+def _id_accuracy(sim: Scene, out: Scene, match: dict, frame: int) -> float:
+    """Fraction of frame ``frame``'s Gaussians whose id is the nearest simulated surface's object."""
+    gt = sim.ground_truth()["poses"]
+    g = out.gaussians(frame)
+    distances = []
+    for i, path in enumerate(sorted((sim.path / "gt" / "meshes").glob("*.obj"))):
+        surface = trimesh.load(path).sample(4000, seed=i)
+        distances.append(cKDTree(surface @ gt[frame, i, :3, :3].T + gt[frame, i, :3, 3]).query(g.means.numpy())[0])
+    truth = np.stack(distances, 1).argmin(1)
+    ours = np.array([match[int(o)] for o in g.object_ids])
+    return float((ours == truth).mean())
+
+
+def _pose_errors(sim: Scene, out: Scene, match: dict) -> dict:
+    """Per our object: worst (translation [m] of its frame-0 centre, rotation [deg]) over the frames."""
+    gt = sim.ground_truth()["poses"]
+    P = out.poses
+    worst = {}
+    for o, i in match.items():
+        centre = np.append(P[0, o, :3, 3], 1.0)
+        t_max, r_max = 0.0, 0.0
+        for f in range(out.num_frames):
+            ours, true = P[f, o] @ np.linalg.inv(P[0, o]), gt[f, i] @ np.linalg.inv(gt[0, i])
+            t_max = max(t_max, float(np.linalg.norm((ours @ centre - true @ centre)[:3])))
+            R = ours[:3, :3] @ true[:3, :3].T
+            r_max = max(r_max, float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1)))))
+        worst[o] = (t_max, r_max)
+    return worst
+
+
 @pytest.fixture(scope="module")
 def simulated(tmp_path_factory):
     root = tmp_path_factory.mktemp("prepare")
@@ -79,18 +109,9 @@ def test_object_ids_of_gaussians(prepared):
     sim, out, _ = prepared
     sim, out = Scene(sim), Scene(out)
     match = _match_objects(sim, out)
-    gt = sim.ground_truth()["poses"]
-    meshes = sorted((sim.path / "gt" / "meshes").glob("*.obj"))
     for frame in out.gs_frames:
-        g = out.gaussians(frame)
-        distances = []
-        for i, path in enumerate(meshes):
-            surface = trimesh.load(path).sample(4000, seed=i)
-            distances.append(cKDTree(surface @ gt[frame, i, :3, :3].T + gt[frame, i, :3, 3]).query(g.means.numpy())[0])
-        truth = np.stack(distances, 1).argmin(1)
-        ours = np.array([match[int(o)] for o in g.object_ids])
-        # Measured 95-96% at 128x96 (the misses lie within ~5 mm of two touching cubes).
-        assert (ours == truth).mean() >= 0.93
+        # Measured 95-96% at 128x96 (the misses lie within ~5 mm of two touching cubes); 98% at 640x480.
+        assert _id_accuracy(sim, out, match, frame) >= 0.93
 
 
 def test_object_poses_follow_the_simulation(prepared):
@@ -101,22 +122,28 @@ def test_object_poses_follow_the_simulation(prepared):
     """
     sim, out, _ = prepared
     sim, out = Scene(sim), Scene(out)
-    match = _match_objects(sim, out)
-    gt = sim.ground_truth()["poses"]
-    P = out.poses
     assert out.pose_found.all()
     pixels = np.stack([(out.labels(f)[:, None] == torch.arange(1, out.num_objects + 1)[None, :, None, None])
                        .sum((0, 2, 3)).numpy() for f in range(out.num_frames)]).min(0)
-    for o, i in match.items():
-        centre = np.append(P[0, o, :3, 3], 1.0)
-        worst_t, worst_r = 0.0, 0.0
-        for f in range(out.num_frames):
-            ours, true = P[f, o] @ np.linalg.inv(P[0, o]), gt[f, i] @ np.linalg.inv(gt[0, i])
-            worst_t = max(worst_t, float(np.linalg.norm((ours @ centre - true @ centre)[:3])))
-            R = ours[:3, :3] @ true[:3, :3].T
-            worst_r = max(worst_r, float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1)))))
-        assert worst_t <= 0.01, o
-        assert worst_r <= (3.0 if pixels[o] >= 250 else 12.0), (o, pixels[o], worst_r)
+    for o, (t_max, r_max) in _pose_errors(sim, out, _match_objects(sim, out)).items():
+        assert t_max <= 0.01, o
+        assert r_max <= (3.0 if pixels[o] >= 250 else 12.0), (o, pixels[o], r_max)
+
+
+@pytest.mark.slow
+def test_paper_resolution_meets_the_targets(tmp_path):
+    """640x480, 4 cameras, a collapsing tower of cubes: splats >= 30 dB, ids >= 97%, poses within
+    1 cm and 3 degrees (measured 32.5 dB, 97.7-98.2%, 0.03 cm, 0.7 degrees; ~4 minutes on 2 cores)."""
+    sim = tmp_path / "sim"
+    generate_scene(sim, "cube_stacks", 3, wg.Cameras.from_rig("table4", width=640, height=480), num_frames=4)
+    raw = simulate_raw_scene(sim, tmp_path / "raw", seed=1)
+    report = prepare_scene(raw, tmp_path / "out", PrepareConfig(device="cpu"), progress=False)
+    assert min(p for per_view in report["psnr"].values() for p in per_view.values()) >= 30.0
+    sim, out = Scene(sim), Scene(tmp_path / "out")
+    match = _match_objects(sim, out)
+    assert min(_id_accuracy(sim, out, match, f) for f in out.gs_frames) >= 0.97
+    for o, (t_max, r_max) in _pose_errors(sim, out, match).items():
+        assert t_max <= 0.01 and r_max <= 3.0, (o, t_max, r_max)
 
 
 def test_prepared_scene_trains(prepared):
