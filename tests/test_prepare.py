@@ -174,6 +174,27 @@ def test_missing_frames_and_empty_masks_warn_and_still_prepare(simulated, tmp_pa
     assert np.isfinite(scene.poses).all()
 
 
+def test_stereo_depth_files_and_a_frame_no_camera_has(simulated, tmp_path):
+    """depth/<cam>/<frame>.npy (float metres) reads like the PNGs; a frame missing everywhere
+    repeats the previous frame's Gaussians, with a warning."""
+    import cv2
+
+    _, raw = simulated
+    alt = tmp_path / "raw"
+    shutil.copytree(raw, alt)
+    for png in sorted((alt / "depth").rglob("*.png")):
+        np.save(png.with_suffix(".npy"), cv2.imread(str(png), cv2.IMREAD_UNCHANGED).astype(np.float32) / 1000.0)
+        png.unlink()
+    for cam in RawScene(raw).cameras.names:
+        (alt / "rgb" / cam / "00001.png").unlink()
+    with pytest.warns(UserWarning, match="frame 1: no camera sees an object"):
+        prepare_scene(alt, tmp_path / "out", PrepareConfig(iterations=10, max_gaussians=1500, device="cpu"),
+                      progress=False)
+    out = tmp_path / "out" / "gs"
+    assert (out / "1" / "params_coarse.npz").read_bytes() == (out / "0" / "params_coarse.npz").read_bytes()
+    assert np.isfinite(Scene(tmp_path / "out").poses).all()
+
+
 @pytest.mark.parametrize("damage, message", [
     (lambda p: (p / "camera_meta.json").unlink(), "camera_meta.json"),
     (lambda p: np.savez(p / "tracks" / "cam0.npz", xy=np.zeros((3, 2))), "xy must be"),
