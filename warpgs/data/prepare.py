@@ -46,8 +46,8 @@ from tqdm import tqdm
 from .. import ops
 from ..cameras import Cameras
 from ..gaussians import SH_C0, Gaussians
-from ..render import assign_object_ids, render, rendering_contributions
-from .generate import SEG_PALETTE
+from ..render import render, rendering_contributions
+from .generate import SEG_PALETTE, _write_png
 from .raw import RawScene
 from .scene import colour_key
 
@@ -404,8 +404,6 @@ def prepare_scene(raw_dir: str | os.PathLike, out_dir: str | os.PathLike, config
     tmp = out.with_name(out.name + f".tmp-{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
     for v, cam in enumerate(cams.names):
-        for kind in ("rgb", "seg", "depth"):
-            (tmp / kind / cam).mkdir(parents=True, exist_ok=True)
         for f in range(total):
             lab = labels[f][v]
             rgb = frames.rgb[f][v] if frames.rgb[f][v] is not None else np.zeros((cams.height, cams.width, 3), np.uint8)
@@ -413,11 +411,11 @@ def prepare_scene(raw_dir: str | os.PathLike, out_dir: str | os.PathLike, config
             seg = np.zeros((*lab.shape, 3), np.uint8)
             seg[lab > 0] = SEG_PALETTE[lab[lab > 0] - 1]
             name = f"{f:05d}.png"
-            cv2.imwrite(str(tmp / "rgb" / cam / name), cv2.cvtColor(rgb * (lab > 0)[..., None].astype(np.uint8),
-                                                                   cv2.COLOR_RGB2BGR))
-            cv2.imwrite(str(tmp / "seg" / cam / name), cv2.cvtColor(seg, cv2.COLOR_RGB2BGR))
-            cv2.imwrite(str(tmp / "depth" / cam / name),
-                        np.clip(np.round(depth * 1000.0), 0, 65535).astype(np.uint16) * (lab > 0))
+            _write_png(tmp / "rgb" / cam / name, cv2.cvtColor(rgb * (lab > 0)[..., None].astype(np.uint8),
+                                                              cv2.COLOR_RGB2BGR))
+            _write_png(tmp / "seg" / cam / name, cv2.cvtColor(seg, cv2.COLOR_RGB2BGR))
+            _write_png(tmp / "depth" / cam / name,
+                       np.clip(np.round(depth * 1000.0), 0, 65535).astype(np.uint16) * (lab > 0))
     cams.to_json(tmp / "camera_meta.json")
     lap("write images")
 

@@ -31,6 +31,7 @@ import torch
 from ..atomic import atomic_write
 from ..cameras import Cameras
 from ..npzfile import load_npz
+from .generate import _write_png
 from .scene import Scene, _read_png
 
 __all__ = ["RawScene", "simulate_raw_scene"]
@@ -115,12 +116,6 @@ class RawScene:
             return im.astype(np.int64)
         rgb = cv2.cvtColor(im[..., :3], cv2.COLOR_BGR2RGB).astype(np.int64)
         return (rgb[..., 0] << 16) | (rgb[..., 1] << 8) | rgb[..., 2]
-
-
-def _write_png(path: Path, image: np.ndarray) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(path), image):
-        raise OSError(f"{path}: could not write image")
 
 
 def simulate_raw_scene(scene_dir: str | os.PathLike, out_dir: str | os.PathLike, seed: int = 0,
