@@ -55,6 +55,7 @@ def simulated(tmp_path_factory):
     sim = root / "cube_stacks" / "train" / "scene_00000"
     generate_scene(sim, "cube_stacks", 3, wg.Cameras.from_rig("table4", width=128, height=96), num_frames=4)
     raw = simulate_raw_scene(sim, root / "raw", seed=1)
+    assert sorted(p.name for p in raw.iterdir()) == ["camera_meta.json", "depth", "masks", "rgb", "tracks"]  # no gt/
     return sim, raw
 
 
