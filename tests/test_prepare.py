@@ -201,6 +201,7 @@ def test_stereo_depth_files_and_a_frame_no_camera_has(simulated, tmp_path):
     (lambda p: np.savez(p / "tracks" / "cam0.npz", xy=np.zeros((3, 2))), "xy must be"),
     (lambda p: [f.unlink() for f in (p / "rgb").rglob("*.png")], "no frames"),
     (lambda p: [f.unlink() for f in sorted((p / "rgb").rglob("*.png")) if int(f.stem) > 2], "at least 4"),
+    (lambda p: [f.unlink() for f in sorted((p / "rgb").rglob("*.png")) if int(f.stem) == 0], "frame 0 has no camera"),
 ])
 def test_bad_raw_scenes_get_clear_errors(simulated, tmp_path, damage, message):
     _, raw = simulated
@@ -209,7 +210,7 @@ def test_bad_raw_scenes_get_clear_errors(simulated, tmp_path, damage, message):
     damage(broken)
     with pytest.raises(ValueError, match=message):
         prepare_scene(broken, tmp_path / "out", FAST, progress=False)
-    assert not (tmp_path / "out").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["raw"]  # no output, no temporary folder
 
 
 def test_cli_prints_the_timings(simulated, tmp_path, capsys):

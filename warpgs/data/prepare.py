@@ -403,73 +403,78 @@ def prepare_scene(raw_dir: str | os.PathLike, out_dir: str | os.PathLike, config
     out = Path(out_dir)
     tmp = out.with_name(out.name + f".tmp-{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
-    for v, cam in enumerate(cams.names):
-        for f in range(total):
-            lab = labels[f][v]
-            rgb = frames.rgb[f][v] if frames.rgb[f][v] is not None else np.zeros((cams.height, cams.width, 3), np.uint8)
-            depth = frames.depth[f][v] if frames.depth[f][v] is not None else np.zeros(lab.shape, np.float32)
-            seg = np.zeros((*lab.shape, 3), np.uint8)
-            seg[lab > 0] = SEG_PALETTE[lab[lab > 0] - 1]
-            name = f"{f:05d}.png"
-            _write_png(tmp / "rgb" / cam / name, cv2.cvtColor(rgb * (lab > 0)[..., None].astype(np.uint8),
-                                                              cv2.COLOR_RGB2BGR))
-            _write_png(tmp / "seg" / cam / name, cv2.cvtColor(seg, cv2.COLOR_RGB2BGR))
-            _write_png(tmp / "depth" / cam / name,
-                       np.clip(np.round(depth * 1000.0), 0, 65535).astype(np.uint16) * (lab > 0))
-    cams.to_json(tmp / "camera_meta.json")
-    lap("write images")
+    try:  # an interrupted or failed run leaves neither a partial scene nor its temporary folder
+        for v, cam in enumerate(cams.names):
+            for f in range(total):
+                lab = labels[f][v]
+                rgb = frames.rgb[f][v] if frames.rgb[f][v] is not None else np.zeros((*lab.shape, 3), np.uint8)
+                depth = frames.depth[f][v] if frames.depth[f][v] is not None else np.zeros(lab.shape, np.float32)
+                seg = np.zeros((*lab.shape, 3), np.uint8)
+                seg[lab > 0] = SEG_PALETTE[lab[lab > 0] - 1]
+                name = f"{f:05d}.png"
+                _write_png(tmp / "rgb" / cam / name, cv2.cvtColor(rgb * (lab > 0)[..., None].astype(np.uint8),
+                                                                  cv2.COLOR_RGB2BGR))
+                _write_png(tmp / "seg" / cam / name, cv2.cvtColor(seg, cv2.COLOR_RGB2BGR))
+                _write_png(tmp / "depth" / cam / name,
+                           np.clip(np.round(depth * 1000.0), 0, 65535).astype(np.uint16) * (lab > 0))
+        cams.to_json(tmp / "camera_meta.json")
+        lap("write images")
 
-    id_table = {name: [(i + 1, [int(x) for x in SEG_PALETTE[i]]) for i in range(m)] for name in cams.names}
-    previous = None
-    for f in tqdm(range(total - 3), desc="Gaussian Splatting per frame", disable=not progress):
-        folder = tmp / "gs" / str(f)
-        folder.mkdir(parents=True)
-        views = [v for v in range(c) if frames.available[f, v] and (labels[f][v] > 0).any()]
-        if not views:
-            if previous is None:
-                raise ValueError(f"{raw_dir}: frame {f} has no camera with an object in view, nor an earlier frame")
-            _warn(report, f"frame {f}: no camera sees an object; its Gaussians repeat frame {f - 1}'s")
-            for name in ("params_coarse.npz", "gs_soft_ids_coarse.npz"):
-                shutil.copyfile(previous / name, folder / name)
+        id_table = {name: [(i + 1, [int(x) for x in SEG_PALETTE[i]]) for i in range(m)] for name in cams.names}
+        previous = None
+        for f in tqdm(range(total - 3), desc="Gaussian Splatting per frame", disable=not progress):
+            folder = tmp / "gs" / str(f)
+            folder.mkdir(parents=True)
+            views = [v for v in range(c) if frames.available[f, v] and (labels[f][v] > 0).any()]
+            if not views:
+                if previous is None:
+                    raise ValueError(f"{raw_dir}: frame {f} has no camera with an object in view, nor an earlier frame")
+                _warn(report, f"frame {f}: no camera sees an object; its Gaussians repeat frame {f - 1}'s")
+                for name in ("params_coarse.npz", "gs_soft_ids_coarse.npz"):
+                    shutil.copyfile(previous / name, folder / name)
+                previous = folder
+                continue
+            sub = cams[views].to(device)
+            images = torch.from_numpy(np.stack([frames.rgb[f][v] * (labels[f][v] > 0)[..., None] for v in views]))
+            images = images.float().div(255.0).to(device)
+            masks = torch.from_numpy(np.stack([labels[f][v] > 0 for v in views])).float().to(device)
+            g = _initial_gaussians(frames, cams, labels[f], f, views, cfg.max_gaussians).to(device)
+            g = _fit_frame(g, sub, images, masks, cfg.iterations)
+            g = g.subset(torch.sigmoid(g.logit_opacities) > 0.02)
+            # Gamma over the objects and, as label M + 1, the background of each view.
+            lab = torch.from_numpy(np.stack([np.where(labels[f][v] > 0, labels[f][v], m + 1) for v in views]))
+            lab = lab.to(device)
+            gamma = rendering_contributions(g, sub, lab, m + 1)
+            seen = (gamma.amax(2) > 1e-3).sum(1)
+            floater = gamma[..., m].sum(1) > gamma[..., :m].amax(2).sum(1)
+            keep = (seen >= min(cfg.min_views, len(views))) & ~floater
+            g, gamma = g.subset(keep), gamma[keep, :, :m]
+            with torch.no_grad():
+                rendered = render(g, sub).rgb
+            report.psnr[str(f)] = {cams.names[v]: round(_psnr(rendered[i], images[i]), 2) for i, v in enumerate(views)}
+            report.gaussians[str(f)] = {"fitted": int(keep.numel()), "kept": int(keep.sum())}
+            full = torch.zeros(len(g), c, m)
+            full[:, views] = gamma.cpu()
+            g.to("cpu").save(folder / "params_coarse.npz")
+            np.savez(folder / "gs_soft_ids_coarse.npz", gaussian_ids_to_object_ids=full.numpy(),
+                     obj_id_to_color=np.array(id_table, dtype=object))
             previous = folder
-            continue
-        sub = cams[views].to(device)
-        images = torch.from_numpy(np.stack([frames.rgb[f][v] * (labels[f][v] > 0)[..., None] for v in views]))
-        images = images.float().div(255.0).to(device)
-        masks = torch.from_numpy(np.stack([labels[f][v] > 0 for v in views])).float().to(device)
-        g = _initial_gaussians(frames, cams, [labels[f][v] for v in range(c)], f, views, cfg.max_gaussians).to(device)
-        g = _fit_frame(g, sub, images, masks, cfg.iterations)
-        g = g.subset(torch.sigmoid(g.logit_opacities) > 0.02)
-        # Gamma over the objects and, as label M + 1, the background of each view.
-        lab = torch.from_numpy(np.stack([np.where(labels[f][v] > 0, labels[f][v], m + 1) for v in views])).to(device)
-        gamma = rendering_contributions(g, sub, lab, m + 1)
-        seen = (gamma.amax(2) > 1e-3).sum(1)
-        floater = gamma[..., m].sum(1) > gamma[..., :m].amax(2).sum(1)
-        keep = (seen >= min(cfg.min_views, len(views))) & ~floater
-        g, gamma = g.subset(keep), gamma[keep, :, :m]
-        with torch.no_grad():
-            rendered = render(g, sub).rgb
-        report.psnr[str(f)] = {cams.names[v]: round(_psnr(rendered[i], images[i]), 2) for i, v in enumerate(views)}
-        report.gaussians[str(f)] = {"fitted": int(keep.numel()), "kept": int(keep.sum())}
-        full = torch.zeros(len(g), c, m)
-        full[:, views] = gamma.cpu()
-        g.to("cpu").save(folder / "params_coarse.npz")
-        np.savez(folder / "gs_soft_ids_coarse.npz", gaussian_ids_to_object_ids=full.numpy(),
-                 obj_id_to_color=np.array(id_table, dtype=object))
-        previous = folder
-    lap("gaussian splatting + object ids")
+        lap("gaussian splatting + object ids")
 
-    tables, errors = _estimate_poses(raw, frames, labels, m, cfg, min_pixels, report, progress)
-    for v, cam in enumerate(cams.names):
-        (tmp / "obj_poses" / cam).mkdir(parents=True)
-        np.savez(tmp / "obj_poses" / cam / "obj_poses.npz", obj_poses=np.array(tables[v], dtype=object),
-                 obj_poses_error=np.array(errors[v], dtype=object))
-    lap("object poses")
+        tables, errors = _estimate_poses(raw, frames, labels, m, cfg, min_pixels, report, progress)
+        for v, cam in enumerate(cams.names):
+            (tmp / "obj_poses" / cam).mkdir(parents=True)
+            np.savez(tmp / "obj_poses" / cam / "obj_poses.npz", obj_poses=np.array(tables[v], dtype=object),
+                     obj_poses_error=np.array(errors[v], dtype=object))
+        lap("object poses")
 
-    result = {"raw_scene": str(raw_dir), "objects": m, "frames": total, "cameras": cams.names,
-              "mask_ids": {cams.names[v]: {str(k): g for k, g in mapping[v].items()} for v in range(c)},
-              "config": asdict(cfg), **asdict(report)}
-    (tmp / "prepare_report.json").write_text(json.dumps(result, indent=1))
-    shutil.rmtree(out, ignore_errors=True)
-    os.replace(tmp, out)
+        result = {"raw_scene": str(raw_dir), "objects": m, "frames": total, "cameras": cams.names,
+                  "mask_ids": {cams.names[v]: {str(k): g for k, g in mapping[v].items()} for v in range(c)},
+                  "config": asdict(cfg), **asdict(report)}
+        (tmp / "prepare_report.json").write_text(json.dumps(result, indent=1))
+        shutil.rmtree(out, ignore_errors=True)
+        os.replace(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
     return result
