@@ -213,6 +213,14 @@ def test_bad_raw_scenes_get_clear_errors(simulated, tmp_path, damage, message):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["raw"]  # no output, no temporary folder
 
 
+@pytest.mark.parametrize("field, value", [("iterations", -1), ("max_gaussians", 0), ("min_track_points", 2.5),
+                                          ("icp_distance", 0.0), ("association_radius", float("nan")),
+                                          ("device", "tpu")])
+def test_bad_settings_get_clear_errors(field, value):
+    with pytest.raises(ValueError, match=field):
+        PrepareConfig(**{field: value})
+
+
 def test_cli_prints_the_timings(simulated, tmp_path, capsys):
     from warpgs.prepare import main
 

@@ -1,11 +1,13 @@
 """python -m warpgs.prepare RAW_SCENE --out SCENE: multi-view recordings -> training data.
 
 See :mod:`warpgs.data.prepare` for the steps and :mod:`warpgs.data.raw` for the input layout.
+Every :class:`~warpgs.data.prepare.PrepareConfig` field is a flag (``--max-gaussians 8000``).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 from pathlib import Path
 
 from .data.prepare import PrepareConfig, prepare_scene
@@ -18,13 +20,13 @@ def main(argv=None) -> None:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("raw_scene", type=Path, help="raw scene folder (camera_meta.json, rgb/, depth/, masks/, tracks/)")
     p.add_argument("--out", type=Path, required=True, help="scene folder to write (replaced when complete)")
-    defaults = PrepareConfig()
-    p.add_argument("--max-gaussians", type=int, default=defaults.max_gaussians, help="Gaussians a frame starts from")
-    p.add_argument("--iterations", type=int, default=defaults.iterations, help="Adam steps per frame's splatting fit")
-    p.add_argument("--device", default=defaults.device, help="auto, cpu or cuda[:i] for the splatting fits")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    for f in dataclasses.fields(PrepareConfig):
+        p.add_argument("--" + f.name.replace("_", "-"), type=type(f.default), default=f.default,
+                       help=f"PrepareConfig.{f.name} (default {f.default})")
     a = p.parse_args(argv)
-    report = prepare_scene(a.raw_scene, a.out, PrepareConfig(max_gaussians=a.max_gaussians, iterations=a.iterations,
-                                                             device=a.device))
+    config = PrepareConfig(**{f.name: getattr(a, f.name) for f in dataclasses.fields(PrepareConfig)})
+    report = prepare_scene(a.raw_scene, a.out, config, progress=not a.quiet)
     print(f"{a.out}: {report['objects']} objects, {report['frames']} frames, {len(report['warnings'])} warnings")
     print("| step | seconds |\n|---|---|")
     for name, seconds in report["timings"].items():

@@ -79,6 +79,18 @@ class PrepareConfig:
     min_track_points: int = 20
     device: str = "auto"
 
+    def __post_init__(self) -> None:
+        for name, low in (("max_gaussians", 1), ("iterations", 0), ("min_views", 1), ("min_track_points", 3)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < low:
+                raise ValueError(f"{name}: expected an int >= {low}, got {v!r}")
+        for name in ("min_mask_fraction", "association_radius", "icp_distance"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"{name}: expected a number > 0, got {v!r}")
+        if not (self.device in ("auto", "cpu") or str(self.device).startswith("cuda")):
+            raise ValueError(f"device: expected 'auto', 'cpu' or 'cuda[:i]', got {self.device!r}")
+
 
 @dataclass
 class _Report:
