@@ -9,7 +9,8 @@ from collections.abc import Iterator
 import numpy as np
 import torch
 
-__all__ = ["as_tensor", "check_tensor", "check_offsets", "trusted_values", "values_trusted"]
+__all__ = ["as_tensor", "check_tensor", "check_offsets", "trusted_values", "values_trusted", "value_range",
+           "checked_range"]
 
 _state = threading.local()
 
@@ -33,6 +34,17 @@ def trusted_values() -> Iterator[None]:
 def values_trusted() -> bool:
     """True inside :func:`trusted_values` (on this thread)."""
     return getattr(_state, "trusted", False)
+
+
+def value_range(t: torch.Tensor) -> tuple:
+    """(min, max) of a non-empty tensor as Python numbers, in one host read."""
+    return tuple(torch.stack(torch.aminmax(t.detach())).tolist())
+
+
+def checked_range(t: torch.Tensor) -> tuple | None:
+    """:func:`value_range` for a value check; None (nothing to check) for an empty tensor or
+    inside :func:`trusted_values`."""
+    return None if t.numel() == 0 or values_trusted() else value_range(t)
 
 
 def as_tensor(name: str, value) -> torch.Tensor:

@@ -19,7 +19,7 @@ import torch
 import warp as wp
 
 from .bridge import to_warp, torch_stream
-from .checks import check_offsets, check_tensor, values_trusted
+from .checks import check_offsets, check_tensor, checked_range, value_range
 from .gaussians import scene_index
 from .kernels import neighbors, pointconv, umeyama, voxel
 
@@ -89,8 +89,8 @@ def _knn_stages(grid, pts, qs, qgroups, radius: float, k: int, wd) -> int:
     surface (counts fall 4x per halving); where it holds fewer than 2k, one stage at the full
     radius is fastest (a staged search would rescan, and divergent threads wait for each other).
     """
-    sample = qs[:: max(1, len(qs) // KNN_DENSITY_SAMPLE)].contiguous()
-    sample_groups = qgroups[:: max(1, len(qs) // KNN_DENSITY_SAMPLE)].contiguous()
+    stride = max(1, len(qs) // KNN_DENSITY_SAMPLE)
+    sample, sample_groups = qs[::stride].contiguous(), qgroups[::stride].contiguous()
     counts = torch.empty(len(sample), dtype=torch.int64, device=pts.device)
     wp.launch(neighbors.radius_count_kernel, dim=len(sample),
               inputs=[grid.id, to_warp(pts, wp.vec3), to_warp(sample, wp.vec3), to_warp(sample_groups, wp.int32),
@@ -185,12 +185,13 @@ def voxel_clusters(points, cell_size: float, groups=None):
     if n == 0:
         return torch.zeros(0, dtype=torch.int64, device=points.device), 0
     half = 1 << (voxel.CELL_BITS - 1)
-    lo, hi = (math.floor(v / cell_size) for v in torch.stack(torch.aminmax(points.detach())).tolist())
+    lo, hi = (math.floor(v / cell_size) for v in value_range(points))
     if lo < -half or hi >= half:
         raise ValueError(f"points: span cells {lo}..{hi} at cell_size {cell_size}, more than the {2 * half} "
                          f"cells per axis a voxel key holds")
-    if not values_trusted() and (int(groups.min()) < 0 or int(groups.max()) >= half):
-        raise ValueError(f"groups: expected values in [0, {half}), got {int(groups.min())}..{int(groups.max())}")
+    span = checked_range(groups)
+    if span and (span[0] < 0 or span[1] >= half):
+        raise ValueError(f"groups: expected values in [0, {half}), got {span[0]}..{span[1]}")
     keys = torch.empty(n, dtype=torch.int64, device=points.device)
     pts = points.detach().contiguous()
     with torch_stream(points.device) as wd:
@@ -246,7 +247,8 @@ class _VoxelUnpool(torch.autograd.Function):
 
 def _check_cluster(cluster, n: int, num_clusters: int, device) -> torch.Tensor:
     cluster = check_tensor("cluster", cluster, (n,), dtypes=(torch.int64,), device=device)
-    if n and not values_trusted() and (int(cluster.min()) < 0 or int(cluster.max()) >= num_clusters):
+    span = checked_range(cluster)
+    if span and (span[0] < 0 or span[1] >= num_clusters):
         raise ValueError(f"cluster: values must lie in [0, num_clusters={num_clusters})")
     return cluster.contiguous()
 
@@ -323,9 +325,10 @@ def masked_pointconv_aggregate(x, w, idx, m, eps: float = 1e-6) -> torch.Tensor:
     n, k, cmid = w.shape
     idx = check_tensor("idx", idx, (n, k), dtypes=(torch.int64,), device=x.device)
     m = check_tensor("m", m, (n, k), dtypes=(x.dtype,), device=x.device)
-    if idx.numel() and not values_trusted() and (int(idx.min()) < -1 or int(idx.max()) >= len(x)):
+    span = checked_range(idx)
+    if span and (span[0] < -1 or span[1] >= len(x)):
         raise ValueError(f"idx: values must be -1 (padding) or lie in [0, {len(x)}) (rows of x), "
-                         f"got {int(idx.min())}..{int(idx.max())}")
+                         f"got {span[0]}..{span[1]}")
     if not (isinstance(eps, float) and eps > 0):
         raise ValueError(f"eps: expected a float > 0, got {eps!r}")
     return _MaskedAggregate.apply(x.contiguous(), w.contiguous(), idx.contiguous(), m.contiguous(), eps)
@@ -408,12 +411,14 @@ def fit_rigid(src, dst, segment_ids, num_segments: int, weights=None):
     segment_ids = check_tensor("segment_ids", segment_ids, (n,), dtypes=(torch.int64,), device=src.device)
     if isinstance(num_segments, bool) or not isinstance(num_segments, int) or num_segments < 1:
         raise ValueError(f"num_segments: expected an int >= 1, got {num_segments!r}")
-    if n and not values_trusted() and (int(segment_ids.min()) < 0 or int(segment_ids.max()) >= num_segments):
+    span = checked_range(segment_ids)
+    if span and (span[0] < 0 or span[1] >= num_segments):
         raise ValueError(f"segment_ids: values must lie in [0, num_segments={num_segments})")
     if weights is None:
         weights = torch.ones(n, dtype=src.dtype, device=src.device)
     weights = check_tensor("weights", weights, (n,), dtypes=(src.dtype,), device=src.device)
-    if n and not values_trusted() and float(weights.detach().min()) < 0:
+    span = checked_range(weights)
+    if span and span[0] < 0:
         raise ValueError("weights: must be >= 0")
     return _FitRigid.apply(src.contiguous(), dst.contiguous(), weights.contiguous(), segment_ids.contiguous(),
                            num_segments)

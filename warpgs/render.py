@@ -16,7 +16,7 @@ import warp as wp
 
 from .bridge import to_warp, torch_stream
 from .cameras import Cameras
-from .checks import check_tensor
+from .checks import check_tensor, checked_range
 from .gaussians import Gaussians
 from .kernels import raster
 
@@ -240,7 +240,8 @@ def rendering_contributions(gaussians: Gaussians, cameras: Cameras, labels, num_
     c, h, w = len(cameras), cameras.height, cameras.width
     labels = check_tensor("labels", labels, (c, h, w), dtypes=(torch.int32, torch.int64, torch.uint8, torch.int16),
                           device=g.device)
-    if labels.numel() and (int(labels.min()) < 0 or int(labels.max()) > num_objects):
+    span = checked_range(labels)
+    if span and (span[0] < 0 or span[1] > num_objects):
         raise ValueError(f"labels: values must lie in 0..num_objects={num_objects}")
     gamma = torch.zeros(len(g), c, num_objects, device=g.device)
     with torch.no_grad(), torch_stream(g.device) as wd:

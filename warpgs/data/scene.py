@@ -179,7 +179,7 @@ class Scene:
             raise ValueError(f"{folder / 'gs_soft_ids_coarse.npz'}: gaussian_ids_to_object_ids must be (N={len(g)}, C, M)")
         gamma = torch.from_numpy(np.ascontiguousarray(gamma, dtype=np.float32))
         keep = gamma.flatten(1).amax(1) > 0
-        g = g.replace(object_ids=None).subset(keep)
+        g = g.subset(keep)
         ids = assign_object_ids(gamma[keep], mode=id_mode)
         return g.replace(object_ids=ids.clamp_min(0) if id_mode == "vote" else ids)
 

@@ -20,7 +20,7 @@ from torch import nn
 
 from .. import ops
 from ..atomic import atomic_write
-from ..checks import check_offsets, check_tensor, trusted_values, values_trusted
+from ..checks import check_offsets, check_tensor, checked_range, trusted_values, value_range
 from ..gaussians import scene_index
 from .config import ModelConfig
 from .hierarchy import build_hierarchy
@@ -41,12 +41,13 @@ def membership(object_ids: torch.Tensor, num_gaussians: int, object_centric: boo
             raise TypeError(f"object_ids: hard ids must be int64, got {object_ids.dtype}")
         if not num_gaussians:
             return torch.zeros(0, 1, device=object_ids.device)
-        lo, hi = torch.stack(torch.aminmax(object_ids)).tolist()
+        lo, hi = value_range(object_ids)
         if lo < 0:
             raise ValueError("object_ids: hard ids must be >= 0")
         return torch.nn.functional.one_hot(object_ids, hi + 1).float()
-    if object_ids.is_floating_point() and num_gaussians and not values_trusted():
-        lo, hi = torch.stack(torch.aminmax(object_ids)).tolist()
+    span = checked_range(object_ids) if object_ids.is_floating_point() else None
+    if span:
+        lo, hi = span
         if not (math.isfinite(lo) and math.isfinite(hi) and lo >= 0):
             raise ValueError(f"object_ids: soft ids must be finite and >= 0, got values in {lo}..{hi}")
     return object_ids.float()
