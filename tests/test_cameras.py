@@ -19,6 +19,17 @@ def test_look_at_puts_the_target_at_the_principal_point():
     assert torch.allclose(cams.centers, torch.tensor([[1.0, 0.5, 0.8], [-0.3, -1.0, 0.4]]), atol=1e-5)
 
 
+def test_unproject_inverts_project():
+    cams = wg.Cameras.from_rig("table4", width=160, height=120)
+    points = torch.rand(50, 3, dtype=torch.float64) * 0.3
+    uv, z = cams.to(dtype=torch.float64).project(points)
+    assert torch.allclose(cams.unproject(uv, z), points.expand(len(cams), -1, -1), atol=1e-6)
+    with pytest.raises(ValueError, match="uv: expected shape"):
+        cams.unproject(uv[0], z[0])
+    with pytest.raises(ValueError, match="z: expected shape"):
+        cams.unproject(uv, z[:, :3])
+
+
 def test_projection_matches_the_pinhole_formula():
     K = torch.tensor([[[200.0, 0, 50], [0, 180, 40], [0, 0, 1]]])
     w2c = torch.eye(4)[None].clone()

@@ -155,6 +155,25 @@ class Cameras:
         uv = torch.stack([fx * pc[..., 0] / safe + cx, fy * pc[..., 1] / safe + cy], dim=-1)
         return uv, z
 
+    def unproject(self, uv: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        """Pixel coordinates (C, N, 2) at camera depth z [m] (C, N) -> world points (C, N, 3).
+
+        The inverse of :meth:`project` (same pixel convention), computed in the precision of
+        ``uv`` where that is finer than the cameras' (e.g. float64 depth lifting).
+        """
+        uv, z = as_tensor("uv", uv), as_tensor("z", z)
+        c = len(self)
+        if uv.ndim != 3 or uv.shape[0] != c or uv.shape[2] != 2:
+            raise ValueError(f"uv: expected shape ({c}, N, 2), got {tuple(uv.shape)}")
+        if tuple(z.shape) != tuple(uv.shape[:2]):
+            raise ValueError(f"z: expected shape {tuple(uv.shape[:2])}, got {tuple(z.shape)}")
+        dt = torch.promote_types(uv.dtype, self.dtype)
+        K, w2c, uv, z = self.K.to(dt), self.w2c.to(dt), uv.to(dt), z.to(dt)
+        local = torch.stack([(uv[..., 0] - K[:, None, 0, 2]) / K[:, None, 0, 0] * z,
+                             (uv[..., 1] - K[:, None, 1, 2]) / K[:, None, 1, 1] * z, z], dim=-1)
+        # local = R world + t, so world = R^T (local - t).
+        return (local - w2c[:, None, :3, 3]) @ w2c[:, :3, :3]
+
     def transformed(self, transform: torch.Tensor) -> "Cameras":
         """The same cameras after the world is moved by the rigid ``transform`` (4, 4).
 

@@ -111,12 +111,9 @@ def _lift(cam: Cameras, depth: np.ndarray, xs: np.ndarray, ys: np.ndarray, uv: n
     The rays go through the pixel centres, or through ``uv`` (P, 2) sub-pixel positions
     (OpenCV convention, e.g. tracks) with the depth of the pixel holding them.
     """
-    K = cam.K[0].double().numpy()
-    c2w = np.linalg.inv(cam.w2c[0].double().numpy())
+    uv = np.stack([xs + 0.5, ys + 0.5], 1) if uv is None else uv
     z = depth[ys, xs].astype(np.float64)
-    u, v = (xs + 0.5, ys + 0.5) if uv is None else (uv[:, 0], uv[:, 1])
-    local = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], 1)
-    return local @ c2w[:3, :3].T + c2w[:3, 3]
+    return cam.unproject(torch.from_numpy(uv.astype(np.float64))[None], torch.from_numpy(z)[None])[0].numpy()
 
 
 class _Frames:
@@ -297,6 +294,12 @@ def _object_clouds(cameras: Cameras, frames: _Frames, labels, frame: int, obj: i
     return pts[np.linspace(0, len(pts) - 1, min(limit, len(pts))).astype(int)]
 
 
+def _seeing(frames: _Frames, labels, frame: int, obj: int, min_pixels: int) -> list[int]:
+    """The cameras whose ``frame`` shows >= ``min_pixels`` of object ``obj``."""
+    return [v for v in range(len(labels[frame])) if frames.available[frame, v]
+            and (labels[frame][v] == obj).sum() >= min_pixels]
+
+
 def _rotation_angle(R: np.ndarray) -> float:
     return math.degrees(math.acos(float(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0))))
 
@@ -323,7 +326,7 @@ def _estimate_poses(raw: RawScene, frames: _Frames, labels, m: int, cfg: Prepare
     device = _resolve_device(cfg.device)
     for o in tqdm(range(m), desc="object poses", disable=not progress):
         key, obj = colour_key(SEG_PALETTE[o]), o + 1
-        seen0 = [v for v in range(c) if frames.available[0, v] and (labels[0][v] == obj).sum() >= min_pixels]
+        seen0 = _seeing(frames, labels, 0, obj, min_pixels)
         if not seen0:
             _warn(report, f"object {obj}: not seen at frame 0; it keeps one pose throughout")
             continue
@@ -337,7 +340,7 @@ def _estimate_poses(raw: RawScene, frames: _Frames, labels, m: int, cfg: Prepare
         rel = np.eye(4)  # frame 0 -> the latest frame with a pose
         lost = []
         for f in range(1, total):
-            views = [v for v in range(c) if frames.available[f, v] and (labels[f][v] == obj).sum() >= min_pixels]
+            views = _seeing(frames, labels, f, obj, min_pixels)
             if not views:
                 lost.append(f)
                 continue

@@ -179,11 +179,7 @@ def _simulate_tracks(cam: Cameras, labels, depths, poses, view: int, count: int,
     ys, xs = ys[pick], xs[pick]
     px = np.stack([xs + 0.5, ys + 0.5], 1)
     obj = lab0[ys, xs] - 1
-    K = cam.K[0].double().numpy()
-    c2w = torch.linalg.inv(cam.w2c[0].double()).numpy()
-    z = d0[ys, xs]
-    local_cam = np.stack([(px[:, 0] - K[0, 2]) / K[0, 0] * z, (px[:, 1] - K[1, 2]) / K[1, 1] * z, z], 1)
-    world0 = local_cam @ c2w[:3, :3].T + c2w[:3, 3]
+    world0 = cam.unproject(torch.from_numpy(px)[None], torch.from_numpy(d0[ys, xs].astype(np.float64))[None])[0].numpy()
     inv0 = np.linalg.inv(poses[0])[obj]  # (P, 4, 4) object-from-world at frame 0
     body = np.einsum("pij,pj->pi", inv0[:, :3, :3], world0) + inv0[:, :3, 3]
     xy = np.zeros((len(px), total, 2))
