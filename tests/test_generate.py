@@ -9,13 +9,17 @@ from warpgs.data import SceneDataset
 from warpgs.data.generate import generate_dataset
 
 
+def _both_scenarios(root, **settings):
+    """One test scene of each scenario under ``root`` (seed 3)."""
+    for scenario in ("bowling", "cube_stacks"):
+        generate_dataset(root, scenario, "test", scenes=1, seed=3, progress=False, **settings)
+    return root
+
+
 @pytest.fixture(scope="module")
 def sim_root(tmp_path_factory):
-    root = tmp_path_factory.mktemp("sim")
-    for scenario in ("bowling", "cube_stacks"):
-        generate_dataset(root, scenario, "test", scenes=1, seed=3, width=160, height=120, num_frames=12,
-                         gaussians_per_object=500, progress=False)
-    return root
+    return _both_scenarios(tmp_path_factory.mktemp("sim"), width=160, height=120, num_frames=12,
+                           gaussians_per_object=500)
 
 
 def _lowest_point(kind, extent, pose):
@@ -191,11 +195,8 @@ def _mask_ious(scene, frames, min_pixels=30):
 @pytest.fixture(scope="module")
 def hires_root(tmp_path_factory):
     """Short scenes at 320x240: at 160x120 a toy pin covers ~30 px, where one boundary pixel costs 3% IoU."""
-    root = tmp_path_factory.mktemp("hires")
-    for scenario in ("bowling", "cube_stacks"):
-        generate_dataset(root, scenario, "test", scenes=1, seed=3, width=320, height=240, num_frames=4,
-                         gaussians_per_object=50, progress=False)
-    return root
+    return _both_scenarios(tmp_path_factory.mktemp("hires"), width=320, height=240, num_frames=4,
+                           gaussians_per_object=50)
 
 
 @pytest.mark.parametrize("scenario", ["bowling", "cube_stacks"])
