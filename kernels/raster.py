@@ -10,12 +10,12 @@ Stages (each a kernel, launched in order by ``warpgs.render``):
 2. ``tile_keys_kernel``: one (image tile << 32 | depth bits) key per
    pair-tile intersection, then ``wp.utils.radix_sort_pairs``.
 3. ``tile_ranges_kernel``: each tile's [start, end) in the sorted list.
-4. ``rasterize_forward_kernel``: per pixel, front-to-back alpha compositing over
-   its tile's list (alpha = min(0.99, o G), skipped below 1/255, stop before
+4. ``rasterize_forward_kernel``: per pixel (launched tile by tile, so a warp's
+   lanes share a tile), front-to-back alpha compositing over its tile's list (alpha = min(0.99, o G), skipped below 1/255, stop before
    transmittance falls under 1e-4); optionally the per-object maximum of each
    Gaussian's contribution alpha T to the label masks (paper Sec. 3.4).
 5. ``rasterize_backward_kernel``: hand-written adjoint of stage 4, walking
-   each pixel's list back to front.
+   each tile's list back to front, gradients summed over each warp before the atomics.
 
 Pixel (u, v) covers [u, u+1) x [v, v+1); its centre is (u + 0.5, v + 0.5).
 """
@@ -195,6 +195,72 @@ def tile_ranges_kernel(keys: wp.array(dtype=wp.int64), count: int, ranges: wp.ar
         ranges[tile] = wp.vec2i(ranges[tile][0], i + 1)
 
 
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    float s = x;
+    for (int offset = 16; offset > 0; offset >>= 1)
+        s += __shfl_xor_sync(0xffffffffu, s, offset);
+    return s;
+#else
+    return x;
+#endif
+""")
+def warp_sum(x: float) -> float:
+    """Sum of x over the 32 lanes of the calling warp (CUDA); x itself on CPU, where a
+    "warp" is one thread. Every lane of the warp must call it."""
+    ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    int m = x;
+    for (int offset = 16; offset > 0; offset >>= 1)
+        m = max(m, __shfl_xor_sync(0xffffffffu, m, offset));
+    return m;
+#else
+    return x;
+#endif
+""")
+def warp_max(x: int) -> int:
+    """Maximum of x over the lanes of the calling warp (CUDA); x itself on CPU."""
+    ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    return __any_sync(0xffffffffu, x);
+#else
+    return x;
+#endif
+""")
+def warp_any(x: int) -> int:
+    """Nonzero where x is nonzero on any lane of the calling warp (CUDA); x itself on CPU."""
+    ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    return (threadIdx.x & 31) == 0 ? 1 : 0;
+#else
+    return 1;
+#endif
+""")
+def warp_leader() -> int:
+    """1 on lane 0 of the calling warp (CUDA); 1 on CPU, where every thread is its own warp."""
+    ...
+
+
+@wp.func
+def tile_pixel(tile: int, t: int, tiles_x: int, tiles_per_image: int):
+    """(camera, row, column) of thread t of an image tile: consecutive threads walk the
+    tile's rows, so the 32 lanes of a warp share one tile (and its Gaussian list)."""
+    c = tile // tiles_per_image
+    r = tile - c * tiles_per_image
+    ty = r // tiles_x
+    tx = r - ty * tiles_x
+    return wp.vec3i(c, ty * TILE_SIZE + t // TILE_SIZE, tx * TILE_SIZE + t - (t // TILE_SIZE) * TILE_SIZE)
+
+
 @wp.func
 def gaussian_alpha(m2: wp.vec2, cn: wp.vec3, o: float, px: float, py: float):
     """(alpha, dx, dy, G) at pixel centre (px, py); alpha is 0 where the Gaussian is skipped."""
@@ -232,10 +298,16 @@ def rasterize_forward_kernel(
     last: wp.array3d(dtype=wp.int32),
     gamma: wp.array3d(dtype=float),
 ):
-    """One thread per pixel (c, v, u). With ``labels`` (C, H, W) non-empty, also
-    gamma[g, c, labels - 1] = max over the label's pixels of alpha T (label 0 = background)."""
-    c, v, u = wp.tid()
-    tile = c * tiles_per_image + (v // TILE_SIZE) * tiles_x + u // TILE_SIZE
+    """One thread per pixel, launched as (image tile, pixel of the tile). With ``labels``
+    (C, H, W) non-empty, also gamma[g, c, labels - 1] = max over the label's pixels of
+    alpha T (label 0 = background)."""
+    tile, t = wp.tid()
+    pix = tile_pixel(tile, t, tiles_x, tiles_per_image)
+    c = pix[0]
+    v = pix[1]
+    u = pix[2]
+    if v >= rgb.shape[1] or u >= rgb.shape[2]:
+        return
     rng = ranges[tile]
     px = float(u) + 0.5
     py = float(v) + 0.5
@@ -291,26 +363,41 @@ def rasterize_backward_kernel(
     grad_opacity: wp.array(dtype=float),
     grad_depth: wp.array(dtype=float),
 ):
-    """Adjoint of the compositing, back to front.
+    """Adjoint of the compositing, back to front, launched as the forward is.
 
     With w_j = alpha_j T_j, C = sum w_j c_j + T_N bg, D = sum w_j z_j, A = 1 - T_N:
     dC/dalpha_j = T_j c_j - (S_j + T_N bg) / (1 - alpha_j), S_j = sum_{k>j} w_k c_k,
     and likewise for D (without background); dA/dalpha_j = T_N / (1 - alpha_j).
+
+    The lanes of a warp walk their tile's list in lockstep (from the warp's furthest
+    last contributor), sum each Gaussian's gradient over the warp and let one lane
+    add it: ten atomics per Gaussian and warp instead of per pixel. So no lane may
+    leave early; pixels outside the image contribute zeros.
     """
-    c, v, u = wp.tid()
-    tile = c * tiles_per_image + (v // TILE_SIZE) * tiles_x + u // TILE_SIZE
+    tile, t = wp.tid()
+    pix = tile_pixel(tile, t, tiles_x, tiles_per_image)
+    c = pix[0]
+    v = pix[1]
+    u = pix[2]
     start = ranges[tile][0]
     px = float(u) + 0.5
     py = float(v) + 0.5
-    t_final = final_t[c, v, u]
-    g_rgb = grad_rgb[c, v, u]
-    g_a = grad_alpha[c, v, u]
-    g_d = grad_depth_sum[c, v, u]
+    t_final = float(1.0)
+    g_rgb = wp.vec3(0.0)
+    g_a = float(0.0)
+    g_d = float(0.0)
+    own_last = start
+    if v < final_t.shape[1] and u < final_t.shape[2]:
+        t_final = final_t[c, v, u]
+        g_rgb = grad_rgb[c, v, u]
+        g_a = grad_alpha[c, v, u]
+        g_d = grad_depth_sum[c, v, u]
+        own_last = int(last[c, v, u])
     T = t_final
     behind_rgb = wp.vec3(0.0)
     behind_d = float(0.0)
     bg_term = t_final * wp.dot(g_rgb, background)
-    i = int(last[c, v, u]) - 1
+    i = warp_max(own_last) - 1
     while i >= start:
         pair = values[i]
         m2 = mean2d[pair]
@@ -318,14 +405,23 @@ def rasterize_backward_kernel(
         o = opacity[pair]
         res = gaussian_alpha(m2, cn, o, px, py)
         a = res[0]
+        if i >= own_last:
+            a = 0.0
+        d_color = wp.vec3(0.0)
+        d_depth = float(0.0)
+        d_opacity = float(0.0)
+        d_mean2d = wp.vec2(0.0)
+        d_conic = wp.vec3(0.0)
+        hit = int(0)
         if a > 0.0:
+            hit = 1
             one_minus = 1.0 - a
             T = T / one_minus
             wgt = a * T
             col = color[pair]
             z = depth[pair]
-            wp.atomic_add(grad_color, int(pair), wgt * g_rgb)
-            wp.atomic_add(grad_depth, int(pair), wgt * g_d)
+            d_color = wgt * g_rgb
+            d_depth = wgt * g_d
             g_alpha = (T * wp.dot(col, g_rgb) - (wp.dot(behind_rgb, g_rgb) + bg_term) / one_minus
                        + g_d * (T * z - behind_d / one_minus) + g_a * t_final / one_minus)
             behind_rgb = behind_rgb + wgt * col
@@ -335,10 +431,20 @@ def rasterize_backward_kernel(
                 G = res[3]
                 dx = res[1]
                 dy = res[2]
-                wp.atomic_add(grad_opacity, int(pair), g_alpha * G)
+                d_opacity = g_alpha * G
                 g_power = g_alpha * a
-                wp.atomic_add(grad_mean2d, int(pair),
-                              g_power * wp.vec2(cn[0] * dx + cn[1] * dy, cn[1] * dx + cn[2] * dy))
-                wp.atomic_add(grad_conic, int(pair),
-                              g_power * wp.vec3(-0.5 * dx * dx, -dx * dy, -0.5 * dy * dy))
+                d_mean2d = g_power * wp.vec2(cn[0] * dx + cn[1] * dy, cn[1] * dx + cn[2] * dy)
+                d_conic = g_power * wp.vec3(-0.5 * dx * dx, -dx * dy, -0.5 * dy * dy)
+        if warp_any(hit) != 0:
+            d_color = wp.vec3(warp_sum(d_color[0]), warp_sum(d_color[1]), warp_sum(d_color[2]))
+            d_depth = warp_sum(d_depth)
+            d_opacity = warp_sum(d_opacity)
+            d_mean2d = wp.vec2(warp_sum(d_mean2d[0]), warp_sum(d_mean2d[1]))
+            d_conic = wp.vec3(warp_sum(d_conic[0]), warp_sum(d_conic[1]), warp_sum(d_conic[2]))
+            if warp_leader() != 0:
+                wp.atomic_add(grad_color, int(pair), d_color)
+                wp.atomic_add(grad_depth, int(pair), d_depth)
+                wp.atomic_add(grad_opacity, int(pair), d_opacity)
+                wp.atomic_add(grad_mean2d, int(pair), d_mean2d)
+                wp.atomic_add(grad_conic, int(pair), d_conic)
         i -= 1

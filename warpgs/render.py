@@ -127,7 +127,7 @@ def _composite(setup: _Setup, pairs, ranges, values, wd, labels=None, gamma=None
     if labels is None:
         labels = torch.zeros(0, 0, 0, dtype=torch.int32, device=dev)
         gamma = torch.zeros(0, 0, 0, device=dev)
-    wp.launch(raster.rasterize_forward_kernel, dim=(c, h, w),
+    wp.launch(raster.rasterize_forward_kernel, dim=(c * setup.tiles_per_image, raster.TILE_SIZE ** 2),
               inputs=[to_warp(ranges, wp.vec2i), to_warp(values), _flat(pairs["mean2d"], wp.vec2),
                       _flat(pairs["conic"], wp.vec3), _flat(pairs["color"], wp.vec3), _flat(pairs["opacity"]),
                       _flat(pairs["depth"]), wp.vec3(*setup.background.tolist()), setup.tiles_x,
@@ -157,7 +157,7 @@ class _Rasterize(torch.autograd.Function):
         grads = {k: torch.zeros_like(v) for k, v in pairs.items()}
         input_grads = [torch.zeros_like(t) for t in (means, quats, log_scales, logit_opacities, sh)]
         with torch_stream(means.device) as wd:
-            wp.launch(raster.rasterize_backward_kernel, dim=(c, h, w),
+            wp.launch(raster.rasterize_backward_kernel, dim=(c * setup.tiles_per_image, raster.TILE_SIZE ** 2),
                       inputs=[to_warp(ranges, wp.vec2i), to_warp(values), _flat(pairs["mean2d"], wp.vec2),
                               _flat(pairs["conic"], wp.vec3), _flat(pairs["color"], wp.vec3),
                               _flat(pairs["opacity"]), _flat(pairs["depth"]), wp.vec3(*setup.background.tolist()),
