@@ -15,7 +15,25 @@ from typing import Any
 
 import warp as wp
 
-__all__ = ["aggregate_forward_kernel", "aggregate_backward_x_kernel", "aggregate_backward_wm_kernel"]
+from .collectives import warp_sum
+
+__all__ = ["aggregate_forward_kernel", "aggregate_backward_x_kernel", "aggregate_backward_wm_kernel",
+           "WM_LANES_CUDA"]
+
+
+WM_LANES_CUDA = 32  # lanes per (n, k) item of the w/m backward on CUDA: one warp (1 on CPU)
+
+
+@wp.func
+def padded_product(i: wp.int64, mk: Any, xv: Any):
+    """m x for a real neighbour, 0 for padding (a select, so a padded slot's NaN never leaks)."""
+    return wp.where(i >= wp.int64(0), mk * xv, type(mk)(0.0))
+
+
+@wp.func
+def padded_weight(i: wp.int64, wk: Any):
+    """w for a real neighbour, 0 for padding (a select, as above)."""
+    return wp.where(i >= wp.int64(0), wk, type(wk)(0.0))
 
 
 @wp.kernel(enable_backward=False)
@@ -28,29 +46,59 @@ def aggregate_forward_kernel(
     out: wp.array2d(dtype=Any),
     denom: wp.array(dtype=Any),
 ):
-    """One thread per output (n, c*Cmid + j): a scalar float64 sum over the K neighbours.
+    """One thread per (n, c): the Cmid outputs out[n, c*Cmid : (c+1)*Cmid], four at a time.
 
-    Neighbouring threads share n (and c), so idx, m, w and x rows are read once per
-    warp from cache and the stores are coalesced; the accumulator stays in a
-    register. Thread (n, 0) also stores max(sum_k m[n,k], eps) for the backward.
+    A warp's lanes share n and read 32 consecutive channels of each neighbour's row
+    (coalesced); idx, m and w are broadcast. Four neighbours per iteration, branch-free,
+    so their gathers are in flight together. Thread (n, 0) stores max(sum_k m, eps).
     """
-    n, o = wp.tid()
+    n, c = wp.tid()
     num_k = idx.shape[1]
     cmid = w.shape[2]
-    c = o / cmid
-    j = o - c * cmid
-    acc = wp.float64(0.0)
-    s = wp.float64(0.0)
+    zero = type(out[0, 0])(0.0)
+    s = zero
     for kk in range(num_k):
-        i = idx[n, kk]
-        if i >= wp.int64(0):
-            mk = wp.float64(m[n, kk])
-            s += mk
-            acc += mk * wp.float64(x[i, c]) * wp.float64(w[n, kk, j])
-    d = wp.max(s, wp.float64(eps))
-    out[n, o] = type(out[0, 0])(acc / d)
-    if o == 0:
-        denom[n] = type(denom[0])(d)
+        s += padded_weight(idx[n, kk], m[n, kk])
+    d = wp.max(s, type(s)(eps))
+    if c == 0:
+        denom[n] = d
+    for jb in range(0, cmid, 4):
+        j1 = wp.min(jb + 1, cmid - 1)
+        j2 = wp.min(jb + 2, cmid - 1)
+        j3 = wp.min(jb + 3, cmid - 1)
+        a0 = zero
+        a1 = zero
+        a2 = zero
+        a3 = zero
+        for kk in range(0, num_k, 4):
+            k1 = wp.min(kk + 1, num_k - 1)
+            k2 = wp.min(kk + 2, num_k - 1)
+            k3 = wp.min(kk + 3, num_k - 1)
+            i0 = idx[n, kk]
+            # Slots past K (clamped copies in the last group) count as padding.
+            i1 = wp.where(kk + 1 < num_k, idx[n, k1], wp.int64(-1))
+            i2 = wp.where(kk + 2 < num_k, idx[n, k2], wp.int64(-1))
+            i3 = wp.where(kk + 3 < num_k, idx[n, k3], wp.int64(-1))
+            f0 = padded_product(i0, m[n, kk], x[wp.max(i0, wp.int64(0)), c])
+            f1 = padded_product(i1, m[n, k1], x[wp.max(i1, wp.int64(0)), c])
+            f2 = padded_product(i2, m[n, k2], x[wp.max(i2, wp.int64(0)), c])
+            f3 = padded_product(i3, m[n, k3], x[wp.max(i3, wp.int64(0)), c])
+            a0 += (f0 * padded_weight(i0, w[n, kk, jb]) + f1 * padded_weight(i1, w[n, k1, jb])
+                   + f2 * padded_weight(i2, w[n, k2, jb]) + f3 * padded_weight(i3, w[n, k3, jb]))
+            a1 += (f0 * padded_weight(i0, w[n, kk, j1]) + f1 * padded_weight(i1, w[n, k1, j1])
+                   + f2 * padded_weight(i2, w[n, k2, j1]) + f3 * padded_weight(i3, w[n, k3, j1]))
+            a2 += (f0 * padded_weight(i0, w[n, kk, j2]) + f1 * padded_weight(i1, w[n, k1, j2])
+                   + f2 * padded_weight(i2, w[n, k2, j2]) + f3 * padded_weight(i3, w[n, k3, j2]))
+            a3 += (f0 * padded_weight(i0, w[n, kk, j3]) + f1 * padded_weight(i1, w[n, k1, j3])
+                   + f2 * padded_weight(i2, w[n, k2, j3]) + f3 * padded_weight(i3, w[n, k3, j3]))
+        base = c * cmid + jb
+        out[n, base] = a0 / d
+        if jb + 1 < cmid:
+            out[n, base + 1] = a1 / d
+        if jb + 2 < cmid:
+            out[n, base + 2] = a2 / d
+        if jb + 3 < cmid:
+            out[n, base + 3] = a3 / d
 
 
 @wp.kernel(enable_backward=False)
@@ -62,16 +110,20 @@ def aggregate_backward_x_kernel(
     denom: wp.array(dtype=Any),
     grad_x: wp.array2d(dtype=Any),
 ):
-    """One thread per (n, k, c): grad_x[idx[n,k], c] += m[n,k]/denom[n] * sum_j grad_out[n, c*Cmid+j] w[n,k,j]."""
-    n, kk, c = wp.tid()
-    i = idx[n, kk]
-    if i < wp.int64(0):
-        return
+    """One thread per (n, c): grad_x[idx[n,k], c] += m[n,k]/denom[n] * sum_j grad_out[n, c*Cmid+j] w[n,k,j].
+
+    A warp's lanes share n, so each neighbour's atomics hit consecutive channels of one row.
+    """
+    n, c = wp.tid()
     cmid = w.shape[2]
-    acc = type(denom[0])(0.0)
-    for j in range(cmid):
-        acc += grad_out[n, c * cmid + j] * w[n, kk, j]
-    wp.atomic_add(grad_x, int(i), c, m[n, kk] / denom[n] * acc)
+    inv_d = type(denom[0])(1.0) / denom[n]
+    for kk in range(idx.shape[1]):
+        i = idx[n, kk]
+        if i >= wp.int64(0):
+            acc = type(denom[0])(0.0)
+            for j in range(cmid):
+                acc += grad_out[n, c * cmid + j] * w[n, kk, j]
+            wp.atomic_add(grad_x, int(i), c, m[n, kk] * inv_d * acc)
 
 
 @wp.kernel(enable_backward=False)
@@ -84,35 +136,43 @@ def aggregate_backward_wm_kernel(
     m: wp.array2d(dtype=Any),
     denom: wp.array(dtype=Any),
     eps: float,
+    lanes: int,
     grad_w: wp.array3d(dtype=Any),
     grad_m: wp.array2d(dtype=Any),
 ):
-    """One thread per (n, k): gradients of w[n, k, :] and m[n, k].
+    """Gradients of w[n, k, :] and m[n, k], launched (N, K, lanes): on CUDA one warp per
+    (n, k) (lanes = 32) whose lanes stride over the channels, reading x[idx[n,k]] and
+    grad_out[n] coalesced, and meet in ``warp_sum``; on CPU lanes = 1.
 
     With A = sum_k m x w (the numerator) and D = max(sum_k m, eps),
     d out / d m[n,k] = x w / D - [sum m > eps] out / D, so
     grad_m = (sum_{c,j} g x w - [D > eps] sum_{c,j} g out) / D, where
     ``grad_dot_out[n]`` = sum_{c,j} g out.
     """
-    n, kk = wp.tid()
+    n, kk, lane = wp.tid()
     cmid = w.shape[2]
     cin = x.shape[1]
     i = idx[n, kk]
     zero = type(denom[0])(0.0)
+    # i is the same on every lane of the warp, so the lanes branch together.
     if i < wp.int64(0):
-        for j in range(cmid):
-            grad_w[n, kk, j] = zero
-        grad_m[n, kk] = zero
+        if lane == 0:
+            for j in range(cmid):
+                grad_w[n, kk, j] = zero
+            grad_m[n, kk] = zero
         return
     d = denom[n]
     mk = m[n, kk]
     dm = zero
     for j in range(cmid):
-        acc = zero
-        for c in range(cin):
-            acc += grad_out[n, c * cmid + j] * x[i, c]
-        grad_w[n, kk, j] = mk * acc / d
+        part = zero
+        for c in range(lane, cin, lanes):
+            part += grad_out[n, c * cmid + j] * x[i, c]
+        acc = warp_sum(part)
+        if lane == 0:
+            grad_w[n, kk, j] = mk * acc / d
         dm += w[n, kk, j] * acc
-    if d > type(d)(eps):
-        dm -= grad_dot_out[n]
-    grad_m[n, kk] = dm / d
+    if lane == 0:
+        if d > type(d)(eps):
+            dm -= grad_dot_out[n]
+        grad_m[n, kk] = dm / d

@@ -22,6 +22,8 @@ Pixel (u, v) covers [u, u+1) x [v, v+1); its centre is (u + 0.5, v + 0.5).
 
 import warp as wp
 
+from .collectives import warp_any, warp_leader, warp_max, warp_sum
+
 __all__ = ["TILE_SIZE", "NEAR_PLANE", "project_kernel", "tile_keys_kernel", "tile_ranges_kernel",
            "rasterize_forward_kernel", "rasterize_backward_kernel"]
 
@@ -193,61 +195,6 @@ def tile_ranges_kernel(keys: wp.array(dtype=wp.int64), count: int, ranges: wp.ar
         ranges[tile] = wp.vec2i(ranges[tile][0], i + 1)
     elif int(keys[i + 1] >> wp.int64(32)) != tile:
         ranges[tile] = wp.vec2i(ranges[tile][0], i + 1)
-
-
-@wp.func_native("""
-#if defined(__CUDA_ARCH__)
-    float s = x;
-    for (int offset = 16; offset > 0; offset >>= 1)
-        s += __shfl_xor_sync(0xffffffffu, s, offset);
-    return s;
-#else
-    return x;
-#endif
-""")
-def warp_sum(x: float) -> float:
-    """Sum of x over the 32 lanes of the calling warp (CUDA); x itself on CPU, where a
-    "warp" is one thread. Every lane of the warp must call it."""
-    ...
-
-
-@wp.func_native("""
-#if defined(__CUDA_ARCH__)
-    int m = x;
-    for (int offset = 16; offset > 0; offset >>= 1)
-        m = max(m, __shfl_xor_sync(0xffffffffu, m, offset));
-    return m;
-#else
-    return x;
-#endif
-""")
-def warp_max(x: int) -> int:
-    """Maximum of x over the lanes of the calling warp (CUDA); x itself on CPU."""
-    ...
-
-
-@wp.func_native("""
-#if defined(__CUDA_ARCH__)
-    return __any_sync(0xffffffffu, x);
-#else
-    return x;
-#endif
-""")
-def warp_any(x: int) -> int:
-    """Nonzero where x is nonzero on any lane of the calling warp (CUDA); x itself on CPU."""
-    ...
-
-
-@wp.func_native("""
-#if defined(__CUDA_ARCH__)
-    return (threadIdx.x & 31) == 0 ? 1 : 0;
-#else
-    return 1;
-#endif
-""")
-def warp_leader() -> int:
-    """1 on lane 0 of the calling warp (CUDA); 1 on CPU, where every thread is its own warp."""
-    ...
 
 
 @wp.func

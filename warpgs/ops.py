@@ -277,7 +277,7 @@ class _MaskedAggregate(torch.autograd.Function):
         denom = torch.empty(n, dtype=x.dtype, device=x.device)
         if n:
             with torch_stream(x.device) as wd:
-                wp.launch(pointconv.aggregate_forward_kernel, dim=(n, x.shape[1] * cmid),
+                wp.launch(pointconv.aggregate_forward_kernel, dim=(n, x.shape[1]),
                           inputs=[to_warp(x), to_warp(w), to_warp(idx), to_warp(m), eps],
                           outputs=[to_warp(out), to_warp(denom)], device=wd)
         ctx.save_for_backward(x, w, idx, m, out, denom)
@@ -295,12 +295,13 @@ class _MaskedAggregate(torch.autograd.Function):
         if n:
             grad_dot_out = (grad_out * out).sum(1)
             with torch_stream(x.device) as wd:
-                wp.launch(pointconv.aggregate_backward_x_kernel, dim=(n, k, x.shape[1]),
+                wp.launch(pointconv.aggregate_backward_x_kernel, dim=(n, x.shape[1]),
                           inputs=[to_warp(grad_out), to_warp(w), to_warp(idx), to_warp(m), to_warp(denom)],
                           outputs=[to_warp(grad_x)], device=wd)
-                wp.launch(pointconv.aggregate_backward_wm_kernel, dim=(n, k),
+                lanes = pointconv.WM_LANES_CUDA if wd.is_cuda else 1
+                wp.launch(pointconv.aggregate_backward_wm_kernel, dim=(n, k, lanes),
                           inputs=[to_warp(grad_out), to_warp(grad_dot_out), to_warp(x), to_warp(w), to_warp(idx),
-                                  to_warp(m), to_warp(denom), ctx.eps],
+                                  to_warp(m), to_warp(denom), ctx.eps, lanes],
                           outputs=[to_warp(grad_w), to_warp(grad_m)], device=wd)
         return grad_x, grad_w, None, grad_m, None
 

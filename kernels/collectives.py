@@ -1,0 +1,77 @@
+"""Warp-level (32-lane) collectives for kernels whose lanes cooperate on CUDA.
+
+Each is a native snippet: on CUDA it uses the warp intrinsics over all 32 lanes,
+so every lane of the warp must reach the call (launch sizes that are multiples
+of 32, no lane returning early); on CPU, where Warp runs one thread at a time,
+a "warp" is that one thread and each collective returns its own input. Kernels
+written against these run unchanged on both.
+"""
+
+import warp as wp
+
+__all__ = ["warp_sum", "warp_max", "warp_any", "warp_leader"]
+
+_SUM = """
+#if defined(__CUDA_ARCH__)
+    auto s = x;
+    for (int offset = 16; offset > 0; offset >>= 1)
+        s += __shfl_xor_sync(0xffffffffu, s, offset);
+    return s;
+#else
+    return x;
+#endif
+"""
+
+
+@wp.func_native(_SUM)
+def warp_sum(x: wp.float32) -> wp.float32:
+    """Sum of x over the lanes of the calling warp."""
+    ...
+
+
+@wp.func_native(_SUM)
+def warp_sum(x: wp.float64) -> wp.float64:  # noqa: F811 (float64 overload)
+    """Sum of x over the lanes of the calling warp."""
+    ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    int m = x;
+    for (int offset = 16; offset > 0; offset >>= 1)
+        m = max(m, __shfl_xor_sync(0xffffffffu, m, offset));
+    return m;
+#else
+    return x;
+#endif
+""")
+def warp_max(x: int) -> int:
+    """Maximum of x over the lanes of the calling warp."""
+    ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    return __any_sync(0xffffffffu, x);
+#else
+    return x;
+#endif
+""")
+def warp_any(x: int) -> int:
+    """Nonzero where x is nonzero on any lane of the calling warp."""
+    ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    return (threadIdx.x & 31) == 0 ? 1 : 0;
+#else
+    return 1;
+#endif
+""")
+def warp_leader() -> int:
+    """1 on the warp's first lane (on CPU: on every thread, each its own warp)."""
+    ...
+
+
+WARP_LANES = 32  # lanes a cooperative launch gives each item on CUDA (1 on CPU)
