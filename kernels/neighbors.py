@@ -8,7 +8,7 @@ search sphere; the kernels keep only those within ``radius``.
 
 import warp as wp
 
-__all__ = ["cell_order_kernel", "knn_kernel", "radius_count_kernel", "radius_fill_kernel"]
+__all__ = ["KNN_MAX_K", "cell_order_kernel", "knn_kernel", "radius_count_kernel", "radius_fill_kernel"]
 
 
 @wp.kernel(enable_backward=False)
@@ -16,6 +16,11 @@ def cell_order_kernel(grid: wp.uint64, order: wp.array(dtype=wp.int64)):
     """order[t] = the index of the t-th point in the grid's cell order."""
     t = wp.tid()
     order[t] = wp.int64(wp.hash_grid_point_id(grid, t))
+
+
+KNN_MAX_K = 32  # longest neighbour list a query keeps in its thread's local arrays
+_knn_dists = wp.types.vector(length=KNN_MAX_K, dtype=wp.float32)
+_knn_ids = wp.types.vector(length=KNN_MAX_K, dtype=wp.int32)
 
 
 @wp.kernel(enable_backward=False)
@@ -32,11 +37,13 @@ def knn_kernel(
     out_idx: wp.array2d(dtype=wp.int64),
     out_d2: wp.array2d(dtype=float),
 ):
-    """The k nearest points within ``radius``, by (distance, index); -1 / inf padded.
+    """The k (<= KNN_MAX_K) nearest points within ``radius``, by (distance, index); -1 / inf padded.
 
     ``points`` lie in the grid's cell order and ``order`` maps them back to the caller's
     indices, so the candidates of neighbouring threads are neighbouring memory. When the
     queries are those points, thread t takes the t-th of them and fills row ``order[t]``.
+    The sorted list lives in the thread's local arrays (interleaved across a warp, so its
+    reads and writes coalesce) and reaches the output row once, at the end.
 
     The search grows through ``num_stages`` radii radius / 2^(num_stages-1), ..., radius and
     stops at the first that holds >= k points: those k are then the nearest within
@@ -50,44 +57,50 @@ def knn_kernel(
         row = int(order[t])
     p = queries[t]
     group = query_groups[t]
+    dist = _knn_dists()
+    ids = _knn_ids()
     rho = radius
     for s in range(num_stages - 1):
         rho *= 0.5
+    count = int(0)
     stage = int(0)
     while stage < num_stages:
         last = stage == num_stages - 1
         if last:
             rho = radius
         r2 = rho * rho
-        for j in range(k):
-            out_idx[row, j] = wp.int64(-1)
-            out_d2[row, j] = wp.inf
         count = int(0)
         inside = int(0)
+        worst = float(wp.inf)  # the k-th entry once the list is full
+        worst_id = int(0)
         query = wp.hash_grid_query(grid, p, rho, group)
         index = int(0)
         while wp.hash_grid_query_next(query, index):
             d2 = wp.length_sq(points[index] - p)
             if d2 <= r2:
                 inside += 1
-                cand = order[index]
-                # The list is full and this candidate is not closer than its last entry.
-                if count == k and (d2 > out_d2[row, k - 1] or (d2 == out_d2[row, k - 1] and cand > out_idx[row, k - 1])):
+                if count == k and d2 > worst:
                     continue
-                # Insertion into the sorted row: shift larger entries one place right.
+                cand = int(order[index])
+                if count == k and d2 == worst and cand > worst_id:
+                    continue
+                # Insertion into the sorted list: shift larger entries one place right.
                 j = wp.min(count, k - 1)
                 while j > 0:
-                    pd = out_d2[row, j - 1]
-                    pi = out_idx[row, j - 1]
+                    pd = dist[j - 1]
+                    pi = ids[j - 1]
                     if pd > d2 or (pd == d2 and pi > cand):
-                        out_d2[row, j] = pd
-                        out_idx[row, j] = pi
+                        dist[j] = pd
+                        ids[j] = pi
                         j -= 1
                     else:
                         break
-                out_d2[row, j] = d2
-                out_idx[row, j] = cand
+                dist[j] = d2
+                ids[j] = cand
                 count = wp.min(count + 1, k)
+                if count == k:
+                    worst = dist[k - 1]
+                    worst_id = ids[k - 1]
         if inside >= k or last:
             break
         stage += 1
@@ -96,6 +109,13 @@ def knn_kernel(
             stage += 1
             rho *= 2.0
             inside *= 8
+    for j in range(k):
+        if j < count:
+            out_idx[row, j] = wp.int64(ids[j])
+            out_d2[row, j] = dist[j]
+        else:
+            out_idx[row, j] = wp.int64(-1)
+            out_d2[row, j] = wp.inf
 
 
 @wp.kernel(enable_backward=False)

@@ -143,7 +143,7 @@ def test_rotation_helpers():
 
 
 @pytest.mark.parametrize("kwargs,match", [
-    (dict(parameterisation="jerk"), "parameterisation"), (dict(k=0), "k: expected"),
+    (dict(parameterisation="jerk"), "parameterisation"), (dict(k=0), "k: expected"), (dict(k=33), "k: at most 32"),
     (dict(widths=(32, 64)), "widths"), (dict(voxel_sizes=(0.05, 0.02)), "voxel_sizes"),
     (dict(radii=(0.1, -1, 0.2)), "radii"),
 ])
@@ -154,6 +154,13 @@ def test_config_validation(kwargs, match):
         wg.ModelConfig.from_dict({"depth": 3})
     assert wg.ModelConfig.from_dict(wg.ModelConfig().to_dict()) == wg.ModelConfig()
     assert not wg.ModelConfig(object_centric=False).pose_fitting
+
+
+def test_gs_dynamics_config_bounds_the_skinning_neighbours():
+    from warpgs.baselines.gs_dynamics import GSDynamicsConfig
+    with pytest.raises(ValueError, match="skin_k: at most 32"):
+        GSDynamicsConfig(skin_k=33)
+    assert GSDynamicsConfig(skin_k=32).skin_k == 32
 
 
 def test_bad_model_inputs(model):

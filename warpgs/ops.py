@@ -104,7 +104,7 @@ def knn(points, k: int, radius: float, offsets=None, queries=None, query_offsets
 
     Args:
         points: source points [m], (N, 3) float.
-        k: neighbours per query, >= 1.
+        k: neighbours per query, 1 .. ``KNN_MAX_K`` (32).
         radius: search radius [m], > 0.
         offsets: (B+1,) int64 scene boundaries of ``points`` for packed batches.
         queries: query points (Q, 3); defaults to ``points`` (a point is its own nearest neighbour).
@@ -116,8 +116,9 @@ def knn(points, k: int, radius: float, offsets=None, queries=None, query_offsets
 
     Distances are computed in float32.
     """
-    if isinstance(k, bool) or not isinstance(k, int) or k <= 0:
-        raise ValueError(f"k: expected an int >= 1, got {k!r}")
+    if isinstance(k, bool) or not isinstance(k, int) or not 1 <= k <= neighbors.KNN_MAX_K:
+        raise ValueError(f"k: expected an int in 1..{neighbors.KNN_MAX_K} (lists live in the thread's "
+                         f"local arrays), got {k!r}")
     pts, qs, groups, qgroups = _prepare_search(points, radius, offsets, queries, query_offsets)
     idx = torch.empty(len(qs), k, dtype=torch.int64, device=pts.device)
     d2 = torch.empty(len(qs), k, dtype=torch.float32, device=pts.device)

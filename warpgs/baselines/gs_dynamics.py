@@ -24,6 +24,7 @@ from torch import nn
 
 from .. import ops
 from ..gaussians import scene_index
+from ..kernels.neighbors import KNN_MAX_K
 
 __all__ = ["GSDynamicsConfig", "GSDynamicsNet"]
 
@@ -46,6 +47,8 @@ class GSDynamicsConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name}: expected an int >= 1, got {v!r}")
+        if self.skin_k > KNN_MAX_K:
+            raise ValueError(f"skin_k: at most {KNN_MAX_K} neighbours (warpgs.ops.knn's limit), got {self.skin_k}")
 
 
 def _mlp(c_in: int, hidden: int, c_out: int) -> nn.Sequential:

@@ -5,6 +5,8 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
+from ..kernels.neighbors import KNN_MAX_K
+
 __all__ = ["ModelConfig"]
 
 
@@ -58,6 +60,8 @@ class ModelConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name}: expected an int >= 1, got {v!r}")
+        if self.k > KNN_MAX_K:
+            raise ValueError(f"k: at most {KNN_MAX_K} neighbours (warpgs.ops.knn's limit), got {self.k}")
         self.widths = tuple(int(w) for w in self.widths)
         self.voxel_sizes = tuple(float(v) for v in self.voxel_sizes)
         self.radii = tuple(float(r) for r in self.radii)
