@@ -97,6 +97,8 @@ def main() -> None:
     parser.add_argument("--sizes", type=int, nargs="+", default=[100_000, 1_000_000])
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--ops", nargs="+", choices=["knn", "aggregate"], default=["knn", "aggregate"])
+    parser.add_argument("--skip-cdist-above", type=int, default=None, metavar="N",
+                        help="leave out the torch.cdist baseline for sizes above N (it takes ~90 s at 1M)")
     args = parser.parse_args()
     name = torch.cuda.get_device_name() if args.device.startswith("cuda") else "CPU (Warp runs one thread)"
     print(f"# point kernels on {args.device}: {name}\n")
@@ -106,6 +108,8 @@ def main() -> None:
         base = {}
         for op, impl, setup, call in cases(n, args.device):
             if op.split()[0] not in args.ops:
+                continue
+            if impl.startswith("torch.cdist") and args.skip_cdist_above is not None and n > args.skip_cdist_above:
                 continue
             inputs = setup()
             t = median_time(lambda: call(*inputs), args.device, args.repeats)
