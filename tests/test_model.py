@@ -173,3 +173,24 @@ def test_bad_model_inputs(model):
         model(positions, quats, ids.int())
     with pytest.raises(ValueError, match="positions: contains NaN"):
         model(positions * float("nan"), quats, ids)
+
+
+def test_knn_plans_are_kept_across_steps_and_never_change_the_result():
+    from warpgs.model.dynamics import KNN_REPLAN_STEPS
+    from warpgs.model.hierarchy import PAIRS
+
+    torch.manual_seed(0)
+    model = wg.DynamicsModel().eval()
+    positions, quats, ids = touching_objects(60)
+    with torch.no_grad():
+        planned = model(positions, quats, ids)
+        assert set(model._knn_stages) == set(PAIRS)  # one plan per (query, source) level pair
+        first = dict(model._knn_stages)
+        for stages in (1, 4):  # any plan, same neighbours
+            model._knn_stages.update({pair: stages for pair in PAIRS})
+            again = model(positions, quats, ids)
+            assert model._knn_stages == {pair: stages for pair in PAIRS}  # reused, not re-planned
+            assert torch.equal(again[0], planned[0]) and torch.equal(again[1], planned[1])
+        model._knn_plan_steps = KNN_REPLAN_STEPS  # the plan's time is up: made afresh
+        model(positions, quats, ids)
+    assert model._knn_stages == first

@@ -54,7 +54,7 @@ def test_knn_matches_kdtree(device, kind):
 
 
 @pytest.mark.parametrize("device", DEVICES)
-def test_knn_staged_search_is_exact_where_the_radius_holds_many_points(device, monkeypatch):
+def test_knn_staged_search_is_exact_where_the_radius_holds_many_points(device):
     """A dense surface (each radius / 2 holds hundreds of points) takes the staged search, a sparse
     cloud one stage. Every stage count gives the same lists (ties broken by index) as cKDTree."""
     gen = torch.Generator().manual_seed(5)
@@ -63,17 +63,17 @@ def test_knn_staged_search_is_exact_where_the_radius_holds_many_points(device, m
     sparse = torch.rand(800, 3, generator=gen)
     for points, radius, staged in [(surface, 0.03, True), (sparse, 0.12, False)]:
         points = points.to(device)
-        pts, qs, groups, qgroups = ops._prepare_search(points, radius, None, None, None)
-        with ops.torch_stream(points.device) as wd:
-            grid_ = ops._built_grid(pts, groups, radius, wd)
-            assert (ops._knn_stages(grid_, pts, qs, qgroups, radius, 16, wd) > 1) == staged
+        assert (ops.knn_stages(points, 16, radius) > 1) == staged
         idx, d2 = ops.knn(points, 16, radius)
         _assert_same_neighbour_sets(idx, d2, points, points, 16, radius)
         for stages in range(1, ops.KNN_MAX_STAGES + 1):
-            with monkeypatch.context() as m:
-                m.setattr(ops, "_knn_stages", lambda *args, s=stages: s)
-                other = ops.knn(points, 16, radius)
+            other = ops.knn(points, 16, radius, stages=stages)
             assert torch.equal(other[0], idx) and torch.equal(other[1], d2), stages
+        queries = points[::7] + 0.001
+        cross = ops.knn(points, 16, radius, queries=queries)
+        for stages in range(1, ops.KNN_MAX_STAGES + 1):
+            other = ops.knn(points, 16, radius, queries=queries, stages=stages)
+            assert torch.equal(other[0], cross[0]) and torch.equal(other[1], cross[1]), stages
 
 
 @pytest.mark.parametrize("device", DEVICES)
@@ -263,6 +263,7 @@ def test_fit_rigid_fallbacks():
 @pytest.mark.parametrize("call,err,match", [
     (lambda: ops.knn(torch.rand(5, 3), 0, 0.1), ValueError, "k: expected an int in 1..32"),
     (lambda: ops.knn(torch.rand(5, 3), 33, 0.1), ValueError, "k: expected an int in 1..32"),
+    (lambda: ops.knn(torch.rand(5, 3), 2, 0.1, stages=5), ValueError, "stages: expected None or an int in 1..4"),
     (lambda: ops.knn(torch.rand(5, 3), 2, -1.0), ValueError, "radius: expected a finite number > 0"),
     (lambda: ops.knn(torch.rand(5, 3), 2, float("inf")), ValueError, "radius"),
     (lambda: ops.knn(torch.rand(5, 2), 2, 0.1), ValueError, "points: expected shape"),

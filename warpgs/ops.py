@@ -23,7 +23,7 @@ from .checks import check_offsets, check_tensor, checked_range, value_range
 from .gaussians import scene_index
 from .kernels import neighbors, pointconv, umeyama, voxel
 
-__all__ = ["knn", "radius_neighbors", "voxel_clusters", "voxel_pool", "voxel_unpool",
+__all__ = ["knn", "knn_stages", "radius_neighbors", "voxel_clusters", "voxel_pool", "voxel_unpool",
            "masked_pointconv_aggregate", "fit_rigid"]
 
 _FLOATS = (torch.float32, torch.float64)
@@ -99,7 +99,7 @@ def _knn_stages(grid, pts, qs, qgroups, radius: float, k: int, wd) -> int:
     return 1 if ratio < 1 else min(KNN_MAX_STAGES, 2 + int(math.log(ratio, 4)))
 
 
-def knn(points, k: int, radius: float, offsets=None, queries=None, query_offsets=None):
+def knn(points, k: int, radius: float, offsets=None, queries=None, query_offsets=None, stages: int | None = None):
     """Exact k nearest neighbours within ``radius``, object-agnostic, scenes kept apart.
 
     Args:
@@ -109,6 +109,10 @@ def knn(points, k: int, radius: float, offsets=None, queries=None, query_offsets
         offsets: (B+1,) int64 scene boundaries of ``points`` for packed batches.
         queries: query points (Q, 3); defaults to ``points`` (a point is its own nearest neighbour).
         query_offsets: (B+1,) scene boundaries of ``queries``.
+        stages: search stages, 1 .. ``KNN_MAX_STAGES`` (see ``neighbors.knn_kernel``). None picks
+            them from a sampled density (one host read); every value gives the same result, only
+            the speed differs, so a caller that searches alike clouds again may reuse
+            :func:`knn_stages`'s answer and skip that read.
 
     Returns:
         idx: (Q, k) int64 indices into ``points``, sorted by distance (ties by index), -1 padded.
@@ -119,12 +123,16 @@ def knn(points, k: int, radius: float, offsets=None, queries=None, query_offsets
     if isinstance(k, bool) or not isinstance(k, int) or not 1 <= k <= neighbors.KNN_MAX_K:
         raise ValueError(f"k: expected an int in 1..{neighbors.KNN_MAX_K} (lists live in the thread's "
                          f"local arrays), got {k!r}")
+    if stages is not None and (isinstance(stages, bool) or not isinstance(stages, int)
+                               or not 1 <= stages <= KNN_MAX_STAGES):
+        raise ValueError(f"stages: expected None or an int in 1..{KNN_MAX_STAGES}, got {stages!r}")
     pts, qs, groups, qgroups = _prepare_search(points, radius, offsets, queries, query_offsets)
     idx = torch.empty(len(qs), k, dtype=torch.int64, device=pts.device)
     d2 = torch.empty(len(qs), k, dtype=torch.float32, device=pts.device)
     with torch_stream(pts.device) as wd:
         grid = _built_grid(pts, groups, radius, wd)
-        stages = _knn_stages(grid, pts, qs, qgroups, radius, k, wd)
+        if stages is None:
+            stages = _knn_stages(grid, pts, qs, qgroups, radius, k, wd)
         # Points in cell order (then a grid over that sorted copy) make the candidate reads coherent.
         order = torch.empty(len(pts), dtype=torch.int64, device=pts.device)
         wp.launch(neighbors.cell_order_kernel, dim=len(pts), inputs=[grid.id], outputs=[to_warp(order)], device=wd)
@@ -139,6 +147,13 @@ def knn(points, k: int, radius: float, offsets=None, queries=None, query_offsets
                           to_warp(qgroups, wp.int32), float(radius), stages, k, int(self_query)],
                   outputs=[to_warp(idx), to_warp(d2)], device=wd)
     return idx, d2
+
+
+def knn_stages(points, k: int, radius: float, offsets=None, queries=None, query_offsets=None) -> int:
+    """The search stages :func:`knn` would pick for these arguments (one host read)."""
+    pts, qs, groups, qgroups = _prepare_search(points, radius, offsets, queries, query_offsets)
+    with torch_stream(pts.device) as wd:
+        return _knn_stages(_built_grid(pts, groups, radius, wd), pts, qs, qgroups, radius, k, wd)
 
 
 def radius_neighbors(points, radius: float, offsets=None, queries=None, query_offsets=None):

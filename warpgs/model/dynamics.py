@@ -53,6 +53,9 @@ def membership(object_ids: torch.Tensor, num_gaussians: int, object_centric: boo
     return object_ids.float()
 
 
+KNN_REPLAN_STEPS = 64  # steps a knn search plan is reused before it is made afresh
+
+
 class DynamicsModel(nn.Module):
     """Predicts every Gaussian's next position and rotation from its last three positions.
 
@@ -72,6 +75,10 @@ class DynamicsModel(nn.Module):
         # Rotation from a per-Gaussian 6D head wherever it is not given by pose fitting.
         self.rotation_head = not self.config.pose_fitting
         self.net = UNet(self.config, 3 + (6 if self.rotation_head else 0))
+        # knn search stages per level pair, reused for KNN_REPLAN_STEPS steps: each plan costs a
+        # host read, and any plan gives the same neighbours (only speed depends on it).
+        self._knn_stages: dict = {}
+        self._knn_plan_steps = 0
 
     def forward(self, positions: torch.Tensor, quats: torch.Tensor, object_ids: torch.Tensor,
                 offsets: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -108,7 +115,10 @@ class DynamicsModel(nn.Module):
             next_x, delta = self.net(positions, ids, offsets, self._features, self._predict)
             return next_x, quat_multiply(matrix_to_quat(delta), q_t)
         x_t, v_t = positions[2], positions[2] - positions[1]
-        hierarchy = build_hierarchy(x_t, ids, offsets, cfg)
+        if self._knn_plan_steps % KNN_REPLAN_STEPS == 0:
+            self._knn_stages.clear()
+        self._knn_plan_steps += 1
+        hierarchy = build_hierarchy(x_t, ids, offsets, cfg, self._knn_stages)
         out = self.net(self._features(positions), hierarchy)
         predicted = self._predict(x_t, v_t, out[:, :3])
         if cfg.pose_fitting:

@@ -54,13 +54,21 @@ def _pool_level(fine: Level, cell: float) -> Level:
     ids = ops.voxel_pool(fine.ids, cluster, count)
     # Clusters are ordered by group = scene * M + object, so each scene's clusters are contiguous.
     cluster_scene = torch.zeros(count, dtype=torch.int64, device=scene.device).scatter_(0, cluster, scene)
-    per_scene = torch.bincount(cluster_scene, minlength=num_scenes)
+    # A fixed-size scatter, not bincount (which reads the largest value on the host).
+    per_scene = torch.zeros(num_scenes, dtype=torch.int64, device=scene.device).scatter_add_(
+        0, cluster_scene, torch.ones_like(cluster_scene))
     offsets = torch.cat([per_scene.new_zeros(1), per_scene.cumsum(0)])
     return Level(positions, ids, offsets, cluster)
 
 
-def build_hierarchy(positions: torch.Tensor, ids: torch.Tensor, offsets: torch.Tensor, config: ModelConfig) -> Hierarchy:
-    """Levels and neighbour lists for dense ``positions`` (N, 3) with membership ``ids`` (N, M)."""
+def build_hierarchy(positions: torch.Tensor, ids: torch.Tensor, offsets: torch.Tensor, config: ModelConfig,
+                    knn_stages: dict | None = None) -> Hierarchy:
+    """Levels and neighbour lists for dense ``positions`` (N, 3) with membership ``ids`` (N, M).
+
+    ``knn_stages`` maps a (query, source) level pair to the knn search stages to use; pairs
+    missing from it are planned (one host read each, see ``ops.knn_stages``) and added, so a
+    caller that keeps the dict across steps skips those reads.
+    """
     levels = [Level(positions, ids, offsets, None)]
     for cell in config.voxel_sizes:
         levels.append(_pool_level(levels[-1], cell))
@@ -68,8 +76,11 @@ def build_hierarchy(positions: torch.Tensor, ids: torch.Tensor, offsets: torch.T
     for q, s in PAIRS:
         radius = max(config.radii[q], config.radii[s])
         src, qry = levels[s], levels[q]
-        idx, _ = ops.knn(src.positions.detach(), config.k, radius, offsets=src.offsets,
-                         queries=qry.positions.detach(), query_offsets=qry.offsets)
+        search = dict(offsets=src.offsets, queries=qry.positions.detach(), query_offsets=qry.offsets)
+        stages = None if knn_stages is None else knn_stages.get((q, s))
+        if stages is None and knn_stages is not None:
+            stages = knn_stages[(q, s)] = ops.knn_stages(src.positions.detach(), config.k, radius, **search)
+        idx, _ = ops.knn(src.positions.detach(), config.k, radius, stages=stages, **search)
         safe = idx.clamp_min(0)
         rel = (src.positions[safe] - qry.positions[:, None, :]) / radius
         rel = torch.where((idx >= 0)[..., None], rel, torch.zeros_like(rel))
