@@ -2,7 +2,9 @@
 
 - :func:`warp_device` maps a torch device to the Warp device of the same memory.
 - :func:`to_warp` wraps a torch tensor as a ``wp.array`` without copying,
-  after checking it is contiguous and of the expected dtype.
+  after checking it is contiguous and of the expected dtype; :func:`kernel_arg`
+  wraps it as the bare array descriptor a ``wp.launch`` argument needs (a
+  quarter of the cost: a step passes ~200 of them).
 - :func:`torch_stream` makes Warp launch on the CUDA stream torch is using,
   so neither side reads memory the other has not finished writing.
 - :func:`wxyz_to_xyzw` / :func:`xyzw_to_wxyz`: warpgs stores quaternions
@@ -14,7 +16,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
-from typing import Iterator
+from typing import Any, Iterator
 
 import numpy as np
 import torch
@@ -25,7 +27,9 @@ import warp as wp
 if wp.config.log_level < wp.LOG_WARNING:
     wp.config.log_level = wp.LOG_WARNING
 
-__all__ = ["active_tape", "init_warp", "paused_tape", "torch_on_warp_stream", "warp_device", "to_warp", "torch_stream",
+__all__ = ["active_tape", "init_warp", "paused_tape", "torch_on_warp_stream", "warp_device", "to_warp", "kernel_arg",
+           "typed_kernel",
+           "torch_stream",
            "wxyz_to_xyzw", "xyzw_to_wxyz"]
 
 
@@ -62,6 +66,37 @@ def to_warp(t: torch.Tensor, dtype=None, name: str = "tensor", requires_grad: bo
         raise ValueError(f"{name}: expected a contiguous tensor (call .contiguous())")
     warp_device(t.device)
     return wp.from_torch(t, dtype=dtype, requires_grad=requires_grad)
+
+
+@functools.cache
+def typed_kernel(kernel: wp.Kernel, dtype: torch.dtype) -> wp.Kernel:
+    """The overload of a generic kernel whose ``Any`` arrays and scalars are ``dtype``.
+
+    Generic kernels infer their types from ``wp.array`` arguments; :func:`kernel_arg`
+    descriptors carry none, so they launch this overload instead (the same one the
+    inference would pick: no extra compile).
+    """
+    wdtype = wp.dtype_from_torch(dtype)
+    arg_types = []
+    for arg in kernel.adj.args:
+        t = arg.type
+        if wp.types.is_array(t) and t.dtype is Any:
+            t = type(t)(dtype=wdtype, ndim=t.ndim)
+        elif t is Any:
+            t = wdtype
+        arg_types.append(t)
+    return wp.overload(kernel, arg_types)
+
+
+def kernel_arg(t: torch.Tensor, dtype=None):
+    """``t`` as a ``wp.launch`` argument sharing its memory: the array descriptor alone, holding
+    a reference to ``t`` so the memory outlives the launch. For Warp APIs that take a
+    ``wp.array`` (hash grids, sorts), use :func:`to_warp`."""
+    if not t.is_contiguous():
+        raise ValueError("tensor: expected a contiguous tensor (call .contiguous())")
+    arg = wp.from_torch(t, dtype=dtype, requires_grad=False, return_ctype=True)
+    arg.owner = t
+    return arg
 
 
 @contextlib.contextmanager

@@ -18,7 +18,7 @@ import math
 import torch
 import warp as wp
 
-from .bridge import to_warp, torch_stream
+from .bridge import kernel_arg, to_warp, torch_stream, typed_kernel
 from .checks import check_offsets, check_tensor, checked_range, value_range
 from .gaussians import scene_index
 from .kernels import neighbors, pointconv, umeyama, voxel
@@ -93,8 +93,8 @@ def _knn_stages(grid, pts, qs, qgroups, radius: float, k: int, wd) -> int:
     sample, sample_groups = qs[::stride].contiguous(), qgroups[::stride].contiguous()
     counts = torch.empty(len(sample), dtype=torch.int64, device=pts.device)
     wp.launch(neighbors.radius_count_kernel, dim=len(sample),
-              inputs=[grid.id, to_warp(pts, wp.vec3), to_warp(sample, wp.vec3), to_warp(sample_groups, wp.int32),
-                      0.5 * radius], outputs=[to_warp(counts)], device=wd)
+              inputs=[grid.id, kernel_arg(pts, wp.vec3), kernel_arg(sample, wp.vec3), kernel_arg(sample_groups, wp.int32),
+                      0.5 * radius], outputs=[kernel_arg(counts)], device=wd)
     ratio = float(counts.double().mean()) / (2 * k)
     return 1 if ratio < 1 else min(KNN_MAX_STAGES, 2 + int(math.log(ratio, 4)))
 
@@ -135,7 +135,7 @@ def knn(points, k: int, radius: float, offsets=None, queries=None, query_offsets
             stages = _knn_stages(grid, pts, qs, qgroups, radius, k, wd)
         # Points in cell order (then a grid over that sorted copy) make the candidate reads coherent.
         order = torch.empty(len(pts), dtype=torch.int64, device=pts.device)
-        wp.launch(neighbors.cell_order_kernel, dim=len(pts), inputs=[grid.id], outputs=[to_warp(order)], device=wd)
+        wp.launch(neighbors.cell_order_kernel, dim=len(pts), inputs=[grid.id], outputs=[kernel_arg(order)], device=wd)
         sorted_pts, sorted_groups = pts[order].contiguous(), groups[order].contiguous()
         # Cells twice the first stage radius: that stage visits at most 2 cells per axis.
         grid = _built_grid(sorted_pts, sorted_groups, radius / 2 ** max(stages - 2, 0), wd)
@@ -143,9 +143,9 @@ def knn(points, k: int, radius: float, offsets=None, queries=None, query_offsets
         if self_query:
             qs, qgroups = sorted_pts, sorted_groups
         wp.launch(neighbors.knn_kernel, dim=len(qs),
-                  inputs=[grid.id, to_warp(sorted_pts, wp.vec3), to_warp(order), to_warp(qs, wp.vec3),
-                          to_warp(qgroups, wp.int32), float(radius), stages, k, int(self_query)],
-                  outputs=[to_warp(idx), to_warp(d2)], device=wd)
+                  inputs=[grid.id, kernel_arg(sorted_pts, wp.vec3), kernel_arg(order), kernel_arg(qs, wp.vec3),
+                          kernel_arg(qgroups, wp.int32), float(radius), stages, k, int(self_query)],
+                  outputs=[kernel_arg(idx), kernel_arg(d2)], device=wd)
     return idx, d2
 
 
@@ -167,13 +167,13 @@ def radius_neighbors(points, radius: float, offsets=None, queries=None, query_of
     counts = torch.empty(len(qs), dtype=torch.int64, device=pts.device)
     with torch_stream(pts.device) as wd:
         grid = _built_grid(pts, groups, radius, wd)
-        args = [grid.id, to_warp(pts, wp.vec3), to_warp(qs, wp.vec3), to_warp(qgroups, wp.int32), float(radius)]
-        wp.launch(neighbors.radius_count_kernel, dim=len(qs), inputs=args, outputs=[to_warp(counts)], device=wd)
+        args = [grid.id, kernel_arg(pts, wp.vec3), kernel_arg(qs, wp.vec3), kernel_arg(qgroups, wp.int32), float(radius)]
+        wp.launch(neighbors.radius_count_kernel, dim=len(qs), inputs=args, outputs=[kernel_arg(counts)], device=wd)
         row_splits = torch.zeros(len(qs) + 1, dtype=torch.int64, device=pts.device)
         torch.cumsum(counts, 0, out=row_splits[1:])
         idx = torch.empty(int(row_splits[-1]), dtype=torch.int64, device=pts.device)
-        wp.launch(neighbors.radius_fill_kernel, dim=len(qs), inputs=[*args, to_warp(row_splits)],
-                  outputs=[to_warp(idx)], device=wd)
+        wp.launch(neighbors.radius_fill_kernel, dim=len(qs), inputs=[*args, kernel_arg(row_splits)],
+                  outputs=[kernel_arg(idx)], device=wd)
     return idx, row_splits
 
 
@@ -211,8 +211,9 @@ def voxel_clusters(points, cell_size: float, groups=None):
     keys = torch.empty(n, dtype=torch.int64, device=points.device)
     pts = points.detach().contiguous()
     with torch_stream(points.device) as wd:
-        wp.launch(voxel.voxel_keys_kernel, dim=n, inputs=[to_warp(pts), to_warp(groups.contiguous()), float(cell_size)],
-                  outputs=[to_warp(keys)], device=wd)
+        wp.launch(typed_kernel(voxel.voxel_keys_kernel, pts.dtype), dim=n,
+                  inputs=[kernel_arg(pts), kernel_arg(groups.contiguous()), float(cell_size)],
+                  outputs=[kernel_arg(keys)], device=wd)
     uniq, cluster = torch.unique(keys, return_inverse=True)
     return cluster, len(uniq)
 
@@ -221,8 +222,8 @@ def _scatter_add(values: torch.Tensor, segment: torch.Tensor, num_segments: int)
     out = torch.zeros(num_segments, values.shape[1], dtype=values.dtype, device=values.device)
     if values.numel():
         with torch_stream(values.device) as wd:
-            wp.launch(voxel.scatter_add_kernel, dim=values.shape, inputs=[to_warp(values), to_warp(segment)],
-                      outputs=[to_warp(out)], device=wd)
+            wp.launch(typed_kernel(voxel.scatter_add_kernel, values.dtype), dim=values.shape,
+                      inputs=[kernel_arg(values), kernel_arg(segment)], outputs=[kernel_arg(out)], device=wd)
     return out
 
 
@@ -230,8 +231,8 @@ def _gather_rows(values: torch.Tensor, segment: torch.Tensor) -> torch.Tensor:
     out = torch.empty(len(segment), values.shape[1], dtype=values.dtype, device=values.device)
     if out.numel():
         with torch_stream(values.device) as wd:
-            wp.launch(voxel.gather_rows_kernel, dim=out.shape, inputs=[to_warp(values), to_warp(segment)],
-                      outputs=[to_warp(out)], device=wd)
+            wp.launch(typed_kernel(voxel.gather_rows_kernel, values.dtype), dim=out.shape,
+                      inputs=[kernel_arg(values), kernel_arg(segment)], outputs=[kernel_arg(out)], device=wd)
     return out
 
 
@@ -293,9 +294,9 @@ class _MaskedAggregate(torch.autograd.Function):
         denom = torch.empty(n, dtype=x.dtype, device=x.device)
         if n:
             with torch_stream(x.device) as wd:
-                wp.launch(pointconv.aggregate_forward_kernel, dim=(n, x.shape[1]),
-                          inputs=[to_warp(x), to_warp(w), to_warp(idx), to_warp(m), eps],
-                          outputs=[to_warp(out), to_warp(denom)], device=wd)
+                wp.launch(typed_kernel(pointconv.aggregate_forward_kernel, x.dtype), dim=(n, x.shape[1]),
+                          inputs=[kernel_arg(x), kernel_arg(w), kernel_arg(idx), kernel_arg(m), eps],
+                          outputs=[kernel_arg(out), kernel_arg(denom)], device=wd)
         ctx.save_for_backward(x, w, idx, m, out, denom)
         ctx.eps = eps
         return out
@@ -311,14 +312,14 @@ class _MaskedAggregate(torch.autograd.Function):
         if n:
             grad_dot_out = (grad_out * out).sum(1)
             with torch_stream(x.device) as wd:
-                wp.launch(pointconv.aggregate_backward_x_kernel, dim=(n, x.shape[1]),
-                          inputs=[to_warp(grad_out), to_warp(w), to_warp(idx), to_warp(m), to_warp(denom)],
-                          outputs=[to_warp(grad_x)], device=wd)
+                wp.launch(typed_kernel(pointconv.aggregate_backward_x_kernel, x.dtype), dim=(n, x.shape[1]),
+                          inputs=[kernel_arg(grad_out), kernel_arg(w), kernel_arg(idx), kernel_arg(m), kernel_arg(denom)],
+                          outputs=[kernel_arg(grad_x)], device=wd)
                 lanes = pointconv.WM_LANES_CUDA if wd.is_cuda else 1
-                wp.launch(pointconv.aggregate_backward_wm_kernel, dim=(n, k, lanes),
-                          inputs=[to_warp(grad_out), to_warp(grad_dot_out), to_warp(x), to_warp(w), to_warp(idx),
-                                  to_warp(m), to_warp(denom), ctx.eps, lanes],
-                          outputs=[to_warp(grad_w), to_warp(grad_m)], device=wd)
+                wp.launch(typed_kernel(pointconv.aggregate_backward_wm_kernel, x.dtype), dim=(n, k, lanes),
+                          inputs=[kernel_arg(grad_out), kernel_arg(grad_dot_out), kernel_arg(x), kernel_arg(w), kernel_arg(idx),
+                                  kernel_arg(m), kernel_arg(denom), ctx.eps, lanes],
+                          outputs=[kernel_arg(grad_w), kernel_arg(grad_m)], device=wd)
         return grad_x, grad_w, None, grad_m, None
 
 
@@ -367,19 +368,19 @@ class _FitRigid(torch.autograd.Function):
         svd_u, svd_v = torch.empty(num_segments, 3, 3, **f64), torch.empty(num_segments, 3, 3, **f64)
         svd_s = torch.empty(num_segments, 3, **f64)
         valid = torch.empty(num_segments, dtype=torch.int32, device=dev)
-        point_args = [to_warp(src), to_warp(dst), to_warp(weights), to_warp(segment_ids)]
-        sums = [to_warp(wsum), to_warp(src_sum, wp.vec3d), to_warp(dst_sum, wp.vec3d)]
+        point_args = [kernel_arg(src), kernel_arg(dst), kernel_arg(weights), kernel_arg(segment_ids)]
+        sums = [kernel_arg(wsum), kernel_arg(src_sum, wp.vec3d), kernel_arg(dst_sum, wp.vec3d)]
         with torch_stream(dev) as wd:
             if len(src):
                 threads = -(-len(src) // umeyama.ROWS_PER_THREAD)
-                wp.launch(umeyama.rigid_moments_kernel, dim=threads, inputs=point_args,
-                          outputs=[*sums, to_warp(count)], device=wd)
-                wp.launch(umeyama.rigid_covariance_kernel, dim=threads, inputs=[*point_args, *sums],
-                          outputs=[to_warp(cov, wp.mat33d)], device=wd)
-            wp.launch(umeyama.rigid_solve_kernel, dim=num_segments,
-                      inputs=[to_warp(cov, wp.mat33d), *sums, to_warp(count)],
-                      outputs=[to_warp(R), to_warp(t), to_warp(svd_u, wp.mat33d), to_warp(svd_s, wp.vec3d),
-                               to_warp(svd_v, wp.mat33d), to_warp(valid)], device=wd)
+                wp.launch(typed_kernel(umeyama.rigid_moments_kernel, src.dtype), dim=threads, inputs=point_args,
+                          outputs=[*sums, kernel_arg(count)], device=wd)
+                wp.launch(typed_kernel(umeyama.rigid_covariance_kernel, src.dtype), dim=threads, inputs=[*point_args, *sums],
+                          outputs=[kernel_arg(cov, wp.mat33d)], device=wd)
+            wp.launch(typed_kernel(umeyama.rigid_solve_kernel, src.dtype), dim=num_segments,
+                      inputs=[kernel_arg(cov, wp.mat33d), *sums, kernel_arg(count)],
+                      outputs=[kernel_arg(R), kernel_arg(t), kernel_arg(svd_u, wp.mat33d), kernel_arg(svd_s, wp.vec3d),
+                               kernel_arg(svd_v, wp.mat33d), kernel_arg(valid)], device=wd)
         ctx.save_for_backward(src, dst, weights, segment_ids, wsum, src_sum, dst_sum, svd_u, svd_s, svd_v, valid)
         return R, t
 
@@ -392,18 +393,18 @@ class _FitRigid(torch.autograd.Function):
         f64 = dict(dtype=torch.float64, device=src.device)
         grad_cov, grad_cs, grad_cd = torch.empty(s, 3, 3, **f64), torch.empty(s, 3, **f64), torch.empty(s, 3, **f64)
         grad_src, grad_dst, grad_w = torch.empty_like(src), torch.empty_like(dst), torch.empty_like(weights)
-        seg_grads = [to_warp(grad_cov, wp.mat33d), to_warp(grad_cs, wp.vec3d), to_warp(grad_cd, wp.vec3d)]
+        seg_grads = [kernel_arg(grad_cov, wp.mat33d), kernel_arg(grad_cs, wp.vec3d), kernel_arg(grad_cd, wp.vec3d)]
         with torch_stream(src.device) as wd:
-            wp.launch(umeyama.rigid_backward_segment_kernel, dim=s,
-                      inputs=[to_warp(grad_R), to_warp(grad_t), to_warp(wsum), to_warp(src_sum, wp.vec3d),
-                              to_warp(svd_u, wp.mat33d), to_warp(svd_s, wp.vec3d), to_warp(svd_v, wp.mat33d),
-                              to_warp(valid)],
+            wp.launch(typed_kernel(umeyama.rigid_backward_segment_kernel, src.dtype), dim=s,
+                      inputs=[kernel_arg(grad_R), kernel_arg(grad_t), kernel_arg(wsum), kernel_arg(src_sum, wp.vec3d),
+                              kernel_arg(svd_u, wp.mat33d), kernel_arg(svd_s, wp.vec3d), kernel_arg(svd_v, wp.mat33d),
+                              kernel_arg(valid)],
                       outputs=seg_grads, device=wd)
             if len(src):
-                wp.launch(umeyama.rigid_backward_point_kernel, dim=len(src),
-                          inputs=[to_warp(src), to_warp(dst), to_warp(weights), to_warp(segment_ids), to_warp(wsum),
-                                  to_warp(src_sum, wp.vec3d), to_warp(dst_sum, wp.vec3d), *seg_grads],
-                          outputs=[to_warp(grad_src), to_warp(grad_dst), to_warp(grad_w)], device=wd)
+                wp.launch(typed_kernel(umeyama.rigid_backward_point_kernel, src.dtype), dim=len(src),
+                          inputs=[kernel_arg(src), kernel_arg(dst), kernel_arg(weights), kernel_arg(segment_ids), kernel_arg(wsum),
+                                  kernel_arg(src_sum, wp.vec3d), kernel_arg(dst_sum, wp.vec3d), *seg_grads],
+                          outputs=[kernel_arg(grad_src), kernel_arg(grad_dst), kernel_arg(grad_w)], device=wd)
         return grad_src, grad_dst, grad_w, None, None
 
 

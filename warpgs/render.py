@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import torch
 import warp as wp
 
-from .bridge import to_warp, torch_stream
+from .bridge import kernel_arg, to_warp, torch_stream
 from .cameras import Cameras
 from .checks import check_tensor, checked_range
 from .gaussians import Gaussians
@@ -61,8 +61,8 @@ class _Setup:
 def _camera_arrays(cams: Cameras):
     K = cams.K.float()
     intr = torch.stack([K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2]], dim=1).contiguous()
-    return (to_warp(cams.w2c.float().contiguous(), wp.mat44), to_warp(intr, wp.vec4),
-            to_warp(cams.centers.float().contiguous(), wp.vec3))
+    return (kernel_arg(cams.w2c.float().contiguous(), wp.mat44), kernel_arg(intr, wp.vec4),
+            kernel_arg(cams.centers.float().contiguous(), wp.vec3))
 
 
 def _project(setup: _Setup, means, quats, log_scales, logit_opacities, sh, wd, adjoint=None):
@@ -75,18 +75,18 @@ def _project(setup: _Setup, means, quats, log_scales, logit_opacities, sh, wd, a
     rect = torch.zeros(c, n, 4, dtype=torch.int32, device=dev)
     count = torch.zeros(c, n, dtype=torch.int32, device=dev)
     vec = {"mean2d": wp.vec2, "conic": wp.vec3, "color": wp.vec3, "opacity": None, "depth": None}
-    inputs = [to_warp(means, wp.vec3), to_warp(quats, wp.vec4), to_warp(log_scales, wp.vec3),
-              to_warp(logit_opacities), to_warp(sh, wp.vec3), *_camera_arrays(setup.cams),
-              to_warp(setup.scene_start), to_warp(setup.scene_count), setup.sh_degree,
+    inputs = [kernel_arg(means, wp.vec3), kernel_arg(quats, wp.vec4), kernel_arg(log_scales, wp.vec3),
+              kernel_arg(logit_opacities), kernel_arg(sh, wp.vec3), *_camera_arrays(setup.cams),
+              kernel_arg(setup.scene_start), kernel_arg(setup.scene_count), setup.sh_degree,
               setup.cams.width, setup.cams.height]
-    outputs = [to_warp(pairs[k], vec[k]) for k in pairs] + [to_warp(rect, wp.vec4i), to_warp(count)]
+    outputs = [kernel_arg(pairs[k], vec[k]) for k in pairs] + [kernel_arg(rect, wp.vec4i), kernel_arg(count)]
     if adjoint is None:
         wp.launch(raster.project_kernel, dim=(c, n), inputs=inputs, outputs=outputs, device=wd)
         return pairs, rect, count
     pair_grads, input_grads = adjoint
     vecs = [wp.vec3, wp.vec4, wp.vec3, None, wp.vec3]
-    adj_inputs = [to_warp(t, v) for t, v in zip(input_grads, vecs)] + [None] * (len(inputs) - 5)
-    adj_outputs = [to_warp(pair_grads[k], vec[k]) for k in pairs] + [None, None]
+    adj_inputs = [kernel_arg(t, v) for t, v in zip(input_grads, vecs)] + [None] * (len(inputs) - 5)
+    adj_outputs = [kernel_arg(pair_grads[k], vec[k]) for k in pairs] + [None, None]
     wp.launch(raster.project_kernel, dim=(c, n), inputs=inputs, outputs=outputs, adj_inputs=adj_inputs,
               adj_outputs=adj_outputs, adjoint=True, device=wd)
     return None
@@ -104,17 +104,17 @@ def _bin_and_sort(setup: _Setup, pairs, rect, count, wd):
     if total:
         depth_bits = pairs["depth"].view(torch.int32)  # positive floats sort like their bit patterns
         wp.launch(raster.tile_keys_kernel, dim=tuple(count.shape),
-                  inputs=[to_warp(rect, wp.vec4i), to_warp(offset.view(count.shape)), to_warp(count),
-                          to_warp(depth_bits), setup.tiles_x, setup.tiles_per_image],
-                  outputs=[to_warp(keys), to_warp(values)], device=wd)
+                  inputs=[kernel_arg(rect, wp.vec4i), kernel_arg(offset.view(count.shape)), kernel_arg(count),
+                          kernel_arg(depth_bits), setup.tiles_x, setup.tiles_per_image],
+                  outputs=[kernel_arg(keys), kernel_arg(values)], device=wd)
         wp.utils.radix_sort_pairs(to_warp(keys), to_warp(values), total)
-        wp.launch(raster.tile_ranges_kernel, dim=total, inputs=[to_warp(keys), total],
-                  outputs=[to_warp(ranges, wp.vec2i)], device=wd)
+        wp.launch(raster.tile_ranges_kernel, dim=total, inputs=[kernel_arg(keys), total],
+                  outputs=[kernel_arg(ranges, wp.vec2i)], device=wd)
     return ranges, values[:max(total, 1)]
 
 
 def _flat(t: torch.Tensor, dtype=None):
-    return to_warp(t.reshape(-1, *t.shape[2:]), dtype)
+    return kernel_arg(t.reshape(-1, *t.shape[2:]), dtype)
 
 
 def _composite(setup: _Setup, pairs, ranges, values, wd, labels=None, gamma=None):
@@ -128,11 +128,11 @@ def _composite(setup: _Setup, pairs, ranges, values, wd, labels=None, gamma=None
         labels = torch.zeros(0, 0, 0, dtype=torch.int32, device=dev)
         gamma = torch.zeros(0, 0, 0, device=dev)
     wp.launch(raster.rasterize_forward_kernel, dim=(c * setup.tiles_per_image, raster.TILE_SIZE ** 2),
-              inputs=[to_warp(ranges, wp.vec2i), to_warp(values), _flat(pairs["mean2d"], wp.vec2),
+              inputs=[kernel_arg(ranges, wp.vec2i), kernel_arg(values), _flat(pairs["mean2d"], wp.vec2),
                       _flat(pairs["conic"], wp.vec3), _flat(pairs["color"], wp.vec3), _flat(pairs["opacity"]),
                       _flat(pairs["depth"]), wp.vec3(*setup.background.tolist()), setup.tiles_x,
-                      setup.tiles_per_image, to_warp(labels), setup.pairs_per_camera, to_warp(setup.scene_start)],
-              outputs=[to_warp(rgb, wp.vec3), to_warp(final_t), to_warp(depth_sum), to_warp(last), to_warp(gamma)],
+                      setup.tiles_per_image, kernel_arg(labels), setup.pairs_per_camera, kernel_arg(setup.scene_start)],
+              outputs=[kernel_arg(rgb, wp.vec3), kernel_arg(final_t), kernel_arg(depth_sum), kernel_arg(last), kernel_arg(gamma)],
               device=wd)
     return rgb, final_t, depth_sum, last
 
@@ -158,12 +158,12 @@ class _Rasterize(torch.autograd.Function):
         input_grads = [torch.zeros_like(t) for t in (means, quats, log_scales, logit_opacities, sh)]
         with torch_stream(means.device) as wd:
             wp.launch(raster.rasterize_backward_kernel, dim=(c * setup.tiles_per_image, raster.TILE_SIZE ** 2),
-                      inputs=[to_warp(ranges, wp.vec2i), to_warp(values), _flat(pairs["mean2d"], wp.vec2),
+                      inputs=[kernel_arg(ranges, wp.vec2i), kernel_arg(values), _flat(pairs["mean2d"], wp.vec2),
                               _flat(pairs["conic"], wp.vec3), _flat(pairs["color"], wp.vec3),
                               _flat(pairs["opacity"]), _flat(pairs["depth"]), wp.vec3(*setup.background.tolist()),
-                              setup.tiles_x, setup.tiles_per_image, to_warp(final_t), to_warp(last),
-                              to_warp(grad_rgb.contiguous(), wp.vec3), to_warp(grad_alpha.contiguous()),
-                              to_warp(grad_depth_sum.contiguous())],
+                              setup.tiles_x, setup.tiles_per_image, kernel_arg(final_t), kernel_arg(last),
+                              kernel_arg(grad_rgb.contiguous(), wp.vec3), kernel_arg(grad_alpha.contiguous()),
+                              kernel_arg(grad_depth_sum.contiguous())],
                       outputs=[_flat(grads["mean2d"], wp.vec2), _flat(grads["conic"], wp.vec3),
                                _flat(grads["color"], wp.vec3), _flat(grads["opacity"]), _flat(grads["depth"])],
                       device=wd)
