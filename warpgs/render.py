@@ -192,7 +192,8 @@ def _setup(gaussians, cameras, background, sh_degree, camera_scenes) -> tuple[_S
             raise ValueError(f"cameras: {c} cameras cannot be split evenly over {b} packed scenes; pass camera_scenes")
         camera_scenes = torch.arange(b, device=dev).repeat_interleave(c // b)
     camera_scenes = check_tensor("camera_scenes", camera_scenes, (c,), dtypes=(torch.int64,), device=dev)
-    if int(camera_scenes.min()) < 0 or int(camera_scenes.max()) >= b:
+    span = checked_range(camera_scenes)
+    if span and (span[0] < 0 or span[1] >= b):
         raise ValueError(f"camera_scenes: values must lie in [0, {b}) (the packed scenes)")
     off = gaussians.scene_offsets
     start = off[camera_scenes].to(torch.int32).contiguous()
