@@ -1,0 +1,44 @@
+"""Warp-level collectives (kernels/collectives.py): per-warp results on CUDA, identity on CPU."""
+
+import pytest
+import torch
+import warp as wp
+from conftest import DEVICES
+
+from warpgs.bridge import to_warp, torch_stream
+from warpgs.kernels.collectives import warp_any, warp_leader, warp_max, warp_sum
+
+
+@wp.kernel(enable_backward=False)
+def _collectives_kernel(x32: wp.array(dtype=wp.float32), x64: wp.array(dtype=wp.float64), xi: wp.array(dtype=int),
+                        s32: wp.array(dtype=wp.float32), s64: wp.array(dtype=wp.float64), mx: wp.array(dtype=int),
+                        anyv: wp.array(dtype=int), lead: wp.array(dtype=int)):
+    t = wp.tid()
+    s32[t] = warp_sum(x32[t])
+    s64[t] = warp_sum(x64[t])
+    mx[t] = warp_max(xi[t])
+    anyv[t] = warp_any(wp.where(xi[t] == 77, 1, 0))
+    lead[t] = warp_leader()
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_collectives_reduce_over_each_warp_of_32_lanes(device):
+    n = 128
+    gen = torch.Generator().manual_seed(0)
+    x64 = torch.randn(n, generator=gen, dtype=torch.float64)
+    xi = torch.randint(-50, 50, (n,), generator=gen, dtype=torch.int32)
+    xi[40] = 77  # only the second warp holds the value warp_any looks for
+    ins = [x64.float().to(device), x64.to(device), xi.to(device)]
+    outs = [torch.empty(n, device=device), torch.empty(n, dtype=torch.float64, device=device)] + [
+        torch.empty(n, dtype=torch.int32, device=device) for _ in range(3)]
+    with torch_stream(device) as wd:
+        wp.launch(_collectives_kernel, dim=n, inputs=[to_warp(t) for t in ins], outputs=[to_warp(t) for t in outs],
+                  device=wd)
+    s32, s64, mx, anyv, lead = [t.cpu() for t in outs]
+    lanes = 32 if device == "cuda" else 1  # on CPU each thread is its own warp
+    warps = torch.arange(n) // lanes
+    assert torch.allclose(s64, torch.zeros(n, dtype=torch.float64).index_add(0, warps, x64)[warps], atol=1e-12)
+    assert torch.allclose(s32.double(), s64, atol=1e-4)
+    assert torch.equal(mx, xi.reshape(-1, lanes).amax(1)[warps])
+    assert torch.equal(anyv.bool(), (warps == warps[40]) if lanes == 32 else (xi == 77))
+    assert torch.equal(lead.bool(), torch.arange(n) % lanes == 0)
