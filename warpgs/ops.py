@@ -27,7 +27,12 @@ __all__ = ["knn", "knn_stages", "radius_neighbors", "voxel_clusters", "voxel_poo
            "masked_pointconv_aggregate", "fit_rigid"]
 
 _FLOATS = (torch.float32, torch.float64)
-_GRID_DIM = 128  # hash-grid buckets per axis; cells hash into them, so any extent works
+# Hash-grid buckets per axis (cells hash into them, so any extent works). On CPU (one thread)
+# 128^3 buckets cost 2.2 ms a build (vs 0.24 ms for 64^3) and their 16 MB of bounds miss the
+# cache in every query: a 5k-Gaussian step took 506 ms there, 250 ms with 64^3. On CUDA both
+# are cheap, and more buckets keep million-point clouds free of collisions (extra candidates).
+_GRID_DIM_CPU = 64
+_GRID_DIM_CUDA = 128
 _grids: dict[str, wp.HashGrid] = {}
 
 
@@ -35,7 +40,8 @@ def _hash_grid(device: wp.context.Device) -> wp.HashGrid:
     """One reusable hash grid per device (its buffers grow on demand and are kept)."""
     key = str(device)
     if key not in _grids:
-        _grids[key] = wp.HashGrid(_GRID_DIM, _GRID_DIM, _GRID_DIM, device=device)
+        dim = _GRID_DIM_CPU if device.is_cpu else _GRID_DIM_CUDA
+        _grids[key] = wp.HashGrid(dim, dim, dim, device=device)
     return _grids[key]
 
 
