@@ -99,10 +99,16 @@ def _knn_stages(grid, pts, qs, qgroups, radius: float, k: int, wd) -> int:
     sample, sample_groups = qs[::stride].contiguous(), qgroups[::stride].contiguous()
     counts = torch.empty(len(sample), dtype=torch.int64, device=pts.device)
     wp.launch(neighbors.radius_count_kernel, dim=len(sample),
-              inputs=[grid.id, kernel_arg(pts, wp.vec3), kernel_arg(sample, wp.vec3), kernel_arg(sample_groups, wp.int32),
-                      0.5 * radius], outputs=[kernel_arg(counts)], device=wd)
+              inputs=[grid.id, kernel_arg(pts, wp.vec3), kernel_arg(sample, wp.vec3),
+                      kernel_arg(sample_groups, wp.int32), 0.5 * radius], outputs=[kernel_arg(counts)], device=wd)
     ratio = float(counts.double().mean()) / (2 * k)
     return 1 if ratio < 1 else min(KNN_MAX_STAGES, 2 + int(math.log(ratio, 4)))
+
+
+def _check_k(k) -> None:
+    if isinstance(k, bool) or not isinstance(k, int) or not 1 <= k <= neighbors.KNN_MAX_K:
+        raise ValueError(f"k: expected an int in 1..{neighbors.KNN_MAX_K} (lists live in the thread's "
+                         f"local arrays), got {k!r}")
 
 
 def knn(points, k: int, radius: float, offsets=None, queries=None, query_offsets=None, stages: int | None = None):
@@ -126,9 +132,7 @@ def knn(points, k: int, radius: float, offsets=None, queries=None, query_offsets
 
     Distances are computed in float32.
     """
-    if isinstance(k, bool) or not isinstance(k, int) or not 1 <= k <= neighbors.KNN_MAX_K:
-        raise ValueError(f"k: expected an int in 1..{neighbors.KNN_MAX_K} (lists live in the thread's "
-                         f"local arrays), got {k!r}")
+    _check_k(k)
     if stages is not None and (isinstance(stages, bool) or not isinstance(stages, int)
                                or not 1 <= stages <= KNN_MAX_STAGES):
         raise ValueError(f"stages: expected None or an int in 1..{KNN_MAX_STAGES}, got {stages!r}")
@@ -157,6 +161,7 @@ def knn(points, k: int, radius: float, offsets=None, queries=None, query_offsets
 
 def knn_stages(points, k: int, radius: float, offsets=None, queries=None, query_offsets=None) -> int:
     """The search stages :func:`knn` would pick for these arguments (one host read)."""
+    _check_k(k)
     pts, qs, groups, qgroups = _prepare_search(points, radius, offsets, queries, query_offsets)
     with torch_stream(pts.device) as wd:
         return _knn_stages(_built_grid(pts, groups, radius, wd), pts, qs, qgroups, radius, k, wd)
@@ -173,7 +178,8 @@ def radius_neighbors(points, radius: float, offsets=None, queries=None, query_of
     counts = torch.empty(len(qs), dtype=torch.int64, device=pts.device)
     with torch_stream(pts.device) as wd:
         grid = _built_grid(pts, groups, radius, wd)
-        args = [grid.id, kernel_arg(pts, wp.vec3), kernel_arg(qs, wp.vec3), kernel_arg(qgroups, wp.int32), float(radius)]
+        args = [grid.id, kernel_arg(pts, wp.vec3), kernel_arg(qs, wp.vec3), kernel_arg(qgroups, wp.int32),
+                float(radius)]
         wp.launch(neighbors.radius_count_kernel, dim=len(qs), inputs=args, outputs=[kernel_arg(counts)], device=wd)
         row_splits = torch.zeros(len(qs) + 1, dtype=torch.int64, device=pts.device)
         torch.cumsum(counts, 0, out=row_splits[1:])
@@ -319,12 +325,13 @@ class _MaskedAggregate(torch.autograd.Function):
             grad_dot_out = (grad_out * out).sum(1)
             with torch_stream(x.device) as wd:
                 wp.launch(typed_kernel(pointconv.aggregate_backward_x_kernel, x.dtype), dim=(n, x.shape[1]),
-                          inputs=[kernel_arg(grad_out), kernel_arg(w), kernel_arg(idx), kernel_arg(m), kernel_arg(denom)],
+                          inputs=[kernel_arg(grad_out), kernel_arg(w), kernel_arg(idx), kernel_arg(m),
+                                  kernel_arg(denom)],
                           outputs=[kernel_arg(grad_x)], device=wd)
                 lanes = pointconv.WM_LANES_CUDA if wd.is_cuda else 1
                 wp.launch(typed_kernel(pointconv.aggregate_backward_wm_kernel, x.dtype), dim=(n, k, lanes),
-                          inputs=[kernel_arg(grad_out), kernel_arg(grad_dot_out), kernel_arg(x), kernel_arg(w), kernel_arg(idx),
-                                  kernel_arg(m), kernel_arg(denom), ctx.eps, lanes],
+                          inputs=[kernel_arg(grad_out), kernel_arg(grad_dot_out), kernel_arg(x), kernel_arg(w),
+                                  kernel_arg(idx), kernel_arg(m), kernel_arg(denom), ctx.eps, lanes],
                           outputs=[kernel_arg(grad_w), kernel_arg(grad_m)], device=wd)
         return grad_x, grad_w, None, grad_m, None
 
@@ -381,8 +388,8 @@ class _FitRigid(torch.autograd.Function):
                 threads = -(-len(src) // umeyama.ROWS_PER_THREAD)
                 wp.launch(typed_kernel(umeyama.rigid_moments_kernel, src.dtype), dim=threads, inputs=point_args,
                           outputs=[*sums, kernel_arg(count)], device=wd)
-                wp.launch(typed_kernel(umeyama.rigid_covariance_kernel, src.dtype), dim=threads, inputs=[*point_args, *sums],
-                          outputs=[kernel_arg(cov, wp.mat33d)], device=wd)
+                wp.launch(typed_kernel(umeyama.rigid_covariance_kernel, src.dtype), dim=threads,
+                          inputs=[*point_args, *sums], outputs=[kernel_arg(cov, wp.mat33d)], device=wd)
             wp.launch(typed_kernel(umeyama.rigid_solve_kernel, src.dtype), dim=num_segments,
                       inputs=[kernel_arg(cov, wp.mat33d), *sums, kernel_arg(count)],
                       outputs=[kernel_arg(R), kernel_arg(t), kernel_arg(svd_u, wp.mat33d), kernel_arg(svd_s, wp.vec3d),
@@ -408,8 +415,9 @@ class _FitRigid(torch.autograd.Function):
                       outputs=seg_grads, device=wd)
             if len(src):
                 wp.launch(typed_kernel(umeyama.rigid_backward_point_kernel, src.dtype), dim=len(src),
-                          inputs=[kernel_arg(src), kernel_arg(dst), kernel_arg(weights), kernel_arg(segment_ids), kernel_arg(wsum),
-                                  kernel_arg(src_sum, wp.vec3d), kernel_arg(dst_sum, wp.vec3d), *seg_grads],
+                          inputs=[kernel_arg(src), kernel_arg(dst), kernel_arg(weights), kernel_arg(segment_ids),
+                                  kernel_arg(wsum), kernel_arg(src_sum, wp.vec3d), kernel_arg(dst_sum, wp.vec3d),
+                                  *seg_grads],
                           outputs=[kernel_arg(grad_src), kernel_arg(grad_dst), kernel_arg(grad_w)], device=wd)
         return grad_src, grad_dst, grad_w, None, None
 

@@ -132,7 +132,8 @@ def _composite(setup: _Setup, pairs, ranges, values, wd, labels=None, gamma=None
                       _flat(pairs["conic"], wp.vec3), _flat(pairs["color"], wp.vec3), _flat(pairs["opacity"]),
                       _flat(pairs["depth"]), wp.vec3(*setup.background.tolist()), setup.tiles_x,
                       setup.tiles_per_image, kernel_arg(labels), setup.pairs_per_camera, kernel_arg(setup.scene_start)],
-              outputs=[kernel_arg(rgb, wp.vec3), kernel_arg(final_t), kernel_arg(depth_sum), kernel_arg(last), kernel_arg(gamma)],
+              outputs=[kernel_arg(rgb, wp.vec3), kernel_arg(final_t), kernel_arg(depth_sum), kernel_arg(last),
+                       kernel_arg(gamma)],
               device=wd)
     return rgb, final_t, depth_sum, last
 
