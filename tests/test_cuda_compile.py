@@ -14,8 +14,12 @@ from warpgs.kernels import neighbors, pointconv, raster, umeyama, voxel
 
 
 def _nvrtc_archs():
+    """The CUDA architectures this Warp build's NVRTC targets (a Warp internal; none if it moves)."""
     init_warp()
-    return wp._src.context.runtime.nvrtc_supported_archs or ()
+    try:
+        return wp._src.context.runtime.nvrtc_supported_archs or ()
+    except AttributeError:
+        return ()
 
 
 @pytest.mark.skipif(90 not in _nvrtc_archs(), reason="this Warp build has no NVRTC for sm_90")
