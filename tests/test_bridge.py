@@ -1,16 +1,25 @@
+from typing import Any
+
 import numpy as np
 import pytest
 import torch
 import warp as wp
 from conftest import DEVICES
 
-from warpgs.bridge import to_warp, torch_stream, warp_device, wxyz_to_xyzw, xyzw_to_wxyz
+from warpgs.bridge import (kernel_arg, to_warp, torch_stream, typed_kernel, warp_device, wxyz_to_xyzw,
+                           xyzw_to_wxyz)
 
 
 @wp.kernel
 def _rotate(q: wp.array(dtype=wp.quat), v: wp.array(dtype=wp.vec3), out: wp.array(dtype=wp.vec3)):
     i = wp.tid()
     out[i] = wp.quat_rotate(q[i], v[i])
+
+
+@wp.kernel
+def _scaled(x: wp.array2d(dtype=Any), s: Any, out: wp.array2d(dtype=Any)):
+    i, j = wp.tid()
+    out[i, j] = s * x[i, j]
 
 
 def _rotate_torch(q_wxyz: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
@@ -55,6 +64,22 @@ def test_to_warp_shares_memory_and_gradients(device):
         to_warp(torch.zeros(4, 6, device=device)[:, ::2], name="x")
     with pytest.raises(TypeError, match="x: expected a torch.Tensor"):
         to_warp(np.zeros(3), name="x")
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_kernel_args_keep_their_tensor_alive_and_launch_typed_overloads(device):
+    """Descriptors carry no dtype: generic kernels launch through typed_kernel's overload."""
+    x = torch.arange(12.0, dtype=torch.float64, device=device).reshape(4, 3)
+    out = torch.empty_like(x)
+    arg = kernel_arg(x.t().contiguous().t().contiguous())  # a temporary: only the descriptor holds it
+    assert arg.owner.data_ptr() == arg.data and tuple(arg.shape[:2]) == (4, 3)
+    with torch_stream(device) as wd:
+        wp.launch(typed_kernel(_scaled, torch.float64), dim=(4, 3), inputs=[arg, 2.0], outputs=[kernel_arg(out)],
+                  device=wd)
+    assert torch.equal(out, 2 * x)
+    assert typed_kernel(_scaled, torch.float64) is typed_kernel(_scaled, torch.float64)  # cached
+    with pytest.raises(ValueError, match="contiguous"):
+        kernel_arg(torch.zeros(4, 6, device=device)[:, ::2])
 
 
 def test_device_mapping():
