@@ -112,18 +112,29 @@ def aggregate_backward_x_kernel(
 ):
     """One thread per (n, c): grad_x[idx[n,k], c] += m[n,k]/denom[n] * sum_j grad_out[n, c*Cmid+j] w[n,k,j].
 
-    A warp's lanes share n, so each neighbour's atomics hit consecutive channels of one row.
+    grad_out[n, c*Cmid + j] does not depend on k: read four at a time, once, then one atomic
+    per neighbour (per block of four j). A warp's lanes share n, so each neighbour's atomics
+    hit consecutive channels of one row.
     """
     n, c = wp.tid()
+    num_k = idx.shape[1]
     cmid = w.shape[2]
+    zero = type(denom[0])(0.0)
     inv_d = type(denom[0])(1.0) / denom[n]
-    for kk in range(idx.shape[1]):
-        i = idx[n, kk]
-        if i >= wp.int64(0):
-            acc = type(denom[0])(0.0)
-            for j in range(cmid):
-                acc += grad_out[n, c * cmid + j] * w[n, kk, j]
-            wp.atomic_add(grad_x, int(i), c, m[n, kk] * inv_d * acc)
+    base = c * cmid
+    for jb in range(0, cmid, 4):
+        j1 = wp.min(jb + 1, cmid - 1)
+        j2 = wp.min(jb + 2, cmid - 1)
+        j3 = wp.min(jb + 3, cmid - 1)
+        g0 = grad_out[n, base + jb]
+        g1 = wp.where(jb + 1 < cmid, grad_out[n, base + j1], zero)
+        g2 = wp.where(jb + 2 < cmid, grad_out[n, base + j2], zero)
+        g3 = wp.where(jb + 3 < cmid, grad_out[n, base + j3], zero)
+        for kk in range(num_k):
+            i = idx[n, kk]
+            if i >= wp.int64(0):
+                acc = g0 * w[n, kk, jb] + g1 * w[n, kk, j1] + g2 * w[n, kk, j2] + g3 * w[n, kk, j3]
+                wp.atomic_add(grad_x, int(i), c, m[n, kk] * inv_d * acc)
 
 
 @wp.kernel(enable_backward=False)
@@ -142,7 +153,8 @@ def aggregate_backward_wm_kernel(
 ):
     """Gradients of w[n, k, :] and m[n, k], launched (N, K, lanes): on CUDA one warp per
     (n, k) (lanes = 32) whose lanes stride over the channels, reading x[idx[n,k]] and
-    grad_out[n] coalesced, and meet in ``warp_sum``; on CPU lanes = 1.
+    grad_out[n] coalesced, and meet in ``warp_sum``; on CPU lanes = 1. Four j per pass, so
+    each x[idx[n,k], c] is read once per four outputs.
 
     With A = sum_k m x w (the numerator) and D = max(sum_k m, eps),
     d out / d m[n,k] = x w / D - [sum m > eps] out / D, so
@@ -164,14 +176,38 @@ def aggregate_backward_wm_kernel(
     d = denom[n]
     mk = m[n, kk]
     dm = zero
-    for j in range(cmid):
-        part = zero
+    for jb in range(0, cmid, 4):
+        j1 = wp.min(jb + 1, cmid - 1)
+        j2 = wp.min(jb + 2, cmid - 1)
+        j3 = wp.min(jb + 3, cmid - 1)
+        p0 = zero
+        p1 = zero
+        p2 = zero
+        p3 = zero
         for c in range(lane, cin, lanes):
-            part += grad_out[n, c * cmid + j] * x[i, c]
-        acc = warp_sum(part)
+            xv = x[i, c]
+            base = c * cmid
+            p0 += grad_out[n, base + jb] * xv
+            p1 += grad_out[n, base + j1] * xv
+            p2 += grad_out[n, base + j2] * xv
+            p3 += grad_out[n, base + j3] * xv
+        a0 = warp_sum(p0)
+        a1 = warp_sum(p1)
+        a2 = warp_sum(p2)
+        a3 = warp_sum(p3)
         if lane == 0:
-            grad_w[n, kk, j] = mk * acc / d
-        dm += w[n, kk, j] * acc
+            grad_w[n, kk, jb] = mk * a0 / d
+            dm += w[n, kk, jb] * a0
+            # j1..j3 clamp to the last j past Cmid: those sums are duplicates, not stored.
+            if jb + 1 < cmid:
+                grad_w[n, kk, j1] = mk * a1 / d
+                dm += w[n, kk, j1] * a1
+            if jb + 2 < cmid:
+                grad_w[n, kk, j2] = mk * a2 / d
+                dm += w[n, kk, j2] * a2
+            if jb + 3 < cmid:
+                grad_w[n, kk, j3] = mk * a3 / d
+                dm += w[n, kk, j3] * a3
     if lane == 0:
         if d > type(d)(eps):
             dm -= grad_dot_out[n]
