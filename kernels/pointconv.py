@@ -25,6 +25,13 @@ WM_LANES_CUDA = 32  # lanes per (n, k) item of the w/m backward on CUDA: one war
 
 
 @wp.func
+def block_of_four(start: int, count: int):
+    """Indices start .. start+3, those past count - 1 clamped to it (a block's tail: the
+    caller masks or skips them)."""
+    return wp.vec4i(start, wp.min(start + 1, count - 1), wp.min(start + 2, count - 1), wp.min(start + 3, count - 1))
+
+
+@wp.func
 def padded_product(i: wp.int64, mk: Any, xv: Any):
     """m x for a real neighbour, 0 for padding (a select, so a padded slot's NaN never leaks)."""
     return wp.where(i >= wp.int64(0), mk * xv, type(mk)(0.0))
@@ -63,17 +70,19 @@ def aggregate_forward_kernel(
     if c == 0:
         denom[n] = d
     for jb in range(0, cmid, 4):
-        j1 = wp.min(jb + 1, cmid - 1)
-        j2 = wp.min(jb + 2, cmid - 1)
-        j3 = wp.min(jb + 3, cmid - 1)
+        js = block_of_four(jb, cmid)
+        j1 = js[1]
+        j2 = js[2]
+        j3 = js[3]
         a0 = zero
         a1 = zero
         a2 = zero
         a3 = zero
         for kk in range(0, num_k, 4):
-            k1 = wp.min(kk + 1, num_k - 1)
-            k2 = wp.min(kk + 2, num_k - 1)
-            k3 = wp.min(kk + 3, num_k - 1)
+            ks = block_of_four(kk, num_k)
+            k1 = ks[1]
+            k2 = ks[2]
+            k3 = ks[3]
             i0 = idx[n, kk]
             # Slots past K (clamped copies in the last group) count as padding.
             i1 = wp.where(kk + 1 < num_k, idx[n, k1], wp.int64(-1))
@@ -123,9 +132,10 @@ def aggregate_backward_x_kernel(
     inv_d = type(denom[0])(1.0) / denom[n]
     base = c * cmid
     for jb in range(0, cmid, 4):
-        j1 = wp.min(jb + 1, cmid - 1)
-        j2 = wp.min(jb + 2, cmid - 1)
-        j3 = wp.min(jb + 3, cmid - 1)
+        js = block_of_four(jb, cmid)
+        j1 = js[1]
+        j2 = js[2]
+        j3 = js[3]
         g0 = grad_out[n, base + jb]
         g1 = wp.where(jb + 1 < cmid, grad_out[n, base + j1], zero)
         g2 = wp.where(jb + 2 < cmid, grad_out[n, base + j2], zero)
@@ -177,9 +187,10 @@ def aggregate_backward_wm_kernel(
     mk = m[n, kk]
     dm = zero
     for jb in range(0, cmid, 4):
-        j1 = wp.min(jb + 1, cmid - 1)
-        j2 = wp.min(jb + 2, cmid - 1)
-        j3 = wp.min(jb + 3, cmid - 1)
+        js = block_of_four(jb, cmid)
+        j1 = js[1]
+        j2 = js[2]
+        j3 = js[3]
         p0 = zero
         p1 = zero
         p2 = zero
