@@ -9,7 +9,9 @@ written against these run unchanged on both.
 
 import warp as wp
 
-__all__ = ["warp_sum", "warp_max", "warp_any", "warp_leader"]
+__all__ = ["WARP_LANES", "warp_sum", "warp_max", "warp_any", "warp_leader"]
+
+WARP_LANES = 32  # lanes of a CUDA warp, the width the snippets below reduce over (1 on CPU)
 
 _SUM = """
 #if defined(__CUDA_ARCH__)
@@ -72,6 +74,3 @@ def warp_any(x: int) -> int:
 def warp_leader() -> int:
     """1 on the warp's first lane (on CPU: on every thread, each its own warp)."""
     ...
-
-
-WARP_LANES = 32  # lanes a cooperative launch gives each item on CUDA (1 on CPU)

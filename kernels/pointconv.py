@@ -17,11 +17,7 @@ import warp as wp
 
 from .collectives import warp_sum
 
-__all__ = ["aggregate_forward_kernel", "aggregate_backward_x_kernel", "aggregate_backward_wm_kernel",
-           "WM_LANES_CUDA"]
-
-
-WM_LANES_CUDA = 32  # lanes per (n, k) item of the w/m backward on CUDA: one warp (1 on CPU)
+__all__ = ["aggregate_forward_kernel", "aggregate_backward_x_kernel", "aggregate_backward_wm_kernel"]
 
 
 @wp.func

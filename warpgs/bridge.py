@@ -28,9 +28,7 @@ if wp.config.log_level < wp.LOG_WARNING:
     wp.config.log_level = wp.LOG_WARNING
 
 __all__ = ["active_tape", "init_warp", "paused_tape", "torch_on_warp_stream", "warp_device", "to_warp", "kernel_arg",
-           "typed_kernel",
-           "torch_stream",
-           "wxyz_to_xyzw", "xyzw_to_wxyz"]
+           "typed_kernel", "torch_stream", "wxyz_to_xyzw", "xyzw_to_wxyz"]
 
 
 @functools.cache

@@ -21,7 +21,7 @@ import warp as wp
 from .bridge import kernel_arg, to_warp, torch_stream, typed_kernel
 from .checks import check_offsets, check_tensor, checked_range, value_range
 from .gaussians import scene_index
-from .kernels import neighbors, pointconv, umeyama, voxel
+from .kernels import collectives, neighbors, pointconv, umeyama, voxel
 
 __all__ = ["knn", "knn_stages", "radius_neighbors", "voxel_clusters", "voxel_pool", "voxel_unpool",
            "masked_pointconv_aggregate", "fit_rigid"]
@@ -328,7 +328,7 @@ class _MaskedAggregate(torch.autograd.Function):
                           inputs=[kernel_arg(grad_out), kernel_arg(w), kernel_arg(idx), kernel_arg(m),
                                   kernel_arg(denom)],
                           outputs=[kernel_arg(grad_x)], device=wd)
-                lanes = pointconv.WM_LANES_CUDA if wd.is_cuda else 1
+                lanes = collectives.WARP_LANES if wd.is_cuda else 1  # one warp per (n, k) on CUDA
                 wp.launch(typed_kernel(pointconv.aggregate_backward_wm_kernel, x.dtype), dim=(n, k, lanes),
                           inputs=[kernel_arg(grad_out), kernel_arg(grad_dot_out), kernel_arg(x), kernel_arg(w),
                                   kernel_arg(idx), kernel_arg(m), kernel_arg(denom), ctx.eps, lanes],

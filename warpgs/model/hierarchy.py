@@ -76,11 +76,12 @@ def build_hierarchy(positions: torch.Tensor, ids: torch.Tensor, offsets: torch.T
     for q, s in PAIRS:
         radius = max(config.radii[q], config.radii[s])
         src, qry = levels[s], levels[q]
+        points = src.positions.detach()
         search = dict(offsets=src.offsets, queries=qry.positions.detach(), query_offsets=qry.offsets)
         stages = None if knn_stages is None else knn_stages.get((q, s))
         if stages is None and knn_stages is not None:
-            stages = knn_stages[(q, s)] = ops.knn_stages(src.positions.detach(), config.k, radius, **search)
-        idx, _ = ops.knn(src.positions.detach(), config.k, radius, stages=stages, **search)
+            stages = knn_stages[(q, s)] = ops.knn_stages(points, config.k, radius, **search)
+        idx, _ = ops.knn(points, config.k, radius, stages=stages, **search)
         safe = idx.clamp_min(0)
         rel = (src.positions[safe] - qry.positions[:, None, :]) / radius
         rel = torch.where((idx >= 0)[..., None], rel, torch.zeros_like(rel))
