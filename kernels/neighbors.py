@@ -1,21 +1,101 @@
-"""Neighbour search over a grouped ``wp.HashGrid``: exact k nearest and radius (epsilon-ball) lists.
+"""Neighbour search over a cell-sorted grid: exact k nearest and radius (epsilon-ball) lists.
 
-Every point carries a group id (its scene in a packed batch); a query only
-visits points of its own group, so the scenes of a batch never see each other.
-A hash-grid query returns candidate points from the cells overlapping the
-search sphere; the kernels keep only those within ``radius``.
+The grid is built with one sort: every point gets the bucket of its (cell, group)
+(cells hash into ``dim``^3 buckets by wrapping, so any extent works), the points
+are sorted by bucket, and ``cell_starts`` / ``cell_ends`` hold each bucket's range
+of the sorted points, stored as (x, y, z, group) so one load gives both. A query visits the buckets of the cells its search sphere
+overlaps and keeps the points of its own group (its scene in a packed batch)
+within the radius; buckets that two cells or groups share only add candidates.
+
+Unlike ``wp.HashGrid`` the grid is plain arrays the caller owns (torch tensors),
+so several grids can live at once and building one launches no host copies,
+which keeps the search capturable in a CUDA graph.
 """
 
 import warp as wp
 
-__all__ = ["KNN_MAX_K", "cell_order_kernel", "knn_kernel", "radius_count_kernel", "radius_fill_kernel"]
+__all__ = ["KNN_MAX_K", "MAX_GROUPS", "grid_keys_kernel", "grid_ranges_kernel", "knn_kernel", "radius_search_kernel"]
+
+# Odd multiples of a group id added to its cell coordinates, so the scenes of a packed batch,
+# which overlap in space, land in different buckets.
+_GROUP_SHIFT_X = 37
+_GROUP_SHIFT_Y = 17
+_GROUP_SHIFT_Z = 53
+MAX_GROUPS = 1 << 24  # group ids travel as float32, exact below 2^24
+_CELL_LIMIT = 1.0e9  # |cell coordinate| bound, so far-away points cannot overflow an int
+
+
+@wp.func
+def cell_coord(v: float, inv_cell: float) -> int:
+    return int(wp.clamp(wp.floor(v * inv_cell), -_CELL_LIMIT, _CELL_LIMIT))
+
+
+@wp.func
+def wrap(c: int, dim: int) -> int:
+    r = c % dim
+    if r < 0:
+        r += dim
+    return r
+
+
+@wp.func
+def bucket(cell: wp.vec3i, group: int, dim: int) -> int:
+    x = wrap(cell[0] + group * _GROUP_SHIFT_X, dim)
+    y = wrap(cell[1] + group * _GROUP_SHIFT_Y, dim)
+    z = wrap(cell[2] + group * _GROUP_SHIFT_Z, dim)
+    return (z * dim + y) * dim + x
 
 
 @wp.kernel(enable_backward=False)
-def cell_order_kernel(grid: wp.uint64, order: wp.array(dtype=wp.int64)):
-    """order[t] = the index of the t-th point in the grid's cell order."""
-    t = wp.tid()
-    order[t] = wp.int64(wp.hash_grid_point_id(grid, t))
+def grid_keys_kernel(points: wp.array(dtype=wp.vec3), groups: wp.array(dtype=wp.int32), inv_cell: float,
+                     dim: int, keys: wp.array(dtype=wp.int32)):
+    """keys[i] = the bucket of point i's (cell, group)."""
+    i = wp.tid()
+    p = points[i]
+    cell = wp.vec3i(cell_coord(p[0], inv_cell), cell_coord(p[1], inv_cell), cell_coord(p[2], inv_cell))
+    keys[i] = bucket(cell, groups[i], dim)
+
+
+@wp.kernel(enable_backward=False)
+def grid_ranges_kernel(sorted_keys: wp.array(dtype=wp.int32), cell_starts: wp.array(dtype=wp.int32),
+                       cell_ends: wp.array(dtype=wp.int32)):
+    """Each bucket's range [start, end) of the sorted points (both arrays zeroed beforehand)."""
+    i = wp.tid()
+    key = sorted_keys[i]
+    if i == 0 or sorted_keys[i - 1] != key:
+        cell_starts[key] = i
+    if i == sorted_keys.shape[0] - 1 or sorted_keys[i + 1] != key:
+        cell_ends[key] = i + 1
+
+
+@wp.func
+def box_lo(p: wp.vec3, rho: float, inv_cell: float) -> wp.vec3i:
+    """The lowest cell a sphere of radius ``rho`` around ``p`` overlaps."""
+    return wp.vec3i(cell_coord(p[0] - rho, inv_cell), cell_coord(p[1] - rho, inv_cell),
+                    cell_coord(p[2] - rho, inv_cell))
+
+
+@wp.func
+def box_size(p: wp.vec3, rho: float, inv_cell: float, lo: wp.vec3i, dim: int) -> wp.vec3i:
+    """Cells per axis of that sphere's box, at most ``dim`` (more would revisit buckets)."""
+    return wp.vec3i(wp.min(cell_coord(p[0] + rho, inv_cell) - lo[0] + 1, dim),
+                    wp.min(cell_coord(p[1] + rho, inv_cell) - lo[1] + 1, dim),
+                    wp.min(cell_coord(p[2] + rho, inv_cell) - lo[2] + 1, dim))
+
+
+@wp.func
+def next_cell(cell: wp.vec3i, lo: wp.vec3i, size: wp.vec3i) -> wp.vec3i:
+    """The cell after ``cell`` in the box's x-fastest order."""
+    x = cell[0] + 1
+    y = cell[1]
+    z = cell[2]
+    if x == lo[0] + size[0]:
+        x = lo[0]
+        y += 1
+        if y == lo[1] + size[1]:
+            y = lo[1]
+            z += 1
+    return wp.vec3i(x, y, z)
 
 
 KNN_MAX_K = 32  # longest neighbour list a query keeps in its thread's local arrays
@@ -25,9 +105,12 @@ _knn_ids = wp.types.vector(length=KNN_MAX_K, dtype=wp.int32)
 
 @wp.kernel(enable_backward=False)
 def knn_kernel(
-    grid: wp.uint64,
-    points: wp.array(dtype=wp.vec3),
+    points: wp.array(dtype=wp.vec4),
     order: wp.array(dtype=wp.int64),
+    cell_starts: wp.array(dtype=wp.int32),
+    cell_ends: wp.array(dtype=wp.int32),
+    inv_cell: float,
+    dim: int,
     queries: wp.array(dtype=wp.vec3),
     query_groups: wp.array(dtype=wp.int32),
     radius: float,
@@ -39,11 +122,11 @@ def knn_kernel(
 ):
     """The k (<= KNN_MAX_K) nearest points within ``radius``, by (distance, index); -1 / inf padded.
 
-    ``points`` lie in the grid's cell order and ``order`` maps them back to the caller's
-    indices, so the candidates of neighbouring threads are neighbouring memory. When the
-    queries are those points, thread t takes the t-th of them and fills row ``order[t]``.
-    The sorted list lives in the thread's local arrays (interleaved across a warp, so its
-    reads and writes coalesce) and reaches the output row once, at the end.
+    ``points`` (x, y, z, group) lie in the grid's sorted order and ``order`` maps them back
+    to the caller's indices, so the candidates of neighbouring threads are neighbouring memory.
+    When the queries are those points, thread t takes the t-th of them and fills row
+    ``order[t]``. The sorted list lives in the thread's local arrays (interleaved across a
+    warp, so its reads and writes coalesce) and reaches the output row once, at the end.
 
     The search grows through ``num_stages`` radii radius / 2^(num_stages-1), ..., radius and
     stops at the first that holds >= k points: those k are then the nearest within
@@ -73,11 +156,17 @@ def knn_kernel(
         inside = int(0)
         worst = float(wp.inf)  # the k-th entry once the list is full
         worst_id = int(0)
-        query = wp.hash_grid_query(grid, p, rho, group)
-        index = int(0)
-        while wp.hash_grid_query_next(query, index):
-            d2 = wp.length_sq(points[index] - p)
-            if d2 <= r2:
+        lo = box_lo(p, rho, inv_cell)
+        size = box_size(p, rho, inv_cell, lo, dim)
+        cell = wp.vec3i(lo[0], lo[1], lo[2])
+        for c in range(size[0] * size[1] * size[2]):
+            b = bucket(cell, group, dim)
+            cell = next_cell(cell, lo, size)
+            for index in range(cell_starts[b], cell_ends[b]):
+                point = points[index]
+                d2 = wp.length_sq(wp.vec3(point[0], point[1], point[2]) - p)
+                if d2 > r2 or int(point[3]) != group:
+                    continue
                 inside += 1
                 if count == k and d2 > worst:
                     continue
@@ -119,45 +208,43 @@ def knn_kernel(
 
 
 @wp.kernel(enable_backward=False)
-def radius_count_kernel(
-    grid: wp.uint64,
-    points: wp.array(dtype=wp.vec3),
-    queries: wp.array(dtype=wp.vec3),
-    query_groups: wp.array(dtype=wp.int32),
-    radius: float,
-    counts: wp.array(dtype=wp.int64),
-):
-    """Number of points within ``radius`` of each query (first pass of the CSR radius search)."""
-    q = wp.tid()
-    p = queries[q]
-    r2 = radius * radius
-    n = wp.int64(0)
-    query = wp.hash_grid_query(grid, p, radius, query_groups[q])
-    index = int(0)
-    while wp.hash_grid_query_next(query, index):
-        if wp.length_sq(points[index] - p) <= r2:
-            n += wp.int64(1)
-    counts[q] = n
-
-
-@wp.kernel(enable_backward=False)
-def radius_fill_kernel(
-    grid: wp.uint64,
-    points: wp.array(dtype=wp.vec3),
+def radius_search_kernel(
+    points: wp.array(dtype=wp.vec4),
+    order: wp.array(dtype=wp.int64),
+    cell_starts: wp.array(dtype=wp.int32),
+    cell_ends: wp.array(dtype=wp.int32),
+    inv_cell: float,
+    dim: int,
     queries: wp.array(dtype=wp.vec3),
     query_groups: wp.array(dtype=wp.int32),
     radius: float,
     row_splits: wp.array(dtype=wp.int64),
+    counts: wp.array(dtype=wp.int64),
     out_idx: wp.array(dtype=wp.int64),
 ):
-    """Second pass: write each query's neighbours into its CSR row ``row_splits[q]:row_splits[q+1]``."""
+    """Points within ``radius`` of each query: their number into ``counts`` (first pass) or,
+    when ``out_idx`` is not empty, their caller indices into the query's CSR row
+    ``row_splits[q]:row_splits[q+1]`` (second pass, in no particular order)."""
     q = wp.tid()
     p = queries[q]
+    group = query_groups[q]
     r2 = radius * radius
-    slot = row_splits[q]
-    query = wp.hash_grid_query(grid, p, radius, query_groups[q])
-    index = int(0)
-    while wp.hash_grid_query_next(query, index):
-        if wp.length_sq(points[index] - p) <= r2:
-            out_idx[slot] = wp.int64(index)
-            slot += wp.int64(1)
+    fill = out_idx.shape[0] > 0
+    slot = wp.int64(0)
+    if fill:
+        slot = row_splits[q]
+    n = wp.int64(0)
+    lo = box_lo(p, radius, inv_cell)
+    size = box_size(p, radius, inv_cell, lo, dim)
+    cell = wp.vec3i(lo[0], lo[1], lo[2])
+    for c in range(size[0] * size[1] * size[2]):
+        b = bucket(cell, group, dim)
+        cell = next_cell(cell, lo, size)
+        for index in range(cell_starts[b], cell_ends[b]):
+            point = points[index]
+            if int(point[3]) == group and wp.length_sq(wp.vec3(point[0], point[1], point[2]) - p) <= r2:
+                if fill:
+                    out_idx[slot + n] = order[index]
+                n += wp.int64(1)
+    if not fill:
+        counts[q] = n

@@ -5,7 +5,7 @@ a gradient) is a ``torch.autograd.Function`` whose backward runs the
 hand-written adjoint kernels. ``warpgs.kernels.reference`` holds the
 pure-torch twins with the same signatures.
 
-- :func:`knn`, :func:`radius_neighbors`: grouped hash-grid neighbour search.
+- :func:`knn`, :func:`radius_neighbors`: grouped cell-grid neighbour search (one sort per build).
 - :func:`voxel_clusters`, :func:`voxel_pool`, :func:`voxel_unpool`: grid pooling.
 - :func:`masked_pointconv_aggregate`: the fused masked PointConv sum (paper eq. 11).
 - :func:`fit_rigid`: batched weighted Kabsch with a polar-factor gradient.
@@ -14,11 +14,12 @@ pure-torch twins with the same signatures.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import torch
 import warp as wp
 
-from .bridge import kernel_arg, to_warp, torch_stream, typed_kernel
+from .bridge import kernel_arg, torch_stream, typed_kernel
 from .checks import check_offsets, check_tensor, checked_range, value_range
 from .gaussians import scene_index
 from .kernels import collectives, neighbors, pointconv, umeyama, voxel
@@ -27,22 +28,46 @@ __all__ = ["knn", "knn_stages", "radius_neighbors", "voxel_clusters", "voxel_poo
            "masked_pointconv_aggregate", "fit_rigid"]
 
 _FLOATS = (torch.float32, torch.float64)
-# Hash-grid buckets per axis (cells hash into them, so any extent works). On CPU (one thread)
+# Grid buckets per axis (cells hash into them, so any extent works). On CPU (one thread)
 # 128^3 buckets cost 2.2 ms a build (vs 0.24 ms for 64^3) and their 16 MB of bounds miss the
 # cache in every query: a 5k-Gaussian step took 506 ms there, 250 ms with 64^3. On CUDA both
 # are cheap, and more buckets keep million-point clouds free of collisions (extra candidates).
 _GRID_DIM_CPU = 64
 _GRID_DIM_CUDA = 128
-_grids: dict[str, wp.HashGrid] = {}
 
 
-def _hash_grid(device: wp.context.Device) -> wp.HashGrid:
-    """One reusable hash grid per device (its buffers grow on demand and are kept)."""
-    key = str(device)
-    if key not in _grids:
-        dim = _GRID_DIM_CPU if device.is_cpu else _GRID_DIM_CUDA
-        _grids[key] = wp.HashGrid(dim, dim, dim, device=device)
-    return _grids[key]
+@dataclass
+class _CellGrid:
+    """Points sorted by grid bucket (see ``neighbors``), with each bucket's range."""
+
+    points: torch.Tensor  # (N, 4) float32, sorted: x, y, z and the group (exact below 2^24)
+    order: torch.Tensor  # (N,) int64: the caller's index of each sorted point
+    cell_starts: torch.Tensor  # (dim^3,) int32
+    cell_ends: torch.Tensor  # (dim^3,) int32
+    inv_cell: float
+    dim: int
+
+    def args(self) -> list:
+        return [kernel_arg(self.points, wp.vec4), kernel_arg(self.order),
+                kernel_arg(self.cell_starts, wp.int32), kernel_arg(self.cell_ends, wp.int32), self.inv_cell,
+                self.dim]
+
+
+def _cell_grid(pts: torch.Tensor, groups: torch.Tensor, cell_size: float, wd) -> _CellGrid:
+    """Sort ``pts`` (N, 3) float32 of ``groups`` (N,) int32 into a grid of ``cell_size`` cells."""
+    dim = _GRID_DIM_CPU if wd.is_cpu else _GRID_DIM_CUDA
+    inv_cell = 1.0 / float(cell_size)
+    keys = torch.empty(len(pts), dtype=torch.int32, device=pts.device)
+    wp.launch(neighbors.grid_keys_kernel, dim=len(pts),
+              inputs=[kernel_arg(pts, wp.vec3), kernel_arg(groups, wp.int32), inv_cell, dim],
+              outputs=[kernel_arg(keys, wp.int32)], device=wd)
+    keys, order = torch.sort(keys)
+    starts = torch.zeros(dim ** 3, dtype=torch.int32, device=pts.device)
+    ends = torch.zeros_like(starts)
+    wp.launch(neighbors.grid_ranges_kernel, dim=len(pts), inputs=[kernel_arg(keys, wp.int32)],
+              outputs=[kernel_arg(starts, wp.int32), kernel_arg(ends, wp.int32)], device=wd)
+    points = torch.cat([pts, groups[:, None].float()], 1)[order]
+    return _CellGrid(points, order, starts, ends, inv_cell, dim)
 
 
 def _check_offsets(name: str, offsets, n: int, device) -> torch.Tensor | None:
@@ -60,6 +85,8 @@ def _prepare_search(points, radius, offsets, queries, query_offsets):
     if not (isinstance(radius, (int, float)) and math.isfinite(radius) and radius > 0):
         raise ValueError(f"radius: expected a finite number > 0, got {radius!r}")
     offsets = _check_offsets("offsets", offsets, len(points), points.device)
+    if offsets is not None and len(offsets) - 1 > neighbors.MAX_GROUPS:
+        raise ValueError(f"offsets: at most {neighbors.MAX_GROUPS} scenes, got {len(offsets) - 1}")
     if queries is None:
         if query_offsets is not None:
             raise ValueError("query_offsets: given without queries")
@@ -77,17 +104,21 @@ def _prepare_search(points, radius, offsets, queries, query_offsets):
     return pts, qs, groups, qgroups
 
 
-def _built_grid(pts, groups, cell_size, wd):
-    grid = _hash_grid(wd)
-    grid.build(to_warp(pts, wp.vec3, "points"), float(cell_size), groups=to_warp(groups, wp.int32, "groups"))
-    return grid
-
-
 KNN_MAX_STAGES = 4  # knn's search radii: radius / 2^(stages-1), ..., radius (see neighbors.knn_kernel)
 KNN_DENSITY_SAMPLE = 1024  # queries whose neighbour counts pick the stages
 
 
-def _knn_stages(grid, pts, qs, qgroups, radius: float, k: int, wd) -> int:
+def _radius_search(grid: _CellGrid, qs, qgroups, radius: float, wd, row_splits=None, counts=None, out_idx=None):
+    """One pass of ``neighbors.radius_search_kernel``: counts (no ``out_idx``) or the CSR fill."""
+    empty = torch.empty(0, dtype=torch.int64, device=qs.device)
+    wp.launch(neighbors.radius_search_kernel, dim=len(qs),
+              inputs=[*grid.args(), kernel_arg(qs, wp.vec3), kernel_arg(qgroups, wp.int32), float(radius),
+                      kernel_arg(empty if row_splits is None else row_splits)],
+              outputs=[kernel_arg(empty if counts is None else counts),
+                       kernel_arg(empty if out_idx is None else out_idx)], device=wd)
+
+
+def _knn_stages(grid: _CellGrid, qs, qgroups, radius: float, k: int, wd) -> int:
     """How many search stages pay off, from the mean count within radius / 2 of a sample of queries.
 
     Where a query's radius / 2 holds far more than k points (dense surfaces, coarse queries into
@@ -97,10 +128,8 @@ def _knn_stages(grid, pts, qs, qgroups, radius: float, k: int, wd) -> int:
     """
     stride = max(1, len(qs) // KNN_DENSITY_SAMPLE)
     sample, sample_groups = qs[::stride].contiguous(), qgroups[::stride].contiguous()
-    counts = torch.empty(len(sample), dtype=torch.int64, device=pts.device)
-    wp.launch(neighbors.radius_count_kernel, dim=len(sample),
-              inputs=[grid.id, kernel_arg(pts, wp.vec3), kernel_arg(sample, wp.vec3),
-                      kernel_arg(sample_groups, wp.int32), 0.5 * radius], outputs=[kernel_arg(counts)], device=wd)
+    counts = torch.empty(len(sample), dtype=torch.int64, device=qs.device)
+    _radius_search(grid, sample, sample_groups, 0.5 * radius, wd, counts=counts)
     ratio = float(counts.double().mean()) / (2 * k)
     return 1 if ratio < 1 else min(KNN_MAX_STAGES, 2 + int(math.log(ratio, 4)))
 
@@ -130,7 +159,8 @@ def knn(points, k: int, radius: float, offsets=None, queries=None, query_offsets
         idx: (Q, k) int64 indices into ``points``, sorted by distance (ties by index), -1 padded.
         d2: (Q, k) float32 squared distances [m^2], inf where padded.
 
-    Distances are computed in float32.
+    Distances are computed in float32. With ``stages`` given the search reads nothing back
+    to the host, so it can be captured in a CUDA graph.
     """
     _check_k(k)
     if stages is not None and (isinstance(stages, bool) or not isinstance(stages, int)
@@ -140,21 +170,16 @@ def knn(points, k: int, radius: float, offsets=None, queries=None, query_offsets
     idx = torch.empty(len(qs), k, dtype=torch.int64, device=pts.device)
     d2 = torch.empty(len(qs), k, dtype=torch.float32, device=pts.device)
     with torch_stream(pts.device) as wd:
-        grid = _built_grid(pts, groups, radius, wd)
         if stages is None:
-            stages = _knn_stages(grid, pts, qs, qgroups, radius, k, wd)
-        # Points in cell order (then a grid over that sorted copy) make the candidate reads coherent.
-        order = torch.empty(len(pts), dtype=torch.int64, device=pts.device)
-        wp.launch(neighbors.cell_order_kernel, dim=len(pts), inputs=[grid.id], outputs=[kernel_arg(order)], device=wd)
-        sorted_pts, sorted_groups = pts[order].contiguous(), groups[order].contiguous()
+            stages = _knn_stages(_cell_grid(pts, groups, radius, wd), qs, qgroups, radius, k, wd)
         # Cells twice the first stage radius: that stage visits at most 2 cells per axis.
-        grid = _built_grid(sorted_pts, sorted_groups, radius / 2 ** max(stages - 2, 0), wd)
+        grid = _cell_grid(pts, groups, radius / 2 ** max(stages - 2, 0), wd)
         self_query = queries is None
-        if self_query:
-            qs, qgroups = sorted_pts, sorted_groups
+        if self_query:  # the sorted points as queries: neighbouring threads search neighbouring cells
+            qs, qgroups = grid.points[:, :3].contiguous(), groups[grid.order]
         wp.launch(neighbors.knn_kernel, dim=len(qs),
-                  inputs=[grid.id, kernel_arg(sorted_pts, wp.vec3), kernel_arg(order), kernel_arg(qs, wp.vec3),
-                          kernel_arg(qgroups, wp.int32), float(radius), stages, k, int(self_query)],
+                  inputs=[*grid.args(), kernel_arg(qs, wp.vec3), kernel_arg(qgroups, wp.int32), float(radius),
+                          stages, k, int(self_query)],
                   outputs=[kernel_arg(idx), kernel_arg(d2)], device=wd)
     return idx, d2
 
@@ -164,7 +189,7 @@ def knn_stages(points, k: int, radius: float, offsets=None, queries=None, query_
     _check_k(k)
     pts, qs, groups, qgroups = _prepare_search(points, radius, offsets, queries, query_offsets)
     with torch_stream(pts.device) as wd:
-        return _knn_stages(_built_grid(pts, groups, radius, wd), pts, qs, qgroups, radius, k, wd)
+        return _knn_stages(_cell_grid(pts, groups, radius, wd), qs, qgroups, radius, k, wd)
 
 
 def radius_neighbors(points, radius: float, offsets=None, queries=None, query_offsets=None):
@@ -177,15 +202,13 @@ def radius_neighbors(points, radius: float, offsets=None, queries=None, query_of
     pts, qs, groups, qgroups = _prepare_search(points, radius, offsets, queries, query_offsets)
     counts = torch.empty(len(qs), dtype=torch.int64, device=pts.device)
     with torch_stream(pts.device) as wd:
-        grid = _built_grid(pts, groups, radius, wd)
-        args = [grid.id, kernel_arg(pts, wp.vec3), kernel_arg(qs, wp.vec3), kernel_arg(qgroups, wp.int32),
-                float(radius)]
-        wp.launch(neighbors.radius_count_kernel, dim=len(qs), inputs=args, outputs=[kernel_arg(counts)], device=wd)
+        grid = _cell_grid(pts, groups, radius, wd)
+        _radius_search(grid, qs, qgroups, radius, wd, counts=counts)
         row_splits = torch.zeros(len(qs) + 1, dtype=torch.int64, device=pts.device)
         torch.cumsum(counts, 0, out=row_splits[1:])
         idx = torch.empty(int(row_splits[-1]), dtype=torch.int64, device=pts.device)
-        wp.launch(neighbors.radius_fill_kernel, dim=len(qs), inputs=[*args, kernel_arg(row_splits)],
-                  outputs=[kernel_arg(idx)], device=wd)
+        if len(idx):
+            _radius_search(grid, qs, qgroups, radius, wd, row_splits=row_splits, out_idx=idx)
     return idx, row_splits
 
 
