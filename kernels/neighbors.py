@@ -57,15 +57,21 @@ def grid_keys_kernel(points: wp.array(dtype=wp.vec3), groups: wp.array(dtype=wp.
 
 
 @wp.kernel(enable_backward=False)
-def grid_ranges_kernel(sorted_keys: wp.array(dtype=wp.int32), cell_starts: wp.array(dtype=wp.int32),
+def grid_ranges_kernel(sorted_keys: wp.array(dtype=wp.int32), order: wp.array(dtype=wp.int64),
+                       points: wp.array(dtype=wp.vec3), groups: wp.array(dtype=wp.int32),
+                       sorted_points: wp.array(dtype=wp.vec4), cell_starts: wp.array(dtype=wp.int32),
                        cell_ends: wp.array(dtype=wp.int32)):
-    """Each bucket's range [start, end) of the sorted points (both arrays zeroed beforehand)."""
+    """Each bucket's range [start, end) of the sorted points (both arrays zeroed beforehand),
+    and the sorted points as (x, y, z, group)."""
     i = wp.tid()
     key = sorted_keys[i]
     if i == 0 or sorted_keys[i - 1] != key:
         cell_starts[key] = i
     if i == sorted_keys.shape[0] - 1 or sorted_keys[i + 1] != key:
         cell_ends[key] = i + 1
+    src = order[i]
+    p = points[src]
+    sorted_points[i] = wp.vec4(p[0], p[1], p[2], float(groups[src]))
 
 
 @wp.func

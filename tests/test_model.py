@@ -6,7 +6,7 @@ import torch
 import warpgs as wg
 from warpgs.model.hierarchy import build_hierarchy
 from warpgs.model.layers import PointConv
-from warpgs.model.rotations import matrix_to_quat, quat_to_matrix, rotation_6d_to_matrix
+from warpgs.model.rotations import matrix_to_quat, quat_multiply, quat_to_matrix, rotation_6d_to_matrix
 
 
 def touching_objects(n_per=200, seed=0, offset=(0.0, 0.0)):
@@ -137,6 +137,14 @@ def test_rotation_helpers():
     q = torch.nn.functional.normalize(torch.randn(100, 4, generator=gen), dim=1)
     q = q * torch.where(q[:, :1] < 0, -1.0, 1.0)
     assert torch.allclose(matrix_to_quat(quat_to_matrix(q)), q, atol=1e-5)
+    # Every branch: half-turns about x, y, z and near them, where w ~ 0 and one of x, y, z leads.
+    turns = torch.nn.functional.normalize(torch.tensor(
+        [[0.0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1], [1e-3, 0.2, 1, 0], [1e-4, 0, -0.1, 1], [1, 1e-3, 0, 0]]), dim=1)
+    assert torch.allclose(matrix_to_quat(quat_to_matrix(turns)), turns, atol=1e-5)
+    # The Hamilton product composes rotations (b first), and broadcasts.
+    a, b = q[:50], q[50:]
+    assert torch.allclose(quat_to_matrix(quat_multiply(a, b)), quat_to_matrix(a) @ quat_to_matrix(b), atol=1e-5)
+    assert torch.allclose(quat_multiply(a[:1], b), quat_multiply(a[:1].expand(50, 4), b))
     R = rotation_6d_to_matrix(torch.randn(50, 6, generator=gen))
     assert torch.allclose(R @ R.transpose(1, 2), torch.eye(3).expand(50, 3, 3), atol=1e-5)
     assert torch.allclose(torch.linalg.det(R), torch.ones(50), atol=1e-5)

@@ -40,11 +40,13 @@ def sh_coeffs_for_degree(degree: int) -> int:
     return (degree + 1) ** 2
 
 
-def scene_index(offsets: torch.Tensor | None, n: int, device=None) -> torch.Tensor:
-    """Scene of every packed row, (n,) int64, from (B+1,) ``offsets`` (all 0 without offsets)."""
+def scene_index(offsets: torch.Tensor | None, n: int, device=None, dtype=torch.int64) -> torch.Tensor:
+    """Scene of every packed row, (n,) int64 (or int32), from (B+1,) ``offsets`` (all 0 without offsets)."""
     if offsets is None:
-        return torch.zeros(n, dtype=torch.int64, device=device)
-    return torch.repeat_interleave(torch.arange(len(offsets) - 1, device=offsets.device), offsets.diff(), output_size=n)
+        return torch.zeros(n, dtype=dtype, device=device)
+    # Row r lies in scene s where s scene ends are <= r (three ops, no host read: it runs on every search).
+    rows = torch.arange(n, device=offsets.device)
+    return torch.bucketize(rows, offsets[1:], right=True, out_int32=dtype == torch.int32)
 
 
 def sh_degree_for_coeffs(num_coeffs: int) -> int:
