@@ -62,14 +62,15 @@ def _cell_grid(pts: torch.Tensor, groups: torch.Tensor, cell_size: float, wd) ->
               inputs=[kernel_arg(pts, wp.vec3), kernel_arg(groups, wp.int32), inv_cell, dim],
               outputs=[kernel_arg(keys, wp.int32)], device=wd)
     keys, order = torch.sort(keys)
-    ranges = torch.zeros(2, dim ** 3, dtype=torch.int32, device=pts.device)  # cell starts, ends
+    starts = torch.zeros(dim ** 3, dtype=torch.int32, device=pts.device)
+    ends = torch.zeros(dim ** 3, dtype=torch.int32, device=pts.device)
     points = torch.empty(len(pts), 4, dtype=torch.float32, device=pts.device)
     wp.launch(neighbors.grid_ranges_kernel, dim=len(pts),
               inputs=[kernel_arg(keys, wp.int32), kernel_arg(order), kernel_arg(pts, wp.vec3),
                       kernel_arg(groups, wp.int32)],
-              outputs=[kernel_arg(points, wp.vec4), kernel_arg(ranges[0], wp.int32), kernel_arg(ranges[1], wp.int32)],
+              outputs=[kernel_arg(points, wp.vec4), kernel_arg(starts, wp.int32), kernel_arg(ends, wp.int32)],
               device=wd)
-    return _CellGrid(points, order, ranges[0], ranges[1], inv_cell, dim)
+    return _CellGrid(points, order, starts, ends, inv_cell, dim)
 
 
 def _check_offsets(name: str, offsets, n: int, device) -> torch.Tensor | None:

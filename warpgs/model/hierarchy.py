@@ -34,7 +34,7 @@ class Level:
 @dataclass
 class Neighbours:
     idx: torch.Tensor  # (Q, K) int64 into the source level, -1 padded
-    rel: torch.Tensor  # (Q, K, 3) (p_i - p_0) / radius
+    rel: torch.Tensor  # (Q * K, 3) (p_i - p_0) / radius, rows of query q at q*K .. q*K+K-1 (padded: any)
     same_object: torch.Tensor  # (Q, K) w_i . w_0
 
 
@@ -76,15 +76,14 @@ def build_hierarchy(positions: torch.Tensor, ids: torch.Tensor, offsets: torch.T
     for q, s in PAIRS:
         radius = max(config.radii[q], config.radii[s])
         src, qry = levels[s], levels[q]
-        points = src.positions.detach()
-        search = dict(offsets=src.offsets, queries=qry.positions.detach(), query_offsets=qry.offsets)
+        search = dict(offsets=src.offsets, queries=qry.positions, query_offsets=qry.offsets)  # knn detaches
         stages = None if knn_stages is None else knn_stages.get((q, s))
         if stages is None and knn_stages is not None:
-            stages = knn_stages[(q, s)] = ops.knn_stages(points, config.k, radius, **search)
-        idx, _ = ops.knn(points, config.k, radius, stages=stages, **search)
+            stages = knn_stages[(q, s)] = ops.knn_stages(src.positions, config.k, radius, **search)
+        idx, _ = ops.knn(src.positions, config.k, radius, stages=stages, **search)
+        # Padded slots (idx -1) read point 0: the aggregate ignores their rel and masks (see pointconv).
         safe = idx.clamp_min(0)
-        rel = (src.positions[safe] - qry.positions[:, None, :]) / radius
-        rel = torch.where((idx >= 0)[..., None], rel, torch.zeros_like(rel))
+        rel = (src.positions[safe] - qry.positions[:, None, :]).flatten(0, 1) / radius
         same = (src.ids[safe] * qry.ids[:, None, :]).sum(-1)
         neighbours[(q, s)] = Neighbours(idx, rel, same)
     return Hierarchy(levels, neighbours)

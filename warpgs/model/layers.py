@@ -33,7 +33,7 @@ class PointConv(nn.Module):
             m = 1.0 - nb.same_object
         else:
             m = torch.ones_like(nb.same_object)
-        w = self.kernel(nb.rel)
+        w = self.kernel(nb.rel).view(*nb.idx.shape, -1)  # 2-D through the MLP: no reshapes per layer
         return self.linear(ops.masked_pointconv_aggregate(x, w, nb.idx, m.to(x.dtype)))
 
 
