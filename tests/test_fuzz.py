@@ -22,8 +22,10 @@ from hypothesis import strategies as st
 import warpgs as wg
 from warpgs.data import Scene, load_npz
 
-# WARPGS_FUZZ_EXAMPLES=2000 for a long local fuzzing session; 40 per property keeps CI quick.
+# WARPGS_FUZZ_EXAMPLES=2000 for a long local fuzzing session (fresh random examples each run);
+# the default 40 per property keeps CI quick and, derandomised, the same on every run.
 FUZZ = settings(max_examples=int(os.environ.get("WARPGS_FUZZ_EXAMPLES", 40)), deadline=None,
+                derandomize="WARPGS_FUZZ_EXAMPLES" not in os.environ,
                 suppress_health_check=[HealthCheck.function_scoped_fixture])
 
 

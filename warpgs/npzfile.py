@@ -59,7 +59,7 @@ def load_npz(path: str | os.PathLike, max_bytes: int = MAX_ARRAY_BYTES) -> dict:
     out = {}
     try:
         archive = zipfile.ZipFile(path)
-    except (zipfile.BadZipFile, OSError, EOFError, ValueError) as e:
+    except (zipfile.BadZipFile, OSError, EOFError, NotImplementedError, ValueError) as e:  # NotImplemented: odd versions
         raise ValueError(f"{path}: not a readable .npz archive ({e})") from e
     with archive:
         for info in archive.infolist():
