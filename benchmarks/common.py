@@ -71,3 +71,25 @@ def peak_memory(fn, device: str) -> float:
         done.set()
         sampler.join()
     return (max(peak[0], _rss()) - before) / 2**20
+
+
+def kernel_table(fn, device: str, rows: int = 15) -> str:
+    """Markdown table of the ``rows`` kernels (torch's and Warp's) that take most of ``fn()``'s
+    device time, from one profiled call after a warm-up, and the total kernel count."""
+    from torch.profiler import ProfilerActivity, profile
+
+    fn()
+    sync(device)
+    cuda = str(device).startswith("cuda")
+    with profile(activities=[ProfilerActivity.CUDA] if cuda else [ProfilerActivity.CPU]) as prof:
+        fn()
+        sync(device)
+    events = [e for e in prof.key_averages() if (e.device_time_total if cuda else e.self_cpu_time_total) > 0]
+    key = (lambda e: e.device_time_total) if cuda else (lambda e: e.self_cpu_time_total)
+    events.sort(key=key, reverse=True)
+    total = sum(key(e) for e in events)
+    lines = [f"{sum(e.count for e in events)} {'kernel launches' if cuda else 'op calls'}, {total / 1e3:.2f} ms of {'GPU' if cuda else 'CPU'} time",
+             "", "| kernel | calls | time [ms] | share |", "|---|---|---|---|"]
+    for e in events[:rows]:
+        lines.append(f"| {e.key[:70]} | {e.count} | {key(e) / 1e3:.3f} | {key(e) / total:.1%} |")
+    return "\n".join(lines)

@@ -15,7 +15,7 @@ import argparse
 
 import torch
 import warp as wp
-from common import median_time, peak_memory
+from common import kernel_table, median_time, peak_memory
 from step import tower
 
 import warpgs as wg
@@ -50,6 +50,7 @@ def main() -> None:
     p.add_argument("--width", type=int, default=640)
     p.add_argument("--height", type=int, default=480)
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--profile", action="store_true", help="also print where the iteration's device time goes")
     a = p.parse_args()
     torch.manual_seed(0)
     cams = wg.Cameras.from_rig("table4", width=a.width, height=a.height)
@@ -74,6 +75,9 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|---|")
     print(f"| {a.batch} | {a.future} | {len(cams)} | {a.width}x{a.height} | {a.gaussians:,} | {t:.3f} | {mem:.0f} | "
           f"{iterations * t / 3600:.1f} ({iterations:,.0f} iterations) |")
+    if a.profile:
+        print("\n# where one iteration's time goes\n")
+        print(kernel_table(iteration, a.device))
 
 
 if __name__ == "__main__":
