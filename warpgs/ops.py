@@ -103,7 +103,7 @@ def _prepare_search(points, radius, offsets, queries, query_offsets):
     pts = points.detach().float().contiguous()
     qs = queries.detach().float().contiguous()
     groups = _group_ids(offsets, len(pts), pts.device)
-    qgroups = _group_ids(query_offsets, len(qs), pts.device)
+    qgroups = groups if query_offsets is offsets else _group_ids(query_offsets, len(qs), pts.device)
     return pts, qs, groups, qgroups
 
 
