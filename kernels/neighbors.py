@@ -119,19 +119,19 @@ def knn_kernel(
     dim: int,
     queries: wp.array(dtype=wp.vec3),
     query_groups: wp.array(dtype=wp.int32),
+    query_rows: wp.array(dtype=wp.int64),
     radius: float,
     num_stages: int,
     k: int,
-    queries_are_points: int,
     out_idx: wp.array2d(dtype=wp.int64),
     out_d2: wp.array2d(dtype=float),
 ):
     """The k (<= KNN_MAX_K) nearest points within ``radius``, by (distance, index); -1 / inf padded.
 
     ``points`` (x, y, z, group) lie in the grid's sorted order and ``order`` maps them back
-    to the caller's indices, so the candidates of neighbouring threads are neighbouring memory.
-    When the queries are those points, thread t takes the t-th of them and fills row
-    ``order[t]``. The sorted list lives in the thread's local arrays (interleaved across a
+    to the caller's indices. The queries come in cell order too and thread t fills output row
+    ``query_rows[t]``: the lanes of a warp search the same cells, so their loops run alike and
+    their candidate reads are shared. The sorted list lives in the thread's local arrays (interleaved across a
     warp, so its reads and writes coalesce) and reaches the output row once, at the end.
 
     The search grows through ``num_stages`` radii radius / 2^(num_stages-1), ..., radius and
@@ -141,9 +141,7 @@ def knn_kernel(
     not reach k even growing with the volume (x8 per doubling).
     """
     t = wp.tid()
-    row = t
-    if queries_are_points != 0:
-        row = int(order[t])
+    row = query_rows[t]
     p = queries[t]
     group = query_groups[t]
     dist = _knn_dists()

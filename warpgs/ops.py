@@ -53,15 +53,20 @@ class _CellGrid:
                 self.dim]
 
 
-def _cell_grid(pts: torch.Tensor, groups: torch.Tensor, cell_size: float, wd) -> _CellGrid:
-    """Sort ``pts`` (N, 3) float32 of ``groups`` (N,) int32 into a grid of ``cell_size`` cells."""
-    dim = _GRID_DIM_CPU if wd.is_cpu else _GRID_DIM_CUDA
-    inv_cell = 1.0 / float(cell_size)
+def _cell_order(pts: torch.Tensor, groups: torch.Tensor, inv_cell: float, dim: int, wd):
+    """Bucket keys of ``pts`` (N, 3) float32 of ``groups`` (N,) int32, sorted, and the sort order."""
     keys = torch.empty(len(pts), dtype=torch.int32, device=pts.device)
     wp.launch(neighbors.grid_keys_kernel, dim=len(pts),
               inputs=[kernel_arg(pts, wp.vec3), kernel_arg(groups, wp.int32), inv_cell, dim],
               outputs=[kernel_arg(keys, wp.int32)], device=wd)
-    keys, order = torch.sort(keys)
+    return torch.sort(keys)
+
+
+def _cell_grid(pts: torch.Tensor, groups: torch.Tensor, cell_size: float, wd) -> _CellGrid:
+    """Sort ``pts`` (N, 3) float32 of ``groups`` (N,) int32 into a grid of ``cell_size`` cells."""
+    dim = _GRID_DIM_CPU if wd.is_cpu else _GRID_DIM_CUDA
+    inv_cell = 1.0 / float(cell_size)
+    keys, order = _cell_order(pts, groups, inv_cell, dim, wd)
     starts = torch.zeros(dim ** 3, dtype=torch.int32, device=pts.device)
     ends = torch.zeros(dim ** 3, dtype=torch.int32, device=pts.device)
     points = torch.empty(len(pts), 4, dtype=torch.float32, device=pts.device)
@@ -177,12 +182,14 @@ def knn(points, k: int, radius: float, offsets=None, queries=None, query_offsets
             stages = _knn_stages(_cell_grid(pts, groups, radius, wd), qs, qgroups, radius, k, wd)
         # Cells twice the first stage radius: that stage visits at most 2 cells per axis.
         grid = _cell_grid(pts, groups, radius / 2 ** max(stages - 2, 0), wd)
-        self_query = queries is None
-        if self_query:  # the sorted points as queries: neighbouring threads search neighbouring cells
-            qs, qgroups = grid.points[:, :3].contiguous(), groups[grid.order]
+        # Queries in cell order, so neighbouring threads search neighbouring cells.
+        if queries is None:
+            rows = grid.order
+        else:
+            _, rows = _cell_order(qs, qgroups, grid.inv_cell, grid.dim, wd)
         wp.launch(neighbors.knn_kernel, dim=len(qs),
-                  inputs=[*grid.args(), kernel_arg(qs, wp.vec3), kernel_arg(qgroups, wp.int32), float(radius),
-                          stages, k, int(self_query)],
+                  inputs=[*grid.args(), kernel_arg(qs[rows], wp.vec3), kernel_arg(qgroups[rows], wp.int32),
+                          kernel_arg(rows), float(radius), stages, k],
                   outputs=[kernel_arg(idx), kernel_arg(d2)], device=wd)
     return idx, d2
 
