@@ -9,7 +9,7 @@ written against these run unchanged on both.
 
 import warp as wp
 
-__all__ = ["WARP_LANES", "warp_sum", "warp_max", "warp_any", "warp_leader"]
+__all__ = ["WARP_LANES", "warp_sum", "group_sum", "warp_max", "warp_any", "warp_leader"]
 
 WARP_LANES = 32  # lanes of a CUDA warp, the width the snippets below reduce over (1 on CPU)
 
@@ -34,6 +34,36 @@ def warp_sum(x: wp.float32) -> wp.float32:
 @wp.func_native(_SUM)
 def warp_sum(x: wp.float64) -> wp.float64:  # noqa: F811 (float64 overload)
     """Sum of x over the lanes of the calling warp."""
+    ...
+
+
+_GROUP_SUM = """
+#if defined(__CUDA_ARCH__)
+    // Only the group's own lanes take part, so a partial last warp of the launch is fine as
+    // long as it holds whole groups.
+    const unsigned lane = threadIdx.x & 31u;
+    const unsigned mask = width >= 32 ? 0xffffffffu : ((1u << width) - 1u) << (lane & ~(unsigned)(width - 1));
+    auto s = x;
+    for (int offset = width >> 1; offset > 0; offset >>= 1)
+        s += __shfl_xor_sync(mask, s, offset);
+    return s;
+#else
+    return x;
+#endif
+"""
+
+
+@wp.func_native(_GROUP_SUM)
+def group_sum(x: wp.float32, width: int) -> wp.float32:
+    """Sum of x over the aligned group of ``width`` (a power of two <= 32) adjacent lanes
+    holding the calling lane; on CPU, where each thread is its own group, x."""
+    ...
+
+
+@wp.func_native(_GROUP_SUM)
+def group_sum(x: wp.float64, width: int) -> wp.float64:  # noqa: F811 (float64 overload)
+    """Sum of x over the aligned group of ``width`` (a power of two <= 32) adjacent lanes
+    holding the calling lane; on CPU, where each thread is its own group, x."""
     ...
 
 

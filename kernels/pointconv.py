@@ -15,7 +15,7 @@ from typing import Any
 
 import warp as wp
 
-from .collectives import warp_sum
+from .collectives import group_sum
 
 __all__ = ["aggregate_forward_kernel", "aggregate_backward_x_kernel", "aggregate_backward_wm_kernel"]
 
@@ -157,10 +157,11 @@ def aggregate_backward_wm_kernel(
     grad_w: wp.array3d(dtype=Any),
     grad_m: wp.array2d(dtype=Any),
 ):
-    """Gradients of w[n, k, :] and m[n, k], launched (N, K, lanes): on CUDA one warp per
-    (n, k) (lanes = 32) whose lanes stride over the channels, reading x[idx[n,k]] and
-    grad_out[n] coalesced, and meet in ``warp_sum``; on CPU lanes = 1. Four j per pass, so
-    each x[idx[n,k], c] is read once per four outputs.
+    """Gradients of w[n, k, :] and m[n, k], launched (N, K, lanes): thread (n, k, l) owns the
+    Cmid / lanes consecutive j from l * Cmid / lanes and sums over the channels for four of
+    them per pass (each x[idx[n,k], c] read once per four outputs). The lanes of a neighbour
+    are adjacent and meet in ``group_sum`` for grad_m; lanes = 1 (CPU, and CUDA at Cmid = 4)
+    is one thread per (n, k), whose warp's lanes then share the row grad_out[n].
 
     With A = sum_k m x w (the numerator) and D = max(sum_k m, eps),
     d out / d m[n,k] = x w / D - [sum m > eps] out / D, so
@@ -171,51 +172,44 @@ def aggregate_backward_wm_kernel(
     cmid = w.shape[2]
     cin = x.shape[1]
     i = idx[n, kk]
+    row = wp.max(i, wp.int64(0))  # padded slots compute on row 0 and store zeros
+    real = i >= wp.int64(0)
     zero = type(denom[0])(0.0)
-    # i is the same on every lane of the warp, so the lanes branch together.
-    if i < wp.int64(0):
-        if lane == 0:
-            for j in range(cmid):
-                grad_w[n, kk, j] = zero
-            grad_m[n, kk] = zero
-        return
     d = denom[n]
     mk = m[n, kk]
+    per_lane = cmid // lanes
+    j_end = (lane + 1) * per_lane
     dm = zero
-    for jb in range(0, cmid, 4):
-        js = block_of_four(jb, cmid)
+    for jb in range(lane * per_lane, j_end, 4):
+        js = block_of_four(jb, j_end)
         j1 = js[1]
         j2 = js[2]
         j3 = js[3]
-        p0 = zero
-        p1 = zero
-        p2 = zero
-        p3 = zero
-        for c in range(lane, cin, lanes):
-            xv = x[i, c]
+        s0 = zero
+        s1 = zero
+        s2 = zero
+        s3 = zero
+        for c in range(cin):
+            xv = x[row, c]
             base = c * cmid
-            p0 += grad_out[n, base + jb] * xv
-            p1 += grad_out[n, base + j1] * xv
-            p2 += grad_out[n, base + j2] * xv
-            p3 += grad_out[n, base + j3] * xv
-        a0 = warp_sum(p0)
-        a1 = warp_sum(p1)
-        a2 = warp_sum(p2)
-        a3 = warp_sum(p3)
-        if lane == 0:
-            grad_w[n, kk, jb] = mk * a0 / d
-            dm += w[n, kk, jb] * a0
-            # j1..j3 clamp to the last j past Cmid: those sums are duplicates, not stored.
-            if jb + 1 < cmid:
-                grad_w[n, kk, j1] = mk * a1 / d
-                dm += w[n, kk, j1] * a1
-            if jb + 2 < cmid:
-                grad_w[n, kk, j2] = mk * a2 / d
-                dm += w[n, kk, j2] * a2
-            if jb + 3 < cmid:
-                grad_w[n, kk, j3] = mk * a3 / d
-                dm += w[n, kk, j3] * a3
+            s0 += grad_out[n, base + jb] * xv
+            s1 += grad_out[n, base + j1] * xv
+            s2 += grad_out[n, base + j2] * xv
+            s3 += grad_out[n, base + j3] * xv
+        # j1..j3 clamp to the last j of the lane past its end: duplicates, not stored.
+        grad_w[n, kk, jb] = wp.where(real, mk * s0 / d, zero)
+        dm += w[n, kk, jb] * s0
+        if jb + 1 < j_end:
+            grad_w[n, kk, j1] = wp.where(real, mk * s1 / d, zero)
+            dm += w[n, kk, j1] * s1
+        if jb + 2 < j_end:
+            grad_w[n, kk, j2] = wp.where(real, mk * s2 / d, zero)
+            dm += w[n, kk, j2] * s2
+        if jb + 3 < j_end:
+            grad_w[n, kk, j3] = wp.where(real, mk * s3 / d, zero)
+            dm += w[n, kk, j3] * s3
+    dm = group_sum(dm, lanes)  # every lane of the neighbour reaches it (no early return)
     if lane == 0:
         if d > type(d)(eps):
             dm -= grad_dot_out[n]
-        grad_m[n, kk] = dm / d
+        grad_m[n, kk] = wp.where(real, dm / d, zero)

@@ -6,7 +6,7 @@ import warp as wp
 from conftest import DEVICES
 
 from warpgs.bridge import to_warp, torch_stream
-from warpgs.kernels.collectives import warp_any, warp_leader, warp_max, warp_sum
+from warpgs.kernels.collectives import group_sum, warp_any, warp_leader, warp_max, warp_sum
 
 
 @wp.kernel(enable_backward=False)
@@ -42,3 +42,23 @@ def test_collectives_reduce_over_each_warp_of_32_lanes(device):
     assert torch.equal(mx, xi.reshape(-1, lanes).amax(1)[warps])
     assert torch.equal(anyv.bool(), (warps == warps[40]) if lanes == 32 else (xi == 77))
     assert torch.equal(lead.bool(), torch.arange(n) % lanes == 0)
+
+
+@wp.kernel(enable_backward=False)
+def _group_sum_kernel(x: wp.array(dtype=wp.float64), width: int, out: wp.array(dtype=wp.float64)):
+    t = wp.tid()
+    out[t] = group_sum(x[t], width)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("width", [1, 2, 4, 32])
+def test_group_sum_adds_over_aligned_lane_groups(device, width):
+    n = 100  # not a multiple of 32: the last warp is partial, its groups are whole (n % width == 0)
+    n -= n % width
+    x = torch.randn(n, generator=torch.Generator().manual_seed(width), dtype=torch.float64)
+    out = torch.empty(n, dtype=torch.float64, device=device)
+    with torch_stream(device) as wd:
+        wp.launch(_group_sum_kernel, dim=n, inputs=[to_warp(x.to(device)), width], outputs=[to_warp(out)], device=wd)
+    groups = torch.arange(n) // (width if device == "cuda" else 1)  # CPU: each thread its own group
+    expected = torch.zeros(n, dtype=torch.float64).index_add(0, groups, x)[groups]
+    assert torch.allclose(out.cpu(), expected, atol=1e-12)

@@ -155,7 +155,9 @@ def _aggregate_inputs(device, dtype=torch.float64, n=60, p=80, k=7, cin=5, cmid=
 
 
 @pytest.mark.parametrize("device", DEVICES)
-@pytest.mark.parametrize("dtype,cmid", [(torch.float32, 4), (torch.float64, 4), (torch.float32, 13)])
+# Cmid 8 and 16 take the CUDA path with 2 and 4 lanes per neighbour (group_sum), 13 one thread per (n, k).
+@pytest.mark.parametrize("dtype,cmid", [(torch.float32, 4), (torch.float64, 4), (torch.float32, 13),
+                                        (torch.float32, 8), (torch.float64, 16)])
 def test_masked_aggregate_matches_reference(device, dtype, cmid):
     x, w, idx, m = _aggregate_inputs(device, dtype, cmid=cmid)
     xs = [t.clone().requires_grad_() for t in (x, w, m)]

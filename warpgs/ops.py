@@ -108,7 +108,8 @@ def _prepare_search(points, radius, offsets, queries, query_offsets):
     pts = points.detach().float().contiguous()
     qs = queries.detach().float().contiguous()
     groups = _group_ids(offsets, len(pts), pts.device)
-    qgroups = groups if query_offsets is offsets else _group_ids(query_offsets, len(qs), pts.device)
+    same = queries is points and query_offsets is offsets
+    qgroups = groups if same else _group_ids(query_offsets, len(qs), pts.device)
     return pts, qs, groups, qgroups
 
 
@@ -361,7 +362,10 @@ class _MaskedAggregate(torch.autograd.Function):
                           inputs=[kernel_arg(grad_out), kernel_arg(w), kernel_arg(idx), kernel_arg(m),
                                   kernel_arg(denom)],
                           outputs=[kernel_arg(grad_x)], device=wd)
-                lanes = collectives.WARP_LANES if wd.is_cuda else 1  # one warp per (n, k) on CUDA
+                # CUDA: one lane per four j of a neighbour (they must fit a warp's aligned lanes).
+                quads = cmid // 4
+                lanes = quads if (wd.is_cuda and cmid % 4 == 0 and quads <= collectives.WARP_LANES
+                                  and quads & (quads - 1) == 0) else 1
                 wp.launch(typed_kernel(pointconv.aggregate_backward_wm_kernel, x.dtype), dim=(n, k, lanes),
                           inputs=[kernel_arg(grad_out), kernel_arg(grad_dot_out), kernel_arg(x), kernel_arg(w),
                                   kernel_arg(idx), kernel_arg(m), kernel_arg(denom), ctx.eps, lanes],
