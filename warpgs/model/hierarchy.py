@@ -82,8 +82,11 @@ def build_hierarchy(positions: torch.Tensor, ids: torch.Tensor, offsets: torch.T
             stages = knn_stages[(q, s)] = ops.knn_stages(src.positions, config.k, radius, **search)
         idx, _ = ops.knn(src.positions, config.k, radius, stages=stages, **search)
         # Padded slots (idx -1) read point 0: the aggregate ignores their rel and masks (see pointconv).
-        safe = idx.clamp_min(0)
-        rel = (src.positions[safe] - qry.positions[:, None, :]).flatten(0, 1) / radius
-        same = (src.ids[safe] * qry.ids[:, None, :]).sum(-1)
+        # index_select, not src[safe]: its backward adds with atomics (index_add_) where advanced
+        # indexing's sorts the indices (4% of a training iteration on the H100).
+        safe = idx.clamp_min(0).flatten()
+        rel = (src.positions.index_select(0, safe).view(*idx.shape, 3) - qry.positions[:, None, :]) / radius
+        rel = rel.flatten(0, 1)
+        same = (src.ids.index_select(0, safe).view(*idx.shape, -1) * qry.ids[:, None, :]).sum(-1)
         neighbours[(q, s)] = Neighbours(idx, rel, same)
     return Hierarchy(levels, neighbours)
