@@ -1,13 +1,13 @@
 """Point-kernel benchmark: warpgs knn / masked aggregate beside the patterns other codebases use.
 
 Prints one markdown table of median time and peak memory:
-- knn, k=16: ``warpgs.ops.knn`` (Warp hash grid) vs a KD-tree (scipy cKDTree, CPU)
+- knn, k=16: ``warpgs.ops.knn`` (Warp kernels over a cell-sorted grid) vs a KD-tree (scipy cKDTree, CPU)
   and chunked ``torch.cdist`` + ``topk``;
 - masked aggregate, K=16, Cin=64, Cmid=4: ``warpgs.ops.masked_pointconv_aggregate``
   vs gather + einsum (forward and forward+backward).
 
-Peak memory (see common.py) is torch's peak allocation on CUDA (Warp's hash-grid
-buffers are not in it) and the rise of resident memory on CPU.
+Peak memory (see common.py) is torch's peak allocation on CUDA (the search grid's
+buffers are torch tensors, so they count) and the rise of resident memory on CPU.
 
     python benchmarks/points.py --device cuda --sizes 100000 1000000
 """
@@ -78,7 +78,7 @@ def cases(n: int, device: str):
     """(operation, implementation, setup -> args, call) for one size."""
     r = knn_radius(n)
     pts = lambda: (make_points(n, device),)
-    yield "knn k=16", "warpgs (Warp hash grid)", pts, lambda p: wg.ops.knn(p, K, r)
+    yield "knn k=16", "warpgs (cell grid)", pts, lambda p: wg.ops.knn(p, K, r)
     if device == "cpu":
         yield "knn k=16", "KD-tree (scipy cKDTree)", pts, lambda p: kdtree(p, K, r)
     if device != "cpu" or n <= 100_000:
@@ -117,8 +117,6 @@ def main() -> None:
             del inputs
             base.setdefault(op, t)
             print(f"| {op} | {n:,} | {impl} | {t * 1e3:.2f} | {mem:.1f} | {t / base[op]:.2f}x |", flush=True)
-    if args.device.startswith("cuda"):
-        print("\nCUDA peak memory excludes Warp's hash-grid buffers (~4 x 4 bytes per point, plus the cell table).")
 
 
 if __name__ == "__main__":

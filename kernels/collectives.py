@@ -9,7 +9,7 @@ written against these run unchanged on both.
 
 import warp as wp
 
-__all__ = ["WARP_LANES", "warp_sum", "group_sum", "warp_max", "warp_any", "warp_leader"]
+__all__ = ["WARP_LANES", "warp_sum", "group_sum", "warp_max", "warp_min", "warp_any", "warp_leader", "order_key"]
 
 WARP_LANES = 32  # lanes of a CUDA warp, the width the snippets below reduce over (1 on CPU)
 
@@ -53,6 +53,12 @@ _GROUP_SUM = """
 """
 
 
+@wp.func_native(_SUM)
+def warp_sum(x: int) -> int:  # noqa: F811 (int overload)
+    """Sum of x over the lanes of the calling warp."""
+    ...
+
+
 @wp.func_native(_GROUP_SUM)
 def group_sum(x: wp.float32, width: int) -> wp.float32:
     """Sum of x over the aligned group of ``width`` (a power of two <= 32) adjacent lanes
@@ -79,6 +85,34 @@ def group_sum(x: wp.float64, width: int) -> wp.float64:  # noqa: F811 (float64 o
 """)
 def warp_max(x: int) -> int:
     """Maximum of x over the lanes of the calling warp."""
+    ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    unsigned long long m = x;
+    for (int offset = 16; offset > 0; offset >>= 1) {
+        const unsigned long long other = __shfl_xor_sync(0xffffffffu, m, offset);
+        m = other < m ? other : m;
+    }
+    return m;
+#else
+    return x;
+#endif
+""")
+def warp_min(x: wp.uint64) -> wp.uint64:
+    """Minimum of x over the lanes of the calling warp."""
+    ...
+
+
+@wp.func_native("""
+    // A float >= 0 orders like its bit pattern, so (distance bits, index) orders by distance, then index.
+    union { float f; unsigned int u; } bits;
+    bits.f = d;
+    return ((unsigned long long)bits.u << 32) | (unsigned int)i;
+""")
+def order_key(d: wp.float32, i: int) -> wp.uint64:
+    """A key ordering (d, i) pairs with d >= 0 (not NaN) by d, then i (i >= 0)."""
     ...
 
 

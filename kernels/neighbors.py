@@ -14,6 +14,8 @@ which keeps the search capturable in a CUDA graph.
 
 import warp as wp
 
+from .collectives import order_key, warp_min, warp_sum
+
 __all__ = ["KNN_MAX_K", "MAX_GROUPS", "grid_keys_kernel", "grid_ranges_kernel", "knn_kernel", "radius_search_kernel"]
 
 # Odd multiples of a group id added to its cell coordinates, so the scenes of a packed batch,
@@ -90,18 +92,9 @@ def box_size(p: wp.vec3, rho: float, inv_cell: float, lo: wp.vec3i, dim: int) ->
 
 
 @wp.func
-def next_cell(cell: wp.vec3i, lo: wp.vec3i, size: wp.vec3i) -> wp.vec3i:
-    """The cell after ``cell`` in the box's x-fastest order."""
-    x = cell[0] + 1
-    y = cell[1]
-    z = cell[2]
-    if x == lo[0] + size[0]:
-        x = lo[0]
-        y += 1
-        if y == lo[1] + size[1]:
-            y = lo[1]
-            z += 1
-    return wp.vec3i(x, y, z)
+def box_cell(lo: wp.vec3i, size: wp.vec3i, c: int) -> wp.vec3i:
+    """The c-th cell of the box, x fastest."""
+    return wp.vec3i(lo[0] + c % size[0], lo[1] + (c // size[0]) % size[1], lo[2] + c // (size[0] * size[1]))
 
 
 KNN_MAX_K = 32  # longest neighbour list a query keeps in its thread's local arrays
@@ -123,16 +116,22 @@ def knn_kernel(
     radius: float,
     num_stages: int,
     k: int,
+    lanes: int,
     out_idx: wp.array2d(dtype=wp.int64),
     out_d2: wp.array2d(dtype=float),
 ):
     """The k (<= KNN_MAX_K) nearest points within ``radius``, by (distance, index); -1 / inf padded.
 
+    Launched (Q, lanes): lanes = 1 is a thread per query; lanes = ``WARP_LANES`` (CUDA, few
+    queries) a warp per query whose lanes take every 32nd cell of the search box, each keeping
+    its own sorted list, merged at the end by ``warp_min`` over (distance, index) keys: few
+    queries would otherwise leave the GPU idle behind a handful of long, latency-bound loops.
+
     ``points`` (x, y, z, group) lie in the grid's sorted order and ``order`` maps them back
-    to the caller's indices. The queries come in cell order too and thread t fills output row
-    ``query_rows[t]``: the lanes of a warp search the same cells, so their loops run alike and
-    their candidate reads are shared. The sorted list lives in the thread's local arrays (interleaved across a
-    warp, so its reads and writes coalesce) and reaches the output row once, at the end.
+    to the caller's indices. The queries come in cell order too and query t fills output row
+    ``query_rows[t]``: neighbouring threads search the same cells, so their loops run alike
+    and their candidate reads are shared. The sorted lists live in local arrays and reach the
+    output row once, at the end.
 
     The search grows through ``num_stages`` radii radius / 2^(num_stages-1), ..., radius and
     stops at the first that holds >= k points: those k are then the nearest within
@@ -140,7 +139,7 @@ def knn_kernel(
     regions scan only a small ball. A stage is skipped when the count found so far could
     not reach k even growing with the volume (x8 per doubling).
     """
-    t = wp.tid()
+    t, lane = wp.tid()
     row = query_rows[t]
     p = queries[t]
     group = query_groups[t]
@@ -162,10 +161,8 @@ def knn_kernel(
         worst_id = int(0)
         lo = box_lo(p, rho, inv_cell)
         size = box_size(p, rho, inv_cell, lo, dim)
-        cell = wp.vec3i(lo[0], lo[1], lo[2])
-        for c in range(size[0] * size[1] * size[2]):
-            b = bucket(cell, group, dim)
-            cell = next_cell(cell, lo, size)
+        for c in range(lane, size[0] * size[1] * size[2], lanes):
+            b = bucket(box_cell(lo, size, c), group, dim)
             for index in range(cell_starts[b], cell_ends[b]):
                 point = points[index]
                 d2 = wp.length_sq(wp.vec3(point[0], point[1], point[2]) - p)
@@ -194,6 +191,7 @@ def knn_kernel(
                 if count == k:
                     worst = dist[k - 1]
                     worst_id = ids[k - 1]
+        inside = warp_sum(inside)  # the same on every lane, so the lanes leave the loop together
         if inside >= k or last:
             break
         stage += 1
@@ -202,13 +200,22 @@ def knn_kernel(
             stage += 1
             rho *= 2.0
             inside *= 8
-    for j in range(k):
-        if j < count:
-            out_idx[row, j] = wp.int64(ids[j])
-            out_d2[row, j] = dist[j]
-        else:
-            out_idx[row, j] = wp.int64(-1)
-            out_d2[row, j] = wp.inf
+    # Merge: the r-th nearest is the least head of the lanes' lists (a lane alone: its list).
+    none = wp.uint64(0xFFFFFFFFFFFFFFFF)
+    head = int(0)
+    for r in range(k):
+        key = none
+        if head < count:
+            key = order_key(dist[head], ids[head])
+        best = warp_min(key)
+        if best == none:
+            if lane == 0:
+                out_idx[row, r] = wp.int64(-1)
+                out_d2[row, r] = wp.inf
+        elif key == best:
+            out_idx[row, r] = wp.int64(ids[head])
+            out_d2[row, r] = dist[head]
+            head += 1
 
 
 @wp.kernel(enable_backward=False)
@@ -240,10 +247,8 @@ def radius_search_kernel(
     n = wp.int64(0)
     lo = box_lo(p, radius, inv_cell)
     size = box_size(p, radius, inv_cell, lo, dim)
-    cell = wp.vec3i(lo[0], lo[1], lo[2])
     for c in range(size[0] * size[1] * size[2]):
-        b = bucket(cell, group, dim)
-        cell = next_cell(cell, lo, size)
+        b = bucket(box_cell(lo, size, c), group, dim)
         for index in range(cell_starts[b], cell_ends[b]):
             point = points[index]
             if int(point[3]) == group and wp.length_sq(wp.vec3(point[0], point[1], point[2]) - p) <= r2:

@@ -76,6 +76,26 @@ def test_knn_staged_search_is_exact_where_the_radius_holds_many_points(device):
             assert torch.equal(other[0], cross[0]) and torch.equal(other[1], cross[1]), stages
 
 
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+def test_knn_warp_per_query_matches_thread_per_query(monkeypatch):
+    """On CUDA few queries get a warp each (lanes split the cells, lists merged by warp_min):
+    the same lists, ties included, as a thread per query, for self and cross searches."""
+    gen = torch.Generator().manual_seed(9)
+    surface = torch.rand(20000, 3, generator=gen) * torch.tensor([0.3, 0.3, 0.0])  # dense: staged search
+    points = torch.cat([surface, torch.rand(3000, 3, generator=gen)]).cuda()
+    queries = (torch.rand(999, 3, generator=gen) * 0.3).cuda()
+    offsets = torch.tensor([0, 15000, 23000], device="cuda")
+    qoff = torch.tensor([0, 500, 999], device="cuda")
+    for kwargs in [dict(), dict(queries=queries), dict(offsets=offsets, queries=queries, query_offsets=qoff)]:
+        for k, radius in [(16, 0.03), (32, 0.2), (5, 0.004)]:
+            monkeypatch.setattr(ops, "KNN_WARP_QUERIES", 10**9)
+            warp_idx, warp_d2 = ops.knn(points, k, radius, **kwargs)
+            monkeypatch.setattr(ops, "KNN_WARP_QUERIES", 0)
+            thread_idx, thread_d2 = ops.knn(points, k, radius, **kwargs)
+            assert torch.equal(warp_idx, thread_idx) and torch.equal(warp_d2, thread_d2), (kwargs.keys(), k)
+
+
 @pytest.mark.parametrize("device", DEVICES)
 def test_knn_keeps_packed_scenes_apart_and_takes_queries(device):
     a = torch.rand(100, 3) * 0.2

@@ -115,6 +115,7 @@ def _prepare_search(points, radius, offsets, queries, query_offsets):
 
 KNN_MAX_STAGES = 4  # knn's search radii: radius / 2^(stages-1), ..., radius (see neighbors.knn_kernel)
 KNN_DENSITY_SAMPLE = 1024  # queries whose neighbour counts pick the stages
+KNN_WARP_QUERIES = 65536  # below this many queries a CUDA search gives each query a warp
 
 
 def _radius_search(grid: _CellGrid, qs, qgroups, radius: float, wd, row_splits=None, counts=None, out_idx=None):
@@ -188,9 +189,11 @@ def knn(points, k: int, radius: float, offsets=None, queries=None, query_offsets
             rows = grid.order
         else:
             _, rows = _cell_order(qs, qgroups, grid.inv_cell, grid.dim, wd)
-        wp.launch(neighbors.knn_kernel, dim=len(qs),
+        # A warp per query where a thread per query would leave most of the GPU idle.
+        lanes = collectives.WARP_LANES if wd.is_cuda and len(qs) < KNN_WARP_QUERIES else 1
+        wp.launch(neighbors.knn_kernel, dim=(len(qs), lanes),
                   inputs=[*grid.args(), kernel_arg(qs[rows], wp.vec3), kernel_arg(qgroups[rows], wp.int32),
-                          kernel_arg(rows), float(radius), stages, k],
+                          kernel_arg(rows), float(radius), stages, k, lanes],
                   outputs=[kernel_arg(idx), kernel_arg(d2)], device=wd)
     return idx, d2
 
