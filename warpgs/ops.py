@@ -20,7 +20,7 @@ import torch
 import warp as wp
 
 from .bridge import kernel_arg, torch_stream, typed_kernel
-from .checks import check_offsets, check_tensor, checked_range, value_range
+from .checks import check_offsets, check_tensor, checked_range
 from .gaussians import scene_index
 from .kernels import collectives, neighbors, pointconv, umeyama, voxel
 
@@ -250,20 +250,23 @@ def voxel_clusters(points, cell_size: float, groups=None):
     if n == 0:
         return torch.zeros(0, dtype=torch.int64, device=points.device), 0
     half = 1 << (voxel.CELL_BITS - 1)
-    lo, hi = (math.floor(v / cell_size) for v in value_range(points))
-    if lo < -half or hi >= half:
-        raise ValueError(f"points: span cells {lo}..{hi} at cell_size {cell_size}, more than the {2 * half} "
-                         f"cells per axis a voxel key holds")
     span = checked_range(groups)
     if span and (span[0] < 0 or span[1] >= half):
         raise ValueError(f"groups: expected values in [0, {half}), got {span[0]}..{span[1]}")
     keys = torch.empty(n, dtype=torch.int64, device=points.device)
     pts = points.detach().contiguous()
+    bounds = torch.stack(torch.aminmax(pts))
     with torch_stream(points.device) as wd:
         wp.launch(typed_kernel(voxel.voxel_keys_kernel, pts.dtype), dim=n,
                   inputs=[kernel_arg(pts), kernel_arg(groups.contiguous()), float(cell_size)],
                   outputs=[kernel_arg(keys)], device=wd)
     uniq, cluster = torch.unique(keys, return_inverse=True)
+    # Read after the unique, which waits for the device anyway: out-of-range keys are refused
+    # here, before anyone sees the clusters.
+    lo, hi = (math.floor(v / cell_size) for v in bounds.tolist())
+    if lo < -half or hi >= half:
+        raise ValueError(f"points: span cells {lo}..{hi} at cell_size {cell_size}, more than the {2 * half} "
+                         f"cells per axis a voxel key holds")
     return cluster, len(uniq)
 
 
