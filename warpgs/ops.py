@@ -291,7 +291,9 @@ def _gather_rows(values: torch.Tensor, segment: torch.Tensor) -> torch.Tensor:
 class _VoxelPool(torch.autograd.Function):
     @staticmethod
     def forward(ctx, values, cluster, num_clusters):
-        counts = torch.bincount(cluster, minlength=num_clusters).clamp_min(1).to(values.dtype)
+        # A fixed-size scatter, not bincount (which reads the largest value on the host).
+        counts = torch.zeros(num_clusters, dtype=values.dtype, device=values.device).index_add_(
+            0, cluster, torch.ones(len(cluster), dtype=values.dtype, device=values.device)).clamp_min(1)
         ctx.save_for_backward(cluster, counts)
         return _scatter_add(values.contiguous(), cluster, num_clusters) / counts[:, None]
 

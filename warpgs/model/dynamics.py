@@ -44,7 +44,8 @@ def membership(object_ids: torch.Tensor, num_gaussians: int, object_centric: boo
         lo, hi = value_range(object_ids)
         if lo < 0:
             raise ValueError("object_ids: hard ids must be >= 0")
-        return torch.nn.functional.one_hot(object_ids, hi + 1).float()
+        # A scatter, not one_hot, which checks the (just checked) range again with two host reads.
+        return torch.zeros(num_gaussians, hi + 1, device=object_ids.device).scatter_(1, object_ids[:, None], 1.0)
     span = checked_range(object_ids) if object_ids.is_floating_point() else None
     if span:
         lo, hi = span
