@@ -33,5 +33,5 @@ def test_kernel_module_compiles_for_cuda(module, tmp_path):
     (ptx,) = wp.compile_aot_module(module, arch=90, module_dir=tmp_path, use_ptx=True)
     text = ptx.read_bytes()
     assert b".target sm_90" in text
-    if module in (raster, pointconv):  # the warp-cooperative backward passes
+    if module in (raster, pointconv, neighbors):  # the warp-cooperative passes (backward, knn merge)
         assert b"shfl.sync" in text
