@@ -28,12 +28,22 @@ __all__ = ["knn", "knn_stages", "radius_neighbors", "voxel_clusters", "voxel_poo
            "masked_pointconv_aggregate", "fit_rigid"]
 
 _FLOATS = (torch.float32, torch.float64)
-# Grid buckets per axis (cells hash into them, so any extent works). On CPU (one thread)
-# 128^3 buckets cost 2.2 ms a build (vs 0.24 ms for 64^3) and their 16 MB of bounds miss the
-# cache in every query: a 5k-Gaussian step took 506 ms there, 250 ms with 64^3. On CUDA both
-# are cheap, and more buckets keep million-point clouds free of collisions (extra candidates).
+# Grid buckets per axis (cells hash into them, so any extent works): at most 128 on CUDA, 64
+# on CPU, where (one thread) 128^3 buckets cost 2.2 ms a build (vs 0.24 ms for 64^3) and their
+# 16 MB of bounds miss the cache in every query (a 5k-Gaussian step took 506 ms there, 250 ms
+# with 64^3). Small clouds (the U-Net's coarse levels) take fewer: the bounds are zeroed on
+# every build, and about 8 buckets per point keep collisions (extra candidates) rare. A search
+# box spans at most 9 cells per axis (see knn), so 16 buckets never wrap one onto itself.
 _GRID_DIM_CPU = 64
 _GRID_DIM_CUDA = 128
+_GRID_DIM_MIN = 16
+
+
+def _grid_dim(n: int, wd) -> int:
+    dim = _GRID_DIM_MIN
+    while dim ** 3 < 8 * n and dim < (_GRID_DIM_CPU if wd.is_cpu else _GRID_DIM_CUDA):
+        dim *= 2
+    return dim
 
 
 @dataclass
@@ -64,7 +74,7 @@ def _cell_order(pts: torch.Tensor, groups: torch.Tensor, inv_cell: float, dim: i
 
 def _cell_grid(pts: torch.Tensor, groups: torch.Tensor, cell_size: float, wd) -> _CellGrid:
     """Sort ``pts`` (N, 3) float32 of ``groups`` (N,) int32 into a grid of ``cell_size`` cells."""
-    dim = _GRID_DIM_CPU if wd.is_cpu else _GRID_DIM_CUDA
+    dim = _grid_dim(len(pts), wd)
     inv_cell = 1.0 / float(cell_size)
     keys, order = _cell_order(pts, groups, inv_cell, dim, wd)
     starts = torch.zeros(dim ** 3, dtype=torch.int32, device=pts.device)
