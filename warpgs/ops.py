@@ -33,7 +33,8 @@ _FLOATS = (torch.float32, torch.float64)
 # 16 MB of bounds miss the cache in every query (a 5k-Gaussian step took 506 ms there, 250 ms
 # with 64^3). Small clouds (the U-Net's coarse levels) take fewer: the bounds are zeroed on
 # every build, and about 8 buckets per point keep collisions (extra candidates) rare. A search
-# box spans at most 9 cells per axis (see knn), so 16 buckets never wrap one onto itself.
+# box spans at most 10 cells per axis (knn: 2 radius / (radius / 4) + 2), so 16 buckets never
+# wrap one onto itself.
 _GRID_DIM_CPU = 64
 _GRID_DIM_CUDA = 128
 _GRID_DIM_MIN = 16
