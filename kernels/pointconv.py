@@ -53,18 +53,15 @@ def aggregate_forward_kernel(
 
     A warp's lanes share n and read 32 consecutive channels of each neighbour's row
     (coalesced); idx, m and w are broadcast. Four neighbours per iteration, branch-free,
-    so their gathers are in flight together. Thread (n, 0) stores max(sum_k m, eps).
+    so their gathers are in flight together. The mask sum comes with the first block of
+    four j (its loads are there anyway); thread (n, 0) stores max(sum_k m, eps).
     """
     n, c = wp.tid()
     num_k = idx.shape[1]
     cmid = w.shape[2]
     zero = type(out[0, 0])(0.0)
     s = zero
-    for kk in range(num_k):
-        s += padded_weight(idx[n, kk], m[n, kk])
-    d = wp.max(s, type(s)(eps))
-    if c == 0:
-        denom[n] = d
+    d = zero
     for jb in range(0, cmid, 4):
         js = block_of_four(jb, cmid)
         j1 = js[1]
@@ -84,10 +81,16 @@ def aggregate_forward_kernel(
             i1 = wp.where(kk + 1 < num_k, idx[n, k1], wp.int64(-1))
             i2 = wp.where(kk + 2 < num_k, idx[n, k2], wp.int64(-1))
             i3 = wp.where(kk + 3 < num_k, idx[n, k3], wp.int64(-1))
-            f0 = padded_product(i0, m[n, kk], x[wp.max(i0, wp.int64(0)), c])
-            f1 = padded_product(i1, m[n, k1], x[wp.max(i1, wp.int64(0)), c])
-            f2 = padded_product(i2, m[n, k2], x[wp.max(i2, wp.int64(0)), c])
-            f3 = padded_product(i3, m[n, k3], x[wp.max(i3, wp.int64(0)), c])
+            m0 = m[n, kk]
+            m1 = m[n, k1]
+            m2 = m[n, k2]
+            m3 = m[n, k3]
+            if jb == 0:
+                s += padded_weight(i0, m0) + padded_weight(i1, m1) + padded_weight(i2, m2) + padded_weight(i3, m3)
+            f0 = padded_product(i0, m0, x[wp.max(i0, wp.int64(0)), c])
+            f1 = padded_product(i1, m1, x[wp.max(i1, wp.int64(0)), c])
+            f2 = padded_product(i2, m2, x[wp.max(i2, wp.int64(0)), c])
+            f3 = padded_product(i3, m3, x[wp.max(i3, wp.int64(0)), c])
             a0 += (f0 * padded_weight(i0, w[n, kk, jb]) + f1 * padded_weight(i1, w[n, k1, jb])
                    + f2 * padded_weight(i2, w[n, k2, jb]) + f3 * padded_weight(i3, w[n, k3, jb]))
             a1 += (f0 * padded_weight(i0, w[n, kk, j1]) + f1 * padded_weight(i1, w[n, k1, j1])
@@ -96,6 +99,10 @@ def aggregate_forward_kernel(
                    + f2 * padded_weight(i2, w[n, k2, j2]) + f3 * padded_weight(i3, w[n, k3, j2]))
             a3 += (f0 * padded_weight(i0, w[n, kk, j3]) + f1 * padded_weight(i1, w[n, k1, j3])
                    + f2 * padded_weight(i2, w[n, k2, j3]) + f3 * padded_weight(i3, w[n, k3, j3]))
+        if jb == 0:
+            d = wp.max(s, type(s)(eps))
+            if c == 0:
+                denom[n] = d
         base = c * cmid + jb
         out[n, base] = a0 / d
         if jb + 1 < cmid:
