@@ -375,7 +375,8 @@ class _MaskedAggregate(torch.autograd.Function):
         grad_w = torch.empty_like(w)
         grad_m = torch.empty_like(m)
         if n:
-            grad_dot_out = (grad_out * out).sum(1)
+            # Row dot products by bmm: (grad_out * out).sum(1) would allocate another (N, Cin*Cmid).
+            grad_dot_out = torch.bmm(grad_out.unsqueeze(1), out.unsqueeze(2)).view(n)
             with torch_stream(x.device) as wd:
                 wp.launch(typed_kernel(pointconv.aggregate_backward_x_kernel, x.dtype), dim=(n, x.shape[1]),
                           inputs=[kernel_arg(grad_out), kernel_arg(w), kernel_arg(idx), kernel_arg(m),
