@@ -9,7 +9,7 @@ written against these run unchanged on both.
 
 import warp as wp
 
-__all__ = ["WARP_LANES", "warp_sum", "group_sum", "warp_max", "warp_min", "warp_any", "warp_leader", "order_key"]
+__all__ = ["WARP_LANES", "warp_sum", "group_sum", "group_min", "warp_max", "warp_any", "warp_leader", "order_key"]
 
 WARP_LANES = 32  # lanes of a CUDA warp, the width the snippets below reduce over (1 on CPU)
 
@@ -53,12 +53,6 @@ _GROUP_SUM = """
 """
 
 
-@wp.func_native(_SUM)
-def warp_sum(x: int) -> int:  # noqa: F811 (int overload)
-    """Sum of x over the lanes of the calling warp."""
-    ...
-
-
 @wp.func_native(_GROUP_SUM)
 def group_sum(x: wp.float32, width: int) -> wp.float32:
     """Sum of x over the aligned group of ``width`` (a power of two <= 32) adjacent lanes
@@ -70,6 +64,33 @@ def group_sum(x: wp.float32, width: int) -> wp.float32:
 def group_sum(x: wp.float64, width: int) -> wp.float64:  # noqa: F811 (float64 overload)
     """Sum of x over the aligned group of ``width`` (a power of two <= 32) adjacent lanes
     holding the calling lane; on CPU, where each thread is its own group, x."""
+    ...
+
+
+@wp.func_native(_GROUP_SUM)
+def group_sum(x: int, width: int) -> int:  # noqa: F811 (int overload)
+    """Sum of x over the aligned group of ``width`` (a power of two <= 32) adjacent lanes
+    holding the calling lane; on CPU, where each thread is its own group, x."""
+    ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    const unsigned lane = threadIdx.x & 31u;
+    const unsigned mask = width >= 32 ? 0xffffffffu : ((1u << width) - 1u) << (lane & ~(unsigned)(width - 1));
+    unsigned long long m = x;
+    for (int offset = width >> 1; offset > 0; offset >>= 1) {
+        const unsigned long long other = __shfl_xor_sync(mask, m, offset);
+        m = other < m ? other : m;
+    }
+    return m;
+#else
+    return x;
+#endif
+""")
+def group_min(x: wp.uint64, width: int) -> wp.uint64:
+    """Minimum of x over the aligned group of ``width`` (a power of two <= 32) adjacent lanes
+    holding the calling lane; on CPU, x."""
     ...
 
 
@@ -85,23 +106,6 @@ def group_sum(x: wp.float64, width: int) -> wp.float64:  # noqa: F811 (float64 o
 """)
 def warp_max(x: int) -> int:
     """Maximum of x over the lanes of the calling warp."""
-    ...
-
-
-@wp.func_native("""
-#if defined(__CUDA_ARCH__)
-    unsigned long long m = x;
-    for (int offset = 16; offset > 0; offset >>= 1) {
-        const unsigned long long other = __shfl_xor_sync(0xffffffffu, m, offset);
-        m = other < m ? other : m;
-    }
-    return m;
-#else
-    return x;
-#endif
-""")
-def warp_min(x: wp.uint64) -> wp.uint64:
-    """Minimum of x over the lanes of the calling warp."""
     ...
 
 

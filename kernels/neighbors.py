@@ -14,7 +14,7 @@ which keeps the search capturable in a CUDA graph.
 
 import warp as wp
 
-from .collectives import order_key, warp_min, warp_sum
+from .collectives import group_min, group_sum, order_key
 
 __all__ = ["KNN_MAX_K", "MAX_GROUPS", "grid_keys_kernel", "grid_ranges_kernel", "knn_kernel", "radius_search_kernel"]
 
@@ -124,7 +124,7 @@ def knn_kernel(
 
     Launched (Q, lanes): lanes = 1 is a thread per query; lanes = ``WARP_LANES`` (CUDA, few
     queries) a warp per query whose lanes take every 32nd cell of the search box, each keeping
-    its own sorted list, merged at the end by ``warp_min`` over (distance, index) keys: few
+    its own sorted list, merged at the end by ``group_min`` over (distance, index) keys: few
     queries would otherwise leave the GPU idle behind a handful of long, latency-bound loops.
 
     ``points`` (x, y, z, group) lie in the grid's sorted order and ``order`` maps them back
@@ -191,7 +191,9 @@ def knn_kernel(
                 if count == k:
                     worst = dist[k - 1]
                     worst_id = ids[k - 1]
-        inside = warp_sum(inside)  # the same on every lane, so the lanes leave the loop together
+        # Over the query's lanes only (with lanes = 1 a warp holds 32 queries): the same on each
+        # of them, so they leave the loop together.
+        inside = group_sum(inside, lanes)
         if inside >= k or last:
             break
         stage += 1
@@ -207,7 +209,7 @@ def knn_kernel(
         key = none
         if head < count:
             key = order_key(dist[head], ids[head])
-        best = warp_min(key)
+        best = group_min(key, lanes)
         if best == none:
             if lane == 0:
                 out_idx[row, r] = wp.int64(-1)

@@ -6,7 +6,7 @@ import warp as wp
 from conftest import DEVICES
 
 from warpgs.bridge import to_warp, torch_stream
-from warpgs.kernels.collectives import group_sum, warp_any, warp_leader, warp_max, warp_sum
+from warpgs.kernels.collectives import group_min, group_sum, order_key, warp_any, warp_leader, warp_max, warp_sum
 
 
 @wp.kernel(enable_backward=False)
@@ -45,20 +45,41 @@ def test_collectives_reduce_over_each_warp_of_32_lanes(device):
 
 
 @wp.kernel(enable_backward=False)
-def _group_sum_kernel(x: wp.array(dtype=wp.float64), width: int, out: wp.array(dtype=wp.float64)):
+def _group_kernel(x: wp.array(dtype=wp.float64), xi: wp.array(dtype=int), d: wp.array(dtype=wp.float32),
+                  width: int, out: wp.array(dtype=wp.float64), out_i: wp.array(dtype=int),
+                  out_min: wp.array(dtype=wp.uint64), keys: wp.array(dtype=wp.uint64)):
     t = wp.tid()
     out[t] = group_sum(x[t], width)
+    out_i[t] = group_sum(xi[t], width)
+    keys[t] = order_key(d[t], t)
+    out_min[t] = group_min(keys[t], width)
 
 
 @pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("width", [1, 2, 4, 32])
-def test_group_sum_adds_over_aligned_lane_groups(device, width):
+def test_group_collectives_reduce_over_aligned_lane_groups(device, width):
     n = 100  # not a multiple of 32: the last warp is partial, its groups are whole (n % width == 0)
     n -= n % width
-    x = torch.randn(n, generator=torch.Generator().manual_seed(width), dtype=torch.float64)
-    out = torch.empty(n, dtype=torch.float64, device=device)
+    gen = torch.Generator().manual_seed(width)
+    x = torch.randn(n, generator=gen, dtype=torch.float64)
+    xi = torch.randint(-9, 9, (n,), generator=gen, dtype=torch.int32)
+    d = torch.rand(n, generator=gen).float()
+    d[5] = d[4]  # a tie: the key orders it by index
+    out, out_i = torch.empty(n, dtype=torch.float64, device=device), torch.empty(n, dtype=torch.int32, device=device)
+    out_min, keys = (torch.empty(n, dtype=torch.int64, device=device) for _ in range(2))
     with torch_stream(device) as wd:
-        wp.launch(_group_sum_kernel, dim=n, inputs=[to_warp(x.to(device)), width], outputs=[to_warp(out)], device=wd)
+        wp.launch(_group_kernel, dim=n, inputs=[to_warp(x.to(device)), to_warp(xi.to(device)), to_warp(d.to(device)),
+                                                width],
+                  outputs=[to_warp(out), to_warp(out_i), to_warp(out_min, wp.uint64), to_warp(keys, wp.uint64)],
+                  device=wd)
     groups = torch.arange(n) // (width if device == "cuda" else 1)  # CPU: each thread its own group
-    expected = torch.zeros(n, dtype=torch.float64).index_add(0, groups, x)[groups]
-    assert torch.allclose(out.cpu(), expected, atol=1e-12)
+    assert torch.allclose(out.cpu(), torch.zeros(n, dtype=torch.float64).index_add(0, groups, x)[groups], atol=1e-12)
+    assert torch.equal(out_i.cpu(), torch.zeros(n, dtype=torch.int32).index_add(0, groups, xi)[groups])
+    # Keys order by distance, then index; the group minimum is the key of the group's nearest.
+    order = sorted(range(n), key=lambda i: (float(d[i]), i))
+    assert [int(v) for v in keys.cpu().view(-1).argsort()] == order
+    g = groups.tolist()
+    nearest = {}
+    for i in order:
+        nearest.setdefault(g[i], i)
+    assert torch.equal(out_min.cpu(), keys.cpu()[[nearest[gi] for gi in g]])
