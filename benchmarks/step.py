@@ -38,7 +38,7 @@ def main() -> None:
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--sizes", type=int, nargs="+", default=[10_000, 100_000, 1_000_000])
     parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--profile", type=int, default=None, metavar="N",
+    parser.add_argument("--profile", type=int, nargs="+", default=[], metavar="N",
                         help="also print where the device time of one step of N Gaussians goes")
     args = parser.parse_args()
     torch.manual_seed(0)
@@ -54,11 +54,11 @@ def main() -> None:
         t = median_time(run, args.device, args.repeats)
         mem = peak_memory(run, args.device)
         print(f"| {n:,} | {t * 1e3:.2f} | {mem:.1f} | {n / t:,.0f} |", flush=True)
-    if args.profile:
-        state = tower(args.profile, args.device)
+    for n in args.profile:
+        state = tower(n, args.device)
         out = state.zeros_like()
-        print(f"\n# one step of {args.profile:,} Gaussians\n")
-        print(kernel_table(lambda: wg.step(model, state, out), args.device))
+        print(f"\n# one step of {n:,} Gaussians\n")
+        print(kernel_table(lambda: wg.step(model, state, out), args.device), flush=True)
 
 
 if __name__ == "__main__":

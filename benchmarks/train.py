@@ -51,7 +51,11 @@ def main() -> None:
     p.add_argument("--height", type=int, default=480)
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--profile", action="store_true", help="also print where the iteration's device time goes")
+    p.add_argument("--matmul-precision", choices=["highest", "high"], default="highest",
+                   help="torch.set_float32_matmul_precision: 'high' lets CUDA GEMMs use TF32; compare the "
+                        "first loss of two runs to see whether the results keep")
     a = p.parse_args()
+    torch.set_float32_matmul_precision(a.matmul_precision)
     torch.manual_seed(0)
     cams = wg.Cameras.from_rig("table4", width=a.width, height=a.height)
     samples = [synthetic_sample(a.gaussians, a.future, cams, a.device, seed) for seed in range(a.batch)]
@@ -65,16 +69,17 @@ def main() -> None:
         loss.backward()
         opt.step()
 
+    first_loss = float(batch_loss(model, samples, cfg).mean())  # before any update: comparable across runs
     t = median_time(iteration, a.device, a.repeats)
     mem = peak_memory(iteration, a.device)
     iterations = cfg.epochs * PAPER_TRAIN_SCENES * cfg.samples_per_scene / a.batch
     name = torch.cuda.get_device_name() if a.device.startswith("cuda") else "CPU"
     print(f"# one training iteration on {a.device}: {name}\n")
-    print("| B | K | views | image | Gaussians / scene | iteration [s] | peak memory [MiB] | "
-          f"paper-scale training ({cfg.epochs} epochs x {PAPER_TRAIN_SCENES} scenes) [h] |")
-    print("|---|---|---|---|---|---|---|---|")
-    print(f"| {a.batch} | {a.future} | {len(cams)} | {a.width}x{a.height} | {a.gaussians:,} | {t:.3f} | {mem:.0f} | "
-          f"{iterations * t / 3600:.1f} ({iterations:,.0f} iterations) |")
+    print("| B | K | views | image | Gaussians / scene | matmul precision | first loss | iteration [s] | "
+          f"peak memory [MiB] | paper-scale training ({cfg.epochs} epochs x {PAPER_TRAIN_SCENES} scenes) [h] |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    print(f"| {a.batch} | {a.future} | {len(cams)} | {a.width}x{a.height} | {a.gaussians:,} | {a.matmul_precision} | "
+          f"{first_loss:.6g} | {t:.3f} | {mem:.0f} | {iterations * t / 3600:.1f} ({iterations:,.0f} iterations) |")
     if a.profile:
         print("\n# where one iteration's time goes\n")
         print(kernel_table(iteration, a.device))
