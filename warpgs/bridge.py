@@ -89,7 +89,7 @@ def typed_kernel(kernel: wp.Kernel, dtype: torch.dtype) -> wp.Kernel:
 def kernel_arg(t: torch.Tensor, dtype=None):
     """``t`` as a ``wp.launch`` argument sharing its memory: the array descriptor alone, holding
     a reference to ``t`` so the memory outlives the launch. For Warp APIs that take a
-    ``wp.array`` (hash grids, sorts), use :func:`to_warp`."""
+    ``wp.array`` (``wp.utils.radix_sort_pairs``), use :func:`to_warp`."""
     if not t.is_contiguous():
         raise ValueError("tensor: expected a contiguous tensor (call .contiguous())")
     arg = wp.from_torch(t, dtype=dtype, requires_grad=False, return_ctype=True)
