@@ -3,9 +3,10 @@
 The grid is built with one sort: every point gets the bucket of its (cell, group)
 (cells hash into ``dim``^3 buckets by wrapping, so any extent works), the points
 are sorted by bucket, and ``cell_starts`` / ``cell_ends`` hold each bucket's range
-of the sorted points, stored as (x, y, z, group) so one load gives both. A query visits the buckets of the cells its search sphere
-overlaps and keeps the points of its own group (its scene in a packed batch)
-within the radius; buckets that two cells or groups share only add candidates.
+of the sorted points. Points and queries travel as (x, y, z, group) vec4s, so one
+load gives both. A query visits the buckets of the cells its search sphere overlaps
+and keeps the points of its own group (its scene in a packed batch) within the
+radius; buckets that two cells or groups share only add candidates.
 
 Unlike ``wp.HashGrid`` the grid is plain arrays the caller owns (torch tensors),
 so several grids can live at once and building one launches no host copies,
@@ -49,31 +50,27 @@ def bucket(cell: wp.vec3i, group: int, dim: int) -> int:
 
 
 @wp.kernel(enable_backward=False)
-def grid_keys_kernel(points: wp.array(dtype=wp.vec3), groups: wp.array(dtype=wp.int32), inv_cell: float,
-                     dim: int, keys: wp.array(dtype=wp.int32)):
+def grid_keys_kernel(points: wp.array(dtype=wp.vec4), inv_cell: float, dim: int, keys: wp.array(dtype=wp.int32)):
     """keys[i] = the bucket of point i's (cell, group)."""
     i = wp.tid()
     p = points[i]
     cell = wp.vec3i(cell_coord(p[0], inv_cell), cell_coord(p[1], inv_cell), cell_coord(p[2], inv_cell))
-    keys[i] = bucket(cell, groups[i], dim)
+    keys[i] = bucket(cell, int(p[3]), dim)
 
 
 @wp.kernel(enable_backward=False)
 def grid_ranges_kernel(sorted_keys: wp.array(dtype=wp.int32), order: wp.array(dtype=wp.int64),
-                       points: wp.array(dtype=wp.vec3), groups: wp.array(dtype=wp.int32),
-                       sorted_points: wp.array(dtype=wp.vec4), cell_starts: wp.array(dtype=wp.int32),
-                       cell_ends: wp.array(dtype=wp.int32)):
+                       points: wp.array(dtype=wp.vec4), sorted_points: wp.array(dtype=wp.vec4),
+                       cell_starts: wp.array(dtype=wp.int32), cell_ends: wp.array(dtype=wp.int32)):
     """Each bucket's range [start, end) of the sorted points (both arrays zeroed beforehand),
-    and the sorted points as (x, y, z, group)."""
+    and the points in that order."""
     i = wp.tid()
     key = sorted_keys[i]
     if i == 0 or sorted_keys[i - 1] != key:
         cell_starts[key] = i
     if i == sorted_keys.shape[0] - 1 or sorted_keys[i + 1] != key:
         cell_ends[key] = i + 1
-    src = order[i]
-    p = points[src]
-    sorted_points[i] = wp.vec4(p[0], p[1], p[2], float(groups[src]))
+    sorted_points[i] = points[order[i]]
 
 
 @wp.func
@@ -110,8 +107,7 @@ def knn_kernel(
     cell_ends: wp.array(dtype=wp.int32),
     inv_cell: float,
     dim: int,
-    queries: wp.array(dtype=wp.vec3),
-    query_groups: wp.array(dtype=wp.int32),
+    queries: wp.array(dtype=wp.vec4),
     query_rows: wp.array(dtype=wp.int64),
     radius: float,
     num_stages: int,
@@ -141,8 +137,9 @@ def knn_kernel(
     """
     t, lane = wp.tid()
     row = query_rows[t]
-    p = queries[t]
-    group = query_groups[t]
+    query = queries[t]
+    p = wp.vec3(query[0], query[1], query[2])
+    group = int(query[3])
     dist = _knn_dists()
     ids = _knn_ids()
     rho = radius
@@ -228,8 +225,7 @@ def radius_search_kernel(
     cell_ends: wp.array(dtype=wp.int32),
     inv_cell: float,
     dim: int,
-    queries: wp.array(dtype=wp.vec3),
-    query_groups: wp.array(dtype=wp.int32),
+    queries: wp.array(dtype=wp.vec4),
     radius: float,
     row_splits: wp.array(dtype=wp.int64),
     counts: wp.array(dtype=wp.int64),
@@ -239,8 +235,9 @@ def radius_search_kernel(
     when ``out_idx`` is not empty, their caller indices into the query's CSR row
     ``row_splits[q]:row_splits[q+1]`` (second pass, in no particular order)."""
     q = wp.tid()
-    p = queries[q]
-    group = query_groups[q]
+    query = queries[q]
+    p = wp.vec3(query[0], query[1], query[2])
+    group = int(query[3])
     r2 = radius * radius
     fill = out_idx.shape[0] > 0
     slot = wp.int64(0)

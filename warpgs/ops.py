@@ -64,37 +64,37 @@ class _CellGrid:
                 self.dim]
 
 
-def _cell_order(pts: torch.Tensor, groups: torch.Tensor, inv_cell: float, dim: int, wd):
-    """Bucket keys of ``pts`` (N, 3) float32 of ``groups`` (N,) int32, sorted, and the sort order."""
-    keys = torch.empty(len(pts), dtype=torch.int32, device=pts.device)
-    wp.launch(neighbors.grid_keys_kernel, dim=len(pts),
-              inputs=[kernel_arg(pts, wp.vec3), kernel_arg(groups, wp.int32), inv_cell, dim],
+def _cell_order(points: torch.Tensor, inv_cell: float, dim: int, wd):
+    """Bucket keys of ``points`` (N, 4) (x, y, z, group), sorted, and the sort order."""
+    keys = torch.empty(len(points), dtype=torch.int32, device=points.device)
+    wp.launch(neighbors.grid_keys_kernel, dim=len(points), inputs=[kernel_arg(points, wp.vec4), inv_cell, dim],
               outputs=[kernel_arg(keys, wp.int32)], device=wd)
     return torch.sort(keys)
 
 
-def _cell_grid(pts: torch.Tensor, groups: torch.Tensor, cell_size: float, wd) -> _CellGrid:
-    """Sort ``pts`` (N, 3) float32 of ``groups`` (N,) int32 into a grid of ``cell_size`` cells."""
-    dim = _grid_dim(len(pts), wd)
+def _cell_grid(points: torch.Tensor, cell_size: float, wd) -> _CellGrid:
+    """Sort ``points`` (N, 4) (x, y, z, group) into a grid of ``cell_size`` cells."""
+    dim = _grid_dim(len(points), wd)
     inv_cell = 1.0 / float(cell_size)
-    keys, order = _cell_order(pts, groups, inv_cell, dim, wd)
-    starts = torch.zeros(dim ** 3, dtype=torch.int32, device=pts.device)
-    ends = torch.zeros(dim ** 3, dtype=torch.int32, device=pts.device)
-    points = torch.empty(len(pts), 4, dtype=torch.float32, device=pts.device)
-    wp.launch(neighbors.grid_ranges_kernel, dim=len(pts),
-              inputs=[kernel_arg(keys, wp.int32), kernel_arg(order), kernel_arg(pts, wp.vec3),
-                      kernel_arg(groups, wp.int32)],
-              outputs=[kernel_arg(points, wp.vec4), kernel_arg(starts, wp.int32), kernel_arg(ends, wp.int32)],
+    keys, order = _cell_order(points, inv_cell, dim, wd)
+    starts = torch.zeros(dim ** 3, dtype=torch.int32, device=points.device)
+    ends = torch.zeros(dim ** 3, dtype=torch.int32, device=points.device)
+    sorted_points = torch.empty_like(points)
+    wp.launch(neighbors.grid_ranges_kernel, dim=len(points),
+              inputs=[kernel_arg(keys, wp.int32), kernel_arg(order), kernel_arg(points, wp.vec4)],
+              outputs=[kernel_arg(sorted_points, wp.vec4), kernel_arg(starts, wp.int32), kernel_arg(ends, wp.int32)],
               device=wd)
-    return _CellGrid(points, order, starts, ends, inv_cell, dim)
+    return _CellGrid(sorted_points, order, starts, ends, inv_cell, dim)
 
 
 def _check_offsets(name: str, offsets, n: int, device) -> torch.Tensor | None:
     return None if offsets is None else check_offsets(name, offsets, n, device)
 
 
-def _group_ids(offsets: torch.Tensor | None, n: int, device) -> torch.Tensor:
-    return scene_index(offsets, n, device, dtype=torch.int32)
+def _with_groups(xyz: torch.Tensor, offsets: torch.Tensor | None) -> torch.Tensor:
+    """(N, 4) float32 x, y, z, scene: how the search kernels take points and queries."""
+    scene = scene_index(offsets, len(xyz), xyz.device, dtype=torch.int32)
+    return torch.cat([xyz.detach().float(), scene[:, None].float()], 1)
 
 
 def _prepare_search(points, radius, offsets, queries, query_offsets):
@@ -116,12 +116,9 @@ def _prepare_search(points, radius, offsets, queries, query_offsets):
         if (offsets is None) != (query_offsets is None) or (
                 offsets is not None and len(offsets) != len(query_offsets)):
             raise ValueError("query_offsets: must give as many scenes as offsets (both or neither)")
-    pts = points.detach().float().contiguous()
-    qs = queries.detach().float().contiguous()
-    groups = _group_ids(offsets, len(pts), pts.device)
-    same = queries is points and query_offsets is offsets
-    qgroups = groups if same else _group_ids(query_offsets, len(qs), pts.device)
-    return pts, qs, groups, qgroups
+    pts = _with_groups(points, offsets)
+    qs = pts if queries is points and query_offsets is offsets else _with_groups(queries, query_offsets)
+    return pts, qs
 
 
 KNN_MAX_STAGES = 4  # knn's search radii: radius / 2^(stages-1), ..., radius (see neighbors.knn_kernel)
@@ -129,17 +126,17 @@ KNN_DENSITY_SAMPLE = 1024  # queries whose neighbour counts pick the stages
 KNN_WARP_QUERIES = 65536  # below this many queries a CUDA search gives each query a warp
 
 
-def _radius_search(grid: _CellGrid, qs, qgroups, radius: float, wd, row_splits=None, counts=None, out_idx=None):
+def _radius_search(grid: _CellGrid, qs, radius: float, wd, row_splits=None, counts=None, out_idx=None):
     """One pass of ``neighbors.radius_search_kernel``: counts (no ``out_idx``) or the CSR fill."""
     empty = torch.empty(0, dtype=torch.int64, device=qs.device)
     wp.launch(neighbors.radius_search_kernel, dim=len(qs),
-              inputs=[*grid.args(), kernel_arg(qs, wp.vec3), kernel_arg(qgroups, wp.int32), float(radius),
+              inputs=[*grid.args(), kernel_arg(qs, wp.vec4), float(radius),
                       kernel_arg(empty if row_splits is None else row_splits)],
               outputs=[kernel_arg(empty if counts is None else counts),
                        kernel_arg(empty if out_idx is None else out_idx)], device=wd)
 
 
-def _knn_stages(grid: _CellGrid, qs, qgroups, radius: float, k: int, wd) -> int:
+def _knn_stages(grid: _CellGrid, qs, radius: float, k: int, wd) -> int:
     """How many search stages pay off, from the mean count within radius / 2 of a sample of queries.
 
     Where a query's radius / 2 holds far more than k points (dense surfaces, coarse queries into
@@ -148,9 +145,9 @@ def _knn_stages(grid: _CellGrid, qs, qgroups, radius: float, k: int, wd) -> int:
     radius is fastest (a staged search would rescan, and divergent threads wait for each other).
     """
     stride = max(1, len(qs) // KNN_DENSITY_SAMPLE)
-    sample, sample_groups = qs[::stride].contiguous(), qgroups[::stride].contiguous()
+    sample = qs[::stride].contiguous()
     counts = torch.empty(len(sample), dtype=torch.int64, device=qs.device)
-    _radius_search(grid, sample, sample_groups, 0.5 * radius, wd, counts=counts)
+    _radius_search(grid, sample, 0.5 * radius, wd, counts=counts)
     ratio = float(counts.double().mean()) / (2 * k)
     return 1 if ratio < 1 else min(KNN_MAX_STAGES, 2 + int(math.log(ratio, 4)))
 
@@ -187,24 +184,25 @@ def knn(points, k: int, radius: float, offsets=None, queries=None, query_offsets
     if stages is not None and (isinstance(stages, bool) or not isinstance(stages, int)
                                or not 1 <= stages <= KNN_MAX_STAGES):
         raise ValueError(f"stages: expected None or an int in 1..{KNN_MAX_STAGES}, got {stages!r}")
-    pts, qs, groups, qgroups = _prepare_search(points, radius, offsets, queries, query_offsets)
+    pts, qs = _prepare_search(points, radius, offsets, queries, query_offsets)
     idx = torch.empty(len(qs), k, dtype=torch.int64, device=pts.device)
     d2 = torch.empty(len(qs), k, dtype=torch.float32, device=pts.device)
     with torch_stream(pts.device) as wd:
         if stages is None:
-            stages = _knn_stages(_cell_grid(pts, groups, radius, wd), qs, qgroups, radius, k, wd)
+            stages = _knn_stages(_cell_grid(pts, radius, wd), qs, radius, k, wd)
         # Cells twice the first stage radius: that stage visits at most 2 cells per axis.
-        grid = _cell_grid(pts, groups, radius / 2 ** max(stages - 2, 0), wd)
+        grid = _cell_grid(pts, radius / 2 ** max(stages - 2, 0), wd)
         # Queries in cell order, so neighbouring threads search neighbouring cells.
-        if queries is None:
-            rows = grid.order
+        if qs is pts:
+            rows, sorted_queries = grid.order, grid.points
         else:
-            _, rows = _cell_order(qs, qgroups, grid.inv_cell, grid.dim, wd)
+            _, rows = _cell_order(qs, grid.inv_cell, grid.dim, wd)
+            sorted_queries = qs[rows]
         # A warp per query where a thread per query would leave most of the GPU idle.
         lanes = collectives.WARP_LANES if wd.is_cuda and len(qs) < KNN_WARP_QUERIES else 1
         wp.launch(neighbors.knn_kernel, dim=(len(qs), lanes),
-                  inputs=[*grid.args(), kernel_arg(qs[rows], wp.vec3), kernel_arg(qgroups[rows], wp.int32),
-                          kernel_arg(rows), float(radius), stages, k, lanes],
+                  inputs=[*grid.args(), kernel_arg(sorted_queries, wp.vec4), kernel_arg(rows), float(radius),
+                          stages, k, lanes],
                   outputs=[kernel_arg(idx), kernel_arg(d2)], device=wd)
     return idx, d2
 
@@ -212,9 +210,9 @@ def knn(points, k: int, radius: float, offsets=None, queries=None, query_offsets
 def knn_stages(points, k: int, radius: float, offsets=None, queries=None, query_offsets=None) -> int:
     """The search stages :func:`knn` would pick for these arguments (one host read)."""
     _check_k(k)
-    pts, qs, groups, qgroups = _prepare_search(points, radius, offsets, queries, query_offsets)
+    pts, qs = _prepare_search(points, radius, offsets, queries, query_offsets)
     with torch_stream(pts.device) as wd:
-        return _knn_stages(_cell_grid(pts, groups, radius, wd), qs, qgroups, radius, k, wd)
+        return _knn_stages(_cell_grid(pts, radius, wd), qs, radius, k, wd)
 
 
 def radius_neighbors(points, radius: float, offsets=None, queries=None, query_offsets=None):
@@ -224,16 +222,16 @@ def radius_neighbors(points, radius: float, offsets=None, queries=None, query_of
     int64: the neighbours of query q are ``idx[row_splits[q]:row_splits[q+1]]``
     (in no particular order). Arguments as in :func:`knn`.
     """
-    pts, qs, groups, qgroups = _prepare_search(points, radius, offsets, queries, query_offsets)
+    pts, qs = _prepare_search(points, radius, offsets, queries, query_offsets)
     counts = torch.empty(len(qs), dtype=torch.int64, device=pts.device)
     with torch_stream(pts.device) as wd:
-        grid = _cell_grid(pts, groups, radius, wd)
-        _radius_search(grid, qs, qgroups, radius, wd, counts=counts)
+        grid = _cell_grid(pts, radius, wd)
+        _radius_search(grid, qs, radius, wd, counts=counts)
         row_splits = torch.zeros(len(qs) + 1, dtype=torch.int64, device=pts.device)
         torch.cumsum(counts, 0, out=row_splits[1:])
         idx = torch.empty(int(row_splits[-1]), dtype=torch.int64, device=pts.device)
         if len(idx):
-            _radius_search(grid, qs, qgroups, radius, wd, row_splits=row_splits, out_idx=idx)
+            _radius_search(grid, qs, radius, wd, row_splits=row_splits, out_idx=idx)
     return idx, row_splits
 
 
