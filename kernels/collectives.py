@@ -37,12 +37,16 @@ def warp_sum(x: wp.float64) -> wp.float64:  # noqa: F811 (float64 overload)
     ...
 
 
-_GROUP_SUM = """
-#if defined(__CUDA_ARCH__)
-    // Only the group's own lanes take part, so a partial last warp of the launch is fine as
-    // long as it holds whole groups.
+# The shuffle mask of the aligned group of ``width`` lanes holding the calling lane: only the
+# group's own lanes take part, so a partial last warp of a launch is fine as long as it holds
+# whole groups.
+_GROUP_MASK = """
     const unsigned lane = threadIdx.x & 31u;
     const unsigned mask = width >= 32 ? 0xffffffffu : ((1u << width) - 1u) << (lane & ~(unsigned)(width - 1));
+"""
+
+_GROUP_SUM = """
+#if defined(__CUDA_ARCH__)""" + _GROUP_MASK + """
     auto s = x;
     for (int offset = width >> 1; offset > 0; offset >>= 1)
         s += __shfl_xor_sync(mask, s, offset);
@@ -75,9 +79,7 @@ def group_sum(x: int, width: int) -> int:  # noqa: F811 (int overload)
 
 
 @wp.func_native("""
-#if defined(__CUDA_ARCH__)
-    const unsigned lane = threadIdx.x & 31u;
-    const unsigned mask = width >= 32 ? 0xffffffffu : ((1u << width) - 1u) << (lane & ~(unsigned)(width - 1));
+#if defined(__CUDA_ARCH__)""" + _GROUP_MASK + """
     unsigned long long m = x;
     for (int offset = width >> 1; offset > 0; offset >>= 1) {
         const unsigned long long other = __shfl_xor_sync(mask, m, offset);
