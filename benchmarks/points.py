@@ -6,6 +6,11 @@ Prints one markdown table of median time and peak memory:
 - masked aggregate, K=16, Cin=64, Cmid=4: ``warpgs.ops.masked_pointconv_aggregate``
   vs gather + einsum (forward and forward+backward).
 
+The warpgs rows run the ops as the dynamics model calls them, inside
+``warpgs.checks.trusted_values()`` (the model checks its inputs once per step);
+the "with value checks" rows add the public ops' NaN scans and index-range reads,
+each a host read that waits for the device.
+
 Peak memory (see common.py) is torch's peak allocation on CUDA (the search grid's
 buffers are torch tensors, so they count) and the rise of resident memory on CPU.
 
@@ -21,6 +26,7 @@ import torch
 from common import median_time, peak_memory
 
 import warpgs as wg
+from warpgs.checks import trusted_values
 from warpgs.kernels import reference as ref
 
 K, CIN, CMID = 16, 64, 4
@@ -67,6 +73,14 @@ def aggregate_inputs(n: int, device: str, requires_grad: bool):
     return x, w, idx, m
 
 
+def trusted(fn):
+    """``fn`` inside ``trusted_values()``: no host reads for value checks, as in the model."""
+    def run(*args):
+        with trusted_values():
+            return fn(*args)
+    return run
+
+
 def forward_backward(fn):
     def run(x, w, idx, m):
         out = fn(x, w, idx, m)
@@ -78,16 +92,20 @@ def cases(n: int, device: str):
     """(operation, implementation, setup -> args, call) for one size."""
     r = knn_radius(n)
     pts = lambda: (make_points(n, device),)
-    yield "knn k=16", "warpgs (cell grid)", pts, lambda p: wg.ops.knn(p, K, r)
+    yield "knn k=16", "warpgs (cell grid)", pts, trusted(lambda p: wg.ops.knn(p, K, r))
+    yield "knn k=16", "warpgs, with value checks", pts, lambda p: wg.ops.knn(p, K, r)
     if device == "cpu":
         yield "knn k=16", "KD-tree (scipy cKDTree)", pts, lambda p: kdtree(p, K, r)
     if device != "cpu" or n <= 100_000:
         yield "knn k=16", "torch.cdist + topk", pts, lambda p: cdist_topk(p, K, r)
     fwd = lambda: aggregate_inputs(n, device, False)
     both = lambda: aggregate_inputs(n, device, True)
-    yield "aggregate fwd", "warpgs (fused Warp kernel)", fwd, wg.ops.masked_pointconv_aggregate
+    fused = wg.ops.masked_pointconv_aggregate
+    yield "aggregate fwd", "warpgs (fused Warp kernel)", fwd, trusted(fused)
+    yield "aggregate fwd", "warpgs, with value checks", fwd, fused
     yield "aggregate fwd", "gather + einsum", fwd, ref.masked_pointconv_aggregate
-    yield "aggregate fwd+bwd", "warpgs (fused Warp kernel)", both, forward_backward(wg.ops.masked_pointconv_aggregate)
+    yield "aggregate fwd+bwd", "warpgs (fused Warp kernel)", both, trusted(forward_backward(fused))
+    yield "aggregate fwd+bwd", "warpgs, with value checks", both, forward_backward(fused)
     yield "aggregate fwd+bwd", "gather + einsum", both, forward_backward(ref.masked_pointconv_aggregate)
 
 
