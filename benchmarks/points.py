@@ -23,7 +23,7 @@ import argparse
 
 import numpy as np
 import torch
-from common import median_time, peak_memory
+from common import kernel_table, median_time, peak_memory
 
 import warpgs as wg
 from warpgs.checks import trusted_values
@@ -117,6 +117,8 @@ def main() -> None:
     parser.add_argument("--ops", nargs="+", choices=["knn", "aggregate"], default=["knn", "aggregate"])
     parser.add_argument("--skip-cdist-above", type=int, default=None, metavar="N",
                         help="leave out the torch.cdist baseline for sizes above N (it takes ~90 s at 1M)")
+    parser.add_argument("--profile", type=int, nargs="+", default=[], metavar="N",
+                        help="also print where the device time of knn and aggregate fwd+bwd of N points goes")
     args = parser.parse_args()
     name = torch.cuda.get_device_name() if args.device.startswith("cuda") else "CPU (Warp runs one thread)"
     print(f"# point kernels on {args.device}: {name}\n")
@@ -135,6 +137,12 @@ def main() -> None:
             del inputs
             base.setdefault(op, t)
             print(f"| {op} | {n:,} | {impl} | {t * 1e3:.2f} | {mem:.1f} | {t / base[op]:.2f}x |", flush=True)
+    for n in args.profile:
+        for op, impl, setup, call in cases(n, args.device):
+            if impl.startswith("warpgs (") and op != "aggregate fwd":
+                inputs = setup()
+                print(f"\n# {op}, {n:,} points, as the model calls it\n")
+                print(kernel_table(lambda: call(*inputs), args.device), flush=True)
 
 
 if __name__ == "__main__":

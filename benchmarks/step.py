@@ -2,7 +2,9 @@
 
 The scene is a collapsing tower of 10 cubes (8 cm) whose surfaces carry the
 Gaussians, so every level of the U-Net has contacts. Prints median time and
-peak memory (see common.py) per size.
+peak memory (see common.py) per size, on CUDA also with the step captured in a
+CUDA graph (``wg.step(..., graph=True)``: the first call plans and captures, the
+timed calls replay; its memory column is the replay's, the graph's own pool aside).
 
     python benchmarks/step.py --device cuda --sizes 10000 100000 1000000
 """
@@ -12,9 +14,12 @@ from __future__ import annotations
 import argparse
 
 import torch
+import warp as wp
 from common import kernel_table, median_time, peak_memory
 
 import warpgs as wg
+from warpgs.checks import trusted_values
+from warpgs.model.hierarchy import PAIRS, build_hierarchy
 
 
 def tower(n: int, device: str, seed: int = 0):
@@ -33,6 +38,27 @@ def tower(n: int, device: str, seed: int = 0):
     return wg.State.from_torch(positions.to(device), quats.to(device), ids.to(device))
 
 
+def knn_pair_table(model, state, device: str, repeats: int) -> str:
+    """Median time of each level pair's search, with the stages the step plans for it."""
+    x = wp.to_torch(state.positions)
+    plan = model.plan(x, torch.zeros(x.shape[1], 4, device=x.device), wp.to_torch(state.object_ids))
+    ids = torch.eye(plan.num_objects, device=x.device)[wp.to_torch(state.object_ids)]
+    cfg = model.config
+    with trusted_values(), torch.no_grad():
+        levels = build_hierarchy(x[2], ids, plan.offsets, cfg, dict(plan.knn_stages)).levels
+        rows = ["| pair | queries | points | radius [m] | stages | time [ms] |", "|---|---|---|---|---|---|"]
+        for q, s in PAIRS:
+            radius = max(cfg.radii[q], cfg.radii[s])
+            src, qry = levels[s], levels[q]
+            stages = plan.knn_stages[(q, s)]
+            search = lambda: wg.ops.knn(src.positions, cfg.k, radius, offsets=src.offsets,  # noqa: E731
+                                        queries=qry.positions, query_offsets=qry.offsets, stages=stages)
+            t = median_time(search, device, repeats)
+            rows.append(f"| {q} <- {s} | {len(qry.positions):,} | {len(src.positions):,} | {radius} | {stages} "
+                        f"| {t * 1e3:.3f} |")
+    return "\n".join(rows)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
@@ -40,20 +66,33 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--profile", type=int, nargs="+", default=[], metavar="N",
                         help="also print where the device time of one step of N Gaussians goes")
+    parser.add_argument("--knn-pairs", type=int, nargs="+", default=[], metavar="N",
+                        help="also time the step's knn search of each level pair at N Gaussians")
     args = parser.parse_args()
     torch.manual_seed(0)
     model = wg.DynamicsModel().eval().to(args.device)
     name = torch.cuda.get_device_name() if args.device.startswith("cuda") else "CPU (Warp runs one thread)"
     print(f"# warpgs.step on {args.device}: {name}, default ModelConfig (k=16, pose fitting)\n")
-    print("| N Gaussians | time per step [ms] | peak memory [MiB] | Gaussians per second |")
-    print("|---|---|---|---|")
+    graphs = args.device.startswith("cuda")
+    print("| N Gaussians | time per step [ms] | peak memory [MiB] | Gaussians per second "
+          "| captured: time per step [ms] | captured: Gaussians per second |")
+    print("|---|---|---|---|---|---|")
     for n in args.sizes:
         state = tower(n, args.device)
         out = state.zeros_like()
         run = lambda: wg.step(model, state, out)  # noqa: E731
         t = median_time(run, args.device, args.repeats)
         mem = peak_memory(run, args.device)
-        print(f"| {n:,} | {t * 1e3:.2f} | {mem:.1f} | {n / t:,.0f} |", flush=True)
+        captured = "n/a (CPU) | n/a"
+        if graphs:
+            replay = lambda: wg.step(model, state, out, graph=True)  # noqa: E731
+            tg = median_time(replay, args.device, args.repeats)
+            captured = f"{tg * 1e3:.2f} | {n / tg:,.0f}"
+        print(f"| {n:,} | {t * 1e3:.2f} | {mem:.1f} | {n / t:,.0f} | {captured} |", flush=True)
+    for n in args.knn_pairs:
+        print(f"\n# the step's knn searches at {n:,} Gaussians (query level <- source level; 0 dense, 1 = 2 cm, "
+              f"2 = 5 cm)\n")
+        print(knn_pair_table(model, tower(n, args.device), args.device, args.repeats), flush=True)
     for n in args.profile:
         state = tower(n, args.device)
         out = state.zeros_like()

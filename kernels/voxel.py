@@ -10,11 +10,13 @@ from typing import Any
 
 import warp as wp
 
-__all__ = ["CELL_BITS", "voxel_keys_kernel", "scatter_add_kernel", "gather_rows_kernel"]
+__all__ = ["CELL_BITS", "EXCLUDED_KEY", "voxel_keys_kernel", "scatter_add_kernel", "gather_rows_kernel"]
 
 CELL_BITS = 16  # bits per cell coordinate in a key; the group id takes the top 15 bits
+EXCLUDED_KEY = (1 << 63) - 1  # key of a point in group -1 (pooled nowhere): above every real key
 _CELL_SHIFT = wp.constant(wp.int64(CELL_BITS))
 _CELL_HALF = wp.constant(wp.int64(1 << (CELL_BITS - 1)))
+_EXCLUDED = wp.constant(wp.int64(EXCLUDED_KEY))
 
 
 @wp.kernel(enable_backward=False)
@@ -26,10 +28,14 @@ def voxel_keys_kernel(
 ):
     """key = group << 48 | (ix + 2^15) << 32 | (iy + 2^15) << 16 | (iz + 2^15), i* = floor(p / cell_size).
 
-    The caller checks that every cell coordinate lies in [-2^15, 2^15) and every group in [0, 2^15).
+    The caller checks that every cell coordinate lies in [-2^15, 2^15) and every group in
+    [-1, 2^15); group -1 gets ``EXCLUDED_KEY``, so such points sort after all others.
     """
     i = wp.tid()
     key = groups[i]
+    if key < wp.int64(0):
+        keys[i] = _EXCLUDED
+        return
     for a in range(3):
         cell = wp.int64(wp.floor(wp.float64(points[i, a]) / wp.float64(cell_size)))
         key = (key << _CELL_SHIFT) | (cell + _CELL_HALF)

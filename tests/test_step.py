@@ -57,3 +57,77 @@ def test_bad_states(model):
         wg.step(torch.nn.Linear(2, 2), state, state)
     with pytest.raises(TypeError, match="state_in: expected warpgs.State"):
         wg.step(model, positions, state)
+
+
+def test_graph_needs_cuda_and_no_tape(model):
+    positions, quats, ids = touching_objects(10)
+    state = wg.State.from_torch(positions, quats, ids)
+    with pytest.raises(ValueError, match="graph: CUDA graphs need a model on a CUDA device"):
+        wg.step(model, state, state.zeros_like(), graph=True)
+    with pytest.raises(TypeError, match="graph: expected a bool"):
+        wg.step(model, state, state.zeros_like(), graph="yes")
+
+
+def _cuda_model():
+    torch.manual_seed(0)
+    return wg.DynamicsModel().eval().to("cuda")
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+def test_captured_steps_replay_the_eager_steps():
+    model = _cuda_model()
+    positions, quats, ids = [t.to("cuda") for t in touching_objects(200)]
+    eager_a = wg.State.from_torch(positions, quats, ids)
+    eager_b = eager_a.zeros_like()
+    graph_a = wg.State.from_torch(positions, quats, ids)
+    graph_b = graph_a.zeros_like()
+    for _ in range(6):  # two graphs (a -> b, b -> a), each replayed
+        wg.step(model, eager_a, eager_b)
+        wg.step(model, graph_a, graph_b, graph=True)
+        eager_a, eager_b, graph_a, graph_b = eager_b, eager_a, graph_b, graph_a
+        assert torch.allclose(wp.to_torch(graph_a.positions), wp.to_torch(eager_a.positions), atol=1e-5)
+        assert torch.allclose(wp.to_torch(graph_a.rotations), wp.to_torch(eager_a.rotations), atol=1e-5)
+    assert len(wg.step.__globals__["_CAPTURED"][model]) == 2
+    # In place, and a parameter changed in place: the replay reads it.
+    in_place, eager = wg.State.from_torch(positions, quats, ids), wg.State.from_torch(positions, quats, ids)
+    for _ in range(3):
+        wg.step(model, in_place, in_place, graph=True)
+        wg.step(model, eager, eager)
+    with torch.no_grad():
+        model.net.head[2].bias.add_(0.01)
+    wg.step(model, in_place, in_place, graph=True)
+    wg.step(model, eager, eager)
+    assert torch.allclose(wp.to_torch(in_place.positions), wp.to_torch(eager.positions), atol=1e-5)
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+def test_captured_step_reports_its_flags(monkeypatch):
+    import warpgs.step as step_module
+
+    monkeypatch.setattr(step_module, "GRAPH_CHECK_STEPS", 2)
+    model = _cuda_model()
+    positions, quats, ids = [t.to("cuda") for t in touching_objects(100)]
+    state = wg.State.from_torch(positions, quats, ids)
+    out = state.zeros_like()
+    wg.step(model, state, out, graph=True)  # captures
+    wg.step(model, state, out, graph=True)
+    wp.to_torch(state.object_ids)[:10] = 9  # outside the planned 3 objects
+    wg.step(model, state, out, graph=True)
+    with pytest.raises(ValueError, match=r"object ids outside \[0, 3\)"):
+        wg.step(model, state, out, graph=True)
+    # Spread the points apart: the coarse levels overflow, which warns and captures again.
+    wp.to_torch(state.object_ids).copy_(ids)
+    small = wg.State.from_torch(positions, quats, ids)
+    small_out = small.zeros_like()
+    wg.step(model, small, small_out, graph=True)  # planned on three 5 cm cubes
+    wp.to_torch(small.positions).mul_(40.0)  # 2 m cubes: every point its own voxel
+    wg.step(model, small, small_out, graph=True)
+    wg.step(model, small, small_out, graph=True)
+    with pytest.warns(UserWarning, match="overflowed its capacity"):
+        wg.step(model, small, small_out, graph=True)
+    assert bool(torch.isfinite(wp.to_torch(small_out.positions)).all())
+    eager_out = small.zeros_like()
+    wg.step(model, small, eager_out)
+    assert torch.allclose(wp.to_torch(small_out.positions), wp.to_torch(eager_out.positions), atol=1e-5)

@@ -236,47 +236,67 @@ def radius_neighbors(points, radius: float, offsets=None, queries=None, query_of
 
 
 # -- voxel pooling ------------------------------------------------------------------------
-def voxel_clusters(points, cell_size: float, groups=None):
+def voxel_clusters(points, cell_size: float, groups=None, capacity: int | None = None):
     """Assign every point to its occupied voxel cell, one cluster per (group, cell).
 
     Args:
         points: (N, 3) float [m].
         cell_size: voxel edge [m], > 0 (the U-Net uses 0.02 and 0.05).
         groups: optional (N,) int64 in [0, 2^15), e.g. ``scene * M + object`` so
-            cells never mix scenes or objects.
+            cells never mix scenes or objects. With ``capacity``, group -1 marks a point
+            that joins no cluster.
+        capacity: None, or the number of clusters to keep (>= 1): then nothing is read back
+            to the host (the shapes do not depend on the data, so the call can be captured
+            in a CUDA graph), and the clusters past ``capacity`` and the group -1 points all
+            go to cluster ``capacity``, a row the caller drops.
 
     Returns:
         cluster: (N,) int64 cluster of every point, clusters ordered by (group, cell).
-        num_clusters: int.
+        num_clusters: int; with ``capacity`` a 0-d int64 tensor on the points' device, the
+            number of (group, cell) clusters, which exceeds ``capacity`` where some were dropped.
     """
     points = check_tensor("points", points, (None, 3), dtypes=_FLOATS)
     if not (isinstance(cell_size, (int, float)) and math.isfinite(cell_size) and cell_size > 0):
         raise ValueError(f"cell_size: expected a finite number > 0, got {cell_size!r}")
+    if capacity is not None and (isinstance(capacity, bool) or not isinstance(capacity, int) or capacity < 1):
+        raise ValueError(f"capacity: expected None or an int >= 1, got {capacity!r}")
     n = len(points)
     if groups is None:
         groups = torch.zeros(n, dtype=torch.int64, device=points.device)
     groups = check_tensor("groups", groups, (n,), dtypes=(torch.int64,), device=points.device)
     if n == 0:
-        return torch.zeros(0, dtype=torch.int64, device=points.device), 0
+        cluster = torch.zeros(0, dtype=torch.int64, device=points.device)
+        return cluster, (0 if capacity is None else torch.zeros((), dtype=torch.int64, device=points.device))
     half = 1 << (voxel.CELL_BITS - 1)
     span = checked_range(groups)
-    if span and (span[0] < 0 or span[1] >= half):
-        raise ValueError(f"groups: expected values in [0, {half}), got {span[0]}..{span[1]}")
+    lowest = 0 if capacity is None else -1
+    if span and (span[0] < lowest or span[1] >= half):
+        raise ValueError(f"groups: expected values in [{lowest}, {half}), got {span[0]}..{span[1]}")
     keys = torch.empty(n, dtype=torch.int64, device=points.device)
     pts = points.detach().contiguous()
-    bounds = torch.stack(torch.aminmax(pts))
+    bounds = None if capacity is not None else torch.stack(torch.aminmax(pts))
     with torch_stream(points.device) as wd:
         wp.launch(typed_kernel(voxel.voxel_keys_kernel, pts.dtype), dim=n,
                   inputs=[kernel_arg(pts), kernel_arg(groups.contiguous()), float(cell_size)],
                   outputs=[kernel_arg(keys)], device=wd)
-    uniq, cluster = torch.unique(keys, return_inverse=True)
-    # Read after the unique, which waits for the device anyway: out-of-range keys are refused
-    # here, before anyone sees the clusters.
-    lo, hi = (math.floor(v / cell_size) for v in bounds.tolist())
+    # Clusters from one sort: a new cluster starts wherever the sorted key changes.
+    sorted_keys, order = torch.sort(keys)
+    starts = torch.ones(n, dtype=torch.int64, device=points.device)
+    starts[1:] = sorted_keys[1:] != sorted_keys[:-1]
+    rank = starts.cumsum(0) - 1
+    cluster = torch.empty_like(rank).scatter_(0, order, rank)
+    if capacity is not None:
+        excluded = groups < 0
+        num_clusters = rank[-1] + 1 - (sorted_keys[-1] == voxel.EXCLUDED_KEY).long()
+        return torch.where(excluded, capacity, cluster.clamp_max(capacity)), num_clusters
+    # One host read, which waits for the device anyway: out-of-range keys are refused here,
+    # before anyone sees the clusters.
+    low, high, last = torch.cat([bounds.double(), rank[-1:].double()]).tolist()
+    lo, hi = math.floor(low / cell_size), math.floor(high / cell_size)
     if lo < -half or hi >= half:
         raise ValueError(f"points: span cells {lo}..{hi} at cell_size {cell_size}, more than the {2 * half} "
                          f"cells per axis a voxel key holds")
-    return cluster, len(uniq)
+    return cluster, int(last) + 1
 
 
 def _scatter_add(values: torch.Tensor, segment: torch.Tensor, num_segments: int) -> torch.Tensor:

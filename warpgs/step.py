@@ -5,10 +5,16 @@ and writes only ``state_out``; the caller swaps the two. One step advances one
 video frame (1/30 s): a host simulation with a smaller dt calls it once per
 frame interval. Arrays are shared with torch without copies (only the
 quaternion order changes at the boundary), and nothing is copied to the host.
+
+On CUDA, ``step(..., graph=True)`` captures the step in a CUDA graph on its first
+call for a pair of states and replays it afterwards: one launch instead of ~570,
+which is most of a step's time below ~100k Gaussians. See :func:`step`.
 """
 
 from __future__ import annotations
 
+import warnings
+import weakref
 from dataclasses import dataclass
 
 import torch
@@ -18,8 +24,11 @@ from .arrays import tape_call
 from .bridge import active_tape, torch_on_warp_stream, warp_device, wxyz_to_xyzw, xyzw_to_wxyz
 from .gaussians import Gaussians
 from .model import DynamicsModel
+from .model.dynamics import StepPlan
 
-__all__ = ["State", "step"]
+__all__ = ["State", "step", "GRAPH_CHECK_STEPS"]
+
+GRAPH_CHECK_STEPS = 64  # replays of a captured step between two reads of its plan's flags
 
 
 @dataclass
@@ -104,7 +113,90 @@ def _step_on_tape(model: DynamicsModel, state_in: State, state_out: State) -> St
     return state_out
 
 
-def step(model: DynamicsModel, state_in: State, state_out: State) -> State:
+@dataclass
+class _CapturedStep:
+    graph: torch.cuda.CUDAGraph
+    plan: StepPlan
+    replays: int = 0
+
+
+# Captured steps of each model, keyed by the arrays and parameters they read and write; the
+# graphs of one model share a memory pool (they never run at the same time).
+_CAPTURED: "weakref.WeakKeyDictionary[DynamicsModel, dict]" = weakref.WeakKeyDictionary()
+_POOLS: "weakref.WeakKeyDictionary[DynamicsModel, tuple]" = weakref.WeakKeyDictionary()
+
+
+def _advance(model: DynamicsModel, state_in: State, state_out: State, plan: StepPlan | None = None) -> None:
+    """The step on torch views of the states (no grad, on the current torch stream)."""
+    x = wp.to_torch(state_in.positions)
+    q = xyzw_to_wxyz(wp.to_torch(state_in.rotations))
+    ids = wp.to_torch(state_in.object_ids)
+    offsets = None if state_in.offsets is None else wp.to_torch(state_in.offsets)
+    next_x, next_q = model(x, q, ids, offsets, plan=plan)
+    out = wp.to_torch(state_out.positions)
+    out[0].copy_(x[1])  # safe in place: each row is read before it is overwritten
+    out[1].copy_(x[2])
+    out[2].copy_(next_x)
+    wp.to_torch(state_out.rotations).copy_(wxyz_to_xyzw(next_q))
+    if state_out.object_ids.ptr != state_in.object_ids.ptr:
+        wp.to_torch(state_out.object_ids).copy_(ids)
+
+
+def _graph_key(model: DynamicsModel, state_in: State, state_out: State) -> tuple:
+    arrays = [state_in.positions, state_in.rotations, state_in.object_ids, state_in.offsets,
+              state_out.positions, state_out.rotations, state_out.object_ids]
+    return (tuple(None if a is None else (a.ptr, a.shape) for a in arrays),
+            tuple(t.data_ptr() for t in [*model.parameters(), *model.buffers()]))
+
+
+def _check_flags(entry: _CapturedStep) -> bool:
+    """Read the plan's flags (one host read); False where the capture must be made afresh."""
+    flags = int(entry.plan.flags)
+    entry.plan.flags.zero_()
+    problems = entry.plan.problems(flags)
+    if flags & ~StepPlan.FLAG_OVERFLOW:
+        raise ValueError(f"state_in: within the last {GRAPH_CHECK_STEPS} captured steps: {'; '.join(problems)}")
+    if flags:
+        warnings.warn(f"warpgs.step: {problems[0]} within the last {GRAPH_CHECK_STEPS} captured steps (their "
+                      f"coarse levels dropped the extra clusters); capturing again with room for more", stacklevel=3)
+        return False
+    return True
+
+
+def _captured_step(model: DynamicsModel, state_in: State, state_out: State, device) -> None:
+    graphs = _CAPTURED.setdefault(model, {})
+    key = _graph_key(model, state_in, state_out)
+    entry = graphs.get(key)
+    if entry is not None and entry.replays % GRAPH_CHECK_STEPS == 0 and entry.replays and not _check_flags(entry):
+        del graphs[key]
+        entry = None
+    if entry is not None:
+        entry.graph.replay()
+        entry.replays += 1
+        return
+    # First call for these arrays: plan (checking the inputs), run the planned step once
+    # eagerly (it loads every kernel, which a capture cannot; its result is this call's),
+    # then capture it on a side stream for the calls to come.
+    x = wp.to_torch(state_in.positions)
+    plan = model.plan(x, xyzw_to_wxyz(wp.to_torch(state_in.rotations)), wp.to_torch(state_in.object_ids),
+                      None if state_in.offsets is None else wp.to_torch(state_in.offsets))
+    current = torch.cuda.current_stream(x.device)
+    side = torch.cuda.Stream(device=x.device)
+    side.wait_stream(current)
+    graph = torch.cuda.CUDAGraph()
+    if model not in _POOLS:
+        _POOLS[model] = torch.cuda.graph_pool_handle()
+    # Warp's current stream is the capture stream throughout, so no launch inside waits on a
+    # stream outside the capture.
+    with torch.cuda.stream(side), wp.ScopedStream(wp.stream_from_torch(side)):
+        _advance(model, state_in, state_out, plan)
+        with torch.cuda.graph(graph, pool=_POOLS[model], stream=side):
+            _advance(model, state_in, state_out, plan)
+    current.wait_stream(side)
+    graphs[key] = _CapturedStep(graph, plan)
+
+
+def step(model: DynamicsModel, state_in: State, state_out: State, graph: bool = False) -> State:
     """Advance ``state_in`` by one frame into ``state_out`` (which may be ``state_in``); returns ``state_out``.
 
     Runs on the model's device, ordered on Warp's current stream of that device. Without an
@@ -113,9 +205,23 @@ def step(model: DynamicsModel, state_in: State, state_out: State) -> State:
     with ``requires_grad=True``) and of the model's torch parameters hold the gradient. On a
     tape give every step its own ``state_out`` (with ``requires_grad=True``), as differentiable
     Warp simulations do: reusing a state would overwrite what the backward pass reads.
+
+    ``graph=True`` (CUDA, no tape) captures the step in a CUDA graph the first time it sees
+    these two states (and these parameter tensors) and replays the graph afterwards; a
+    simulation that swaps two states keeps two graphs. The capture fixes what the eager step
+    reads back each time (:meth:`DynamicsModel.plan`): the object count, the knn stages, and
+    room for twice the coarse voxel clusters of the first state. Replays check nothing on the
+    host: every ``GRAPH_CHECK_STEPS`` replays one read of the plan's flags raises a
+    ``ValueError`` for ids outside the planned range, NaNs or far-away positions seen since
+    the last read, and where a coarse level overflowed (its extra clusters were dropped
+    meanwhile), warns and captures again with room for the new counts. Change a parameter in
+    place (an optimiser step, ``load_state_dict``) and replays use it; new parameter tensors
+    (``.to()``) capture again.
     """
     if not isinstance(model, DynamicsModel):
         raise TypeError(f"model: expected warpgs.DynamicsModel, got {type(model).__name__}")
+    if not isinstance(graph, bool):
+        raise TypeError(f"graph: expected a bool, got {type(graph).__name__}")
     param = next(model.parameters())
     device = warp_device(param.device)
     _check_state("state_in", state_in, device)
@@ -123,18 +229,14 @@ def step(model: DynamicsModel, state_in: State, state_out: State) -> State:
     if state_out.num_gaussians != state_in.num_gaussians:
         raise ValueError(f"state_out: holds {state_out.num_gaussians} Gaussians, state_in {state_in.num_gaussians}")
     if active_tape() is not None:
+        if graph:
+            raise ValueError("graph: a captured step records nothing on the active wp.Tape; pass graph=False")
         return _step_on_tape(model, state_in, state_out)
+    if graph and not device.is_cuda:
+        raise ValueError(f"graph: CUDA graphs need a model on a CUDA device, this one is on {device}")
     with torch.no_grad(), torch_on_warp_stream(device):
-        x = wp.to_torch(state_in.positions)
-        q = xyzw_to_wxyz(wp.to_torch(state_in.rotations))
-        ids = wp.to_torch(state_in.object_ids)
-        offsets = None if state_in.offsets is None else wp.to_torch(state_in.offsets)
-        next_x, next_q = model(x, q, ids, offsets)
-        out = wp.to_torch(state_out.positions)
-        out[0].copy_(x[1])  # safe in place: each row is read before it is overwritten
-        out[1].copy_(x[2])
-        out[2].copy_(next_x)
-        wp.to_torch(state_out.rotations).copy_(wxyz_to_xyzw(next_q))
-        if state_out.object_ids.ptr != state_in.object_ids.ptr:
-            wp.to_torch(state_out.object_ids).copy_(ids)
+        if graph:
+            _captured_step(model, state_in, state_out, device)
+        else:
+            _advance(model, state_in, state_out)
     return state_out

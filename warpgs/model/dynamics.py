@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 import os
+from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
@@ -22,12 +23,13 @@ from .. import ops
 from ..atomic import atomic_write
 from ..checks import check_offsets, check_tensor, checked_range, trusted_values, value_range
 from ..gaussians import scene_index
+from ..kernels.voxel import CELL_BITS
 from .config import ModelConfig
-from .hierarchy import build_hierarchy
+from .hierarchy import PAIRS, build_hierarchy
 from .rotations import matrix_to_quat, quat_multiply, rotation_6d_to_matrix
 from .unet import UNet
 
-__all__ = ["DynamicsModel", "rollout", "membership", "PRETRAINED"]
+__all__ = ["DynamicsModel", "StepPlan", "rollout", "membership", "PRETRAINED"]
 
 PRETRAINED = "default_quick.pt"  # assets/checkpoints: trained by `python -m warpgs.train` (quick preset)
 
@@ -55,6 +57,42 @@ def membership(object_ids: torch.Tensor, num_gaussians: int, object_centric: boo
 
 
 KNN_REPLAN_STEPS = 64  # steps a knn search plan is reused before it is made afresh
+PLAN_HEADROOM = 2.0  # a planned coarse level holds this many times the clusters it had when planned
+PLAN_MIN_SPARE = 64  # ... and at least this many more
+
+
+@dataclass
+class StepPlan:
+    """What a step with fixed shapes needs (see :meth:`DynamicsModel.plan`): with it,
+    :meth:`DynamicsModel.forward` reads nothing back to the host, so it can be captured in a
+    CUDA graph. Inputs that would be refused with an error are instead recorded in ``flags``.
+
+    num_objects: width M of the ID vectors (hard ids are taken modulo nothing: ids >= M flag).
+    capacities: rows of the 2 cm and 5 cm levels; clusters past them are dropped (and flagged).
+    knn_stages: the search stages of every level pair.
+    offsets: (B+1,) scene boundaries for inputs given without offsets.
+    flags: () int32 on the device, an OR of the ``FLAG_*`` bits over the steps run with the
+        plan since it was last zeroed.
+    """
+
+    FLAG_OVERFLOW = 1  # a coarse level had more clusters than its capacity
+    FLAG_BAD_IDS = 2  # a hard id outside [0, M), or a negative / non-finite soft id
+    FLAG_NON_FINITE = 4  # NaN or Inf in positions or rotations
+    FLAG_OUT_OF_GRID = 8  # a position beyond the cells a voxel key holds
+
+    num_objects: int
+    capacities: tuple[int, ...]
+    knn_stages: dict
+    offsets: torch.Tensor
+    flags: torch.Tensor
+
+    def problems(self, flags: int) -> list[str]:
+        """What the bits of ``flags`` (an int read from ``self.flags``) say, in words."""
+        words = {self.FLAG_OVERFLOW: f"a voxel level overflowed its capacity {self.capacities}",
+                 self.FLAG_BAD_IDS: f"object ids outside [0, {self.num_objects}) (hard) or negative / non-finite (soft)",
+                 self.FLAG_NON_FINITE: "NaN or Inf in positions or rotations",
+                 self.FLAG_OUT_OF_GRID: "positions beyond the voxel grid's reach"}
+        return [text for bit, text in words.items() if flags & bit]
 
 
 class DynamicsModel(nn.Module):
@@ -76,13 +114,16 @@ class DynamicsModel(nn.Module):
         # Rotation from a per-Gaussian 6D head wherever it is not given by pose fitting.
         self.rotation_head = not self.config.pose_fitting
         self.net = UNet(self.config, 3 + (6 if self.rotation_head else 0))
+        # The 6D rotation head predicts an offset from the identity; a buffer, so a step makes no
+        # host-to-device copy (not saved: checkpoints are unchanged).
+        self.register_buffer("_identity_6d", torch.tensor([1.0, 0, 0, 0, 1.0, 0]), persistent=False)
         # knn search stages per level pair, reused for KNN_REPLAN_STEPS steps: each plan costs a
         # host read, and any plan gives the same neighbours (only speed depends on it).
         self._knn_stages: dict = {}
         self._knn_plan_steps = 0
 
     def forward(self, positions: torch.Tensor, quats: torch.Tensor, object_ids: torch.Tensor,
-                offsets: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+                offsets: torch.Tensor | None = None, plan: StepPlan | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """One step.
 
         Args:
@@ -91,11 +132,20 @@ class DynamicsModel(nn.Module):
             quats: (N, 4) rotations w, x, y, z at t, of the positions' dtype.
             object_ids: (N,) int64 object index, or (N, M) soft membership.
             offsets: (B+1,) int64 packed-scene boundaries (None: one scene).
+            plan: a :class:`StepPlan` from :meth:`plan` for inputs like these: the step then
+                has fixed shapes and reads nothing back to the host (shapes, dtypes and
+                devices are still checked; bad values set ``plan.flags`` instead of raising).
 
         Returns:
             positions (N, 3) and unit quaternions (N, 4) at t+1.
         """
-        cfg = self.config
+        if plan is not None:
+            return self._planned_forward(positions, quats, object_ids, offsets, plan)
+        positions, quats, ids, offsets = self._checked_inputs(positions, quats, object_ids, offsets)
+        with trusted_values():  # inputs checked above; the internal ops skip their host-side value checks
+            return self._step(positions, quats, object_ids, ids, offsets)
+
+    def _checked_inputs(self, positions, quats, object_ids, offsets):
         positions = check_tensor("positions", positions, (3, None, 3), dtypes=(torch.float32, torch.float64))
         n = positions.shape[1]
         if n == 0:
@@ -103,31 +153,98 @@ class DynamicsModel(nn.Module):
         quats = check_tensor("quats", quats, (n, 4), dtypes=(positions.dtype,), device=positions.device)
         offsets = (torch.tensor([0, n], device=positions.device) if offsets is None
                    else check_offsets("offsets", offsets, n, positions.device))
-        ids = membership(object_ids, n, cfg.object_centric).to(positions.dtype)
+        ids = membership(object_ids, n, self.config.object_centric).to(positions.dtype)
         if ids.shape[0] != n:
             raise ValueError(f"object_ids: expected {n} rows, got {ids.shape[0]}")
-        with trusted_values():  # inputs checked above; the internal ops skip their host-side value checks
-            return self._step(positions, quats, object_ids, ids, offsets)
+        return positions, quats, ids, offsets
 
-    def _step(self, positions, quats, object_ids, ids, offsets):
+    def plan(self, positions: torch.Tensor, quats: torch.Tensor, object_ids: torch.Tensor,
+             offsets: torch.Tensor | None = None) -> StepPlan:
+        """A :class:`StepPlan` for steps from inputs like these (checked here, with host reads).
+
+        Each coarse level gets room for ``PLAN_HEADROOM`` times the clusters it has now (at
+        least ``PLAN_MIN_SPARE`` more, at most the finer level's rows); the object count M,
+        the scene count and the knn stages are fixed from these inputs.
+        """
+        if self.config.architecture != "warpgs":
+            raise ValueError(f"plan: fixed-shape steps need architecture 'warpgs', not {self.config.architecture!r}")
+        positions, quats, ids, offsets = self._checked_inputs(positions, quats, object_ids, offsets)
+        stages: dict = {}
+        with trusted_values(), torch.no_grad():
+            hierarchy = build_hierarchy(positions[2], ids, offsets, self.config, stages)
+        capacities, rows = [], positions.shape[1]
+        for count in hierarchy.counts:
+            rows = min(rows, max(math.ceil(PLAN_HEADROOM * count), count + PLAN_MIN_SPARE))
+            capacities.append(rows)
+        flags = torch.zeros((), dtype=torch.int32, device=positions.device)
+        return StepPlan(ids.shape[1], tuple(capacities), {pair: stages[pair] for pair in PAIRS}, offsets, flags)
+
+    def _planned_forward(self, positions, quats, object_ids, offsets, plan: StepPlan):
+        if self.config.architecture != "warpgs":
+            raise ValueError(f"plan: fixed-shape steps need architecture 'warpgs', not {self.config.architecture!r}")
+        with trusted_values():  # shapes, dtypes and devices only: values are flagged on the device
+            positions = check_tensor("positions", positions, (3, None, 3), dtypes=(torch.float32, torch.float64))
+            n = positions.shape[1]
+            quats = check_tensor("quats", quats, (n, 4), dtypes=(positions.dtype,), device=positions.device)
+            offsets = plan.offsets if offsets is None else check_offsets("offsets", offsets, n, positions.device)
+            if offsets.shape != plan.offsets.shape or n == 0:
+                raise ValueError(f"plan: made for {len(plan.offsets) - 1} scenes, got {len(offsets) - 1} scenes of "
+                                 f"{n} Gaussians")
+            m = plan.num_objects
+            bad_ids = self._planned_ids_check(object_ids, n, m)
+            if not self.config.object_centric:
+                ids = torch.ones(n, 1, dtype=positions.dtype, device=positions.device)
+            elif object_ids.ndim == 1:
+                ids = torch.zeros(n, m, dtype=positions.dtype, device=positions.device).scatter_(
+                    1, object_ids.clamp(0, m - 1)[:, None], 1.0)
+            else:
+                ids = object_ids.to(positions.dtype)
+            reach = (1 << (CELL_BITS - 1)) * min(self.config.voxel_sizes)
+            plan.flags.bitwise_or_(bad_ids * StepPlan.FLAG_BAD_IDS
+                                   + (~(torch.isfinite(positions).all() & torch.isfinite(quats).all())).int()
+                                   * StepPlan.FLAG_NON_FINITE
+                                   + (positions[2].abs().amax() >= reach).int() * StepPlan.FLAG_OUT_OF_GRID)
+            return self._step(positions, quats, object_ids, ids, offsets, plan)
+
+    def _planned_ids_check(self, object_ids: torch.Tensor, n: int, m: int) -> torch.Tensor:
+        """() int32: 1 where the ids do not fit the plan's M (checked on the device)."""
+        if not isinstance(object_ids, torch.Tensor):
+            raise TypeError(f"object_ids: expected a torch.Tensor, got {type(object_ids).__name__}")
+        if not self.config.object_centric:
+            return torch.zeros((), dtype=torch.int32, device=object_ids.device)
+        if object_ids.ndim == 1:
+            if object_ids.dtype != torch.int64 or len(object_ids) != n:
+                raise ValueError(f"object_ids: expected ({n},) int64 hard ids, got {object_ids.dtype} "
+                                 f"{tuple(object_ids.shape)}")
+            return ((object_ids < 0) | (object_ids >= m)).any().int()
+        if tuple(object_ids.shape) != (n, m) or not object_ids.is_floating_point():
+            raise ValueError(f"object_ids: the plan expects ({n}, {m}) float soft ids, got {object_ids.dtype} "
+                             f"{tuple(object_ids.shape)}")
+        return (~(torch.isfinite(object_ids).all() & (object_ids >= 0).all())).int()
+
+    def _step(self, positions, quats, object_ids, ids, offsets, plan: StepPlan | None = None):
         cfg = self.config
         q_t = quats / quats.norm(dim=1, keepdim=True)
         if cfg.architecture == "gs_dynamics":
             next_x, delta = self.net(positions, ids, offsets, self._features, self._predict)
             return next_x, quat_multiply(matrix_to_quat(delta), q_t)
         x_t, v_t = positions[2], positions[2] - positions[1]
-        if self._knn_plan_steps % KNN_REPLAN_STEPS == 0:
-            self._knn_stages.clear()
-        self._knn_plan_steps += 1
-        hierarchy = build_hierarchy(x_t, ids, offsets, cfg, self._knn_stages)
+        if plan is None:
+            if self._knn_plan_steps % KNN_REPLAN_STEPS == 0:
+                self._knn_stages.clear()
+            self._knn_plan_steps += 1
+            hierarchy = build_hierarchy(x_t, ids, offsets, cfg, self._knn_stages)
+        else:
+            hierarchy = build_hierarchy(x_t, ids, offsets, cfg, plan.knn_stages, plan.capacities)
+            overflow = torch.stack([count > cap for count, cap in zip(hierarchy.counts, plan.capacities)]).any()
+            plan.flags.bitwise_or_(overflow.int() * StepPlan.FLAG_OVERFLOW)
         out = self.net(self._features(positions), hierarchy)
         predicted = self._predict(x_t, v_t, out[:, :3])
         if cfg.pose_fitting:
             next_x, delta = self._fit_objects(x_t, predicted, ids, offsets, hard=object_ids.ndim == 1)
         else:
             next_x = predicted
-            identity = torch.tensor([1.0, 0, 0, 0, 1.0, 0], device=out.device, dtype=out.dtype)
-            delta = rotation_6d_to_matrix(out[:, 3:] + identity)
+            delta = rotation_6d_to_matrix(out[:, 3:] + self._identity_6d.to(out.dtype))
         return next_x, quat_multiply(matrix_to_quat(delta), q_t)
 
     def _features(self, positions: torch.Tensor) -> torch.Tensor:

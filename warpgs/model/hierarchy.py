@@ -42,36 +42,59 @@ class Neighbours:
 class Hierarchy:
     levels: list[Level]
     neighbours: dict[tuple[int, int], Neighbours]
+    counts: list  # clusters of each coarse level (see build_hierarchy)
 
 
-def _pool_level(fine: Level, cell: float) -> Level:
+def _pool_level(fine: Level, cell: float, capacity: int | None) -> tuple[Level, torch.Tensor | int]:
+    """The coarse level of ``fine`` and its number of clusters (a device scalar with ``capacity``).
+
+    With a capacity the level has exactly that many rows: its real points come first (rows
+    below ``offsets[-1]``), the rest are padding at the origin with zero ids, in scene B past
+    the last offset, where every search keeps them apart from the real points.
+    """
     num_scenes = len(fine.offsets) - 1
     m = fine.ids.shape[1]
     scene = scene_index(fine.offsets, len(fine.positions))
     groups = scene * m + fine.ids.argmax(1)
-    cluster, count = ops.voxel_clusters(fine.positions, cell, groups)
-    positions = ops.voxel_pool(fine.positions, cluster, count)
-    ids = ops.voxel_pool(fine.ids, cluster, count)
-    # Clusters are ordered by group = scene * M + object, so each scene's clusters are contiguous.
-    cluster_scene = torch.zeros(count, dtype=torch.int64, device=scene.device).scatter_(0, cluster, scene)
+    if capacity is not None:
+        groups = torch.where(scene < num_scenes, groups, -1)  # the finer level's padding pools nowhere
+    cluster, count = ops.voxel_clusters(fine.positions, cell, groups, capacity=capacity)
+    rows = count if capacity is None else capacity + 1  # row `capacity`: overflow and padding, dropped
+    positions = ops.voxel_pool(fine.positions, cluster, rows)[:rows - (capacity is not None)]
+    ids = ops.voxel_pool(fine.ids, cluster, rows)[:len(positions)]
+    # Clusters are ordered by group = scene * M + object, so each scene's clusters are contiguous;
+    # rows no point pools into stay in scene B, after the last offset.
+    cluster_scene = torch.full((rows,), num_scenes, dtype=torch.int64, device=scene.device).scatter_(
+        0, cluster, scene)[:len(positions)]
     # A fixed-size scatter, not bincount (which reads the largest value on the host).
-    per_scene = torch.zeros(num_scenes, dtype=torch.int64, device=scene.device).scatter_add_(
+    per_scene = torch.zeros(num_scenes + 1, dtype=torch.int64, device=scene.device).scatter_add_(
         0, cluster_scene, torch.ones_like(cluster_scene))
-    offsets = torch.cat([per_scene.new_zeros(1), per_scene.cumsum(0)])
-    return Level(positions, ids, offsets, cluster)
+    offsets = torch.cat([per_scene.new_zeros(1), per_scene[:num_scenes].cumsum(0)])
+    return Level(positions, ids, offsets, cluster), count
 
 
 def build_hierarchy(positions: torch.Tensor, ids: torch.Tensor, offsets: torch.Tensor, config: ModelConfig,
-                    knn_stages: dict | None = None) -> Hierarchy:
+                    knn_stages: dict | None = None, capacities: tuple[int, ...] | None = None) -> Hierarchy:
     """Levels and neighbour lists for dense ``positions`` (N, 3) with membership ``ids`` (N, M).
 
     ``knn_stages`` maps a (query, source) level pair to the knn search stages to use; pairs
     missing from it are planned (one host read each, see ``ops.knn_stages``) and added, so a
     caller that keeps the dict across steps skips those reads.
+
+    ``capacities`` (one per voxel level) pads the coarse levels to fixed sizes (see
+    ``_pool_level``), so that, with every pair's stages in ``knn_stages``, nothing is read
+    back to the host and every shape is fixed: the build can be captured in a CUDA graph.
+    ``Hierarchy.counts`` then holds each coarse level's cluster count as a device scalar
+    (above the capacity where clusters were dropped); without capacities, ints.
     """
+    if capacities is not None and len(capacities) != len(config.voxel_sizes):
+        raise ValueError(f"capacities: expected {len(config.voxel_sizes)} (one per voxel level), got {capacities!r}")
     levels = [Level(positions, ids, offsets, None)]
-    for cell in config.voxel_sizes:
-        levels.append(_pool_level(levels[-1], cell))
+    counts = []
+    for i, cell in enumerate(config.voxel_sizes):
+        level, count = _pool_level(levels[-1], cell, None if capacities is None else capacities[i])
+        levels.append(level)
+        counts.append(count)
     neighbours = {}
     for q, s in PAIRS:
         radius = max(config.radii[q], config.radii[s])
@@ -89,4 +112,4 @@ def build_hierarchy(positions: torch.Tensor, ids: torch.Tensor, offsets: torch.T
         rel = rel.flatten(0, 1)
         same = (src.ids.index_select(0, safe).view(*idx.shape, -1) * qry.ids[:, None, :]).sum(-1)
         neighbours[(q, s)] = Neighbours(idx, rel, same)
-    return Hierarchy(levels, neighbours)
+    return Hierarchy(levels, neighbours, counts)
