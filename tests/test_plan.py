@@ -2,6 +2,7 @@
 capacity form of voxel_clusters they rest on."""
 
 import dataclasses
+import importlib
 
 import pytest
 import torch
@@ -11,6 +12,8 @@ from test_model import touching_objects
 import warpgs as wg
 from warpgs import ops
 from warpgs.model.dynamics import StepPlan
+
+step_module = importlib.import_module("warpgs.step")  # the package's `step` attribute is the function
 
 
 def _packed(device):
@@ -113,3 +116,31 @@ def test_voxel_clusters_with_capacity(device):
         ops.voxel_clusters(points, 0.05, groups, capacity=0)
     with pytest.raises(ValueError, match=r"groups: expected values in \[0, "):
         ops.voxel_clusters(points, 0.05, excluded)
+
+
+class _NoHostTraffic(torch.utils._python_dispatch.TorchDispatchMode):
+    """Fails on the ops that copy a value to the host (.item(), int(), bool() of a tensor) or
+    make a tensor from host data (torch.tensor): neither can run inside a CUDA graph capture."""
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        if func.overloadpacket in (torch.ops.aten._local_scalar_dense, torch.ops.aten.lift_fresh):
+            raise AssertionError(f"host traffic in a planned step: {func}")
+        return func(*args, **(kwargs or {}))
+
+
+@pytest.mark.parametrize("variant", ["hard", "packed", "rotation_head"])
+def test_planned_step_reads_nothing_back(variant):
+    torch.manual_seed(0)
+    model = wg.DynamicsModel(wg.ModelConfig(pose_fitting=variant != "rotation_head")).eval()
+    positions, quats, ids = touching_objects(60)
+    offsets = None
+    if variant == "packed":
+        positions, quats, ids, offsets = _packed("cpu")
+    plan = model.plan(positions, quats, ids, offsets)
+    state = wg.State.from_torch(positions, quats, ids, offsets)
+    views = step_module._Views.of(state, state.zeros_like())  # outside: on the CPU a wrap looks like host data
+    with torch.no_grad(), _NoHostTraffic():
+        model(positions, quats, ids, offsets, plan=plan)
+        step_module._advance(model, views, plan)  # what a capture records
+    with pytest.raises(AssertionError, match="host traffic"), torch.no_grad(), _NoHostTraffic():
+        model(positions, quats, ids, offsets)  # the eager step does read back (its checks)

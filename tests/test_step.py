@@ -1,5 +1,7 @@
 """warpgs.step on Warp arrays: same result as the torch model, in place, per device."""
 
+import importlib
+
 import pytest
 import torch
 import warp as wp
@@ -7,6 +9,8 @@ from conftest import DEVICES
 from test_model import touching_objects
 
 import warpgs as wg
+
+step_module = importlib.import_module("warpgs.step")  # the package's `step` attribute is the function
 
 
 @pytest.fixture(scope="module")
@@ -88,7 +92,7 @@ def test_captured_steps_replay_the_eager_steps():
         eager_a, eager_b, graph_a, graph_b = eager_b, eager_a, graph_b, graph_a
         assert torch.allclose(wp.to_torch(graph_a.positions), wp.to_torch(eager_a.positions), atol=1e-5)
         assert torch.allclose(wp.to_torch(graph_a.rotations), wp.to_torch(eager_a.rotations), atol=1e-5)
-    assert len(wg.step.__globals__["_CAPTURED"][model]) == 2
+    assert len(step_module._CAPTURED[model]) == 2
     # In place, and a parameter changed in place: the replay reads it.
     in_place, eager = wg.State.from_torch(positions, quats, ids), wg.State.from_torch(positions, quats, ids)
     for _ in range(3):
@@ -104,8 +108,7 @@ def test_captured_steps_replay_the_eager_steps():
 @pytest.mark.gpu
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
 def test_captured_step_reports_its_flags(monkeypatch):
-    import warpgs.step as step_module
-
+    
     monkeypatch.setattr(step_module, "GRAPH_CHECK_STEPS", 2)
     model = _cuda_model()
     positions, quats, ids = [t.to("cuda") for t in touching_objects(100)]

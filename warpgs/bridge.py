@@ -138,16 +138,22 @@ def paused_tape() -> Iterator[wp.Tape | None]:
         runtime.tape = tape
 
 
+def _roll_last(q, shift: int):
+    # A roll, not q[..., [1, 2, 3, 0]]: a list index is a host tensor copied to the device,
+    # which a CUDA graph capture refuses.
+    return np.roll(q, shift, axis=-1) if isinstance(q, np.ndarray) else torch.roll(q, shift, -1)
+
+
 def wxyz_to_xyzw(q):
     """Quaternions w, x, y, z -> x, y, z, w (torch tensor or numpy array, last axis)."""
     _check_quat(q)
-    return q[..., [1, 2, 3, 0]]
+    return _roll_last(q, -1)
 
 
 def xyzw_to_wxyz(q):
     """Quaternions x, y, z, w -> w, x, y, z (torch tensor or numpy array, last axis)."""
     _check_quat(q)
-    return q[..., [3, 0, 1, 2]]
+    return _roll_last(q, 1)
 
 
 def _check_quat(q) -> None:

@@ -126,20 +126,37 @@ _CAPTURED: "weakref.WeakKeyDictionary[DynamicsModel, dict]" = weakref.WeakKeyDic
 _POOLS: "weakref.WeakKeyDictionary[DynamicsModel, tuple]" = weakref.WeakKeyDictionary()
 
 
-def _advance(model: DynamicsModel, state_in: State, state_out: State, plan: StepPlan | None = None) -> None:
+@dataclass
+class _Views:
+    """Torch views of a step's arrays (no copies)."""
+
+    positions: torch.Tensor
+    rotations_xyzw: torch.Tensor
+    object_ids: torch.Tensor
+    offsets: torch.Tensor | None
+    out_positions: torch.Tensor
+    out_rotations_xyzw: torch.Tensor
+    out_object_ids: torch.Tensor | None  # None where state_out shares state_in's ids
+
+    @classmethod
+    def of(cls, state_in: State, state_out: State) -> "_Views":
+        shared_ids = state_out.object_ids.ptr == state_in.object_ids.ptr
+        return cls(wp.to_torch(state_in.positions), wp.to_torch(state_in.rotations), wp.to_torch(state_in.object_ids),
+                   None if state_in.offsets is None else wp.to_torch(state_in.offsets),
+                   wp.to_torch(state_out.positions), wp.to_torch(state_out.rotations),
+                   None if shared_ids else wp.to_torch(state_out.object_ids))
+
+
+def _advance(model: DynamicsModel, v: _Views, plan: StepPlan | None = None) -> None:
     """The step on torch views of the states (no grad, on the current torch stream)."""
-    x = wp.to_torch(state_in.positions)
-    q = xyzw_to_wxyz(wp.to_torch(state_in.rotations))
-    ids = wp.to_torch(state_in.object_ids)
-    offsets = None if state_in.offsets is None else wp.to_torch(state_in.offsets)
-    next_x, next_q = model(x, q, ids, offsets, plan=plan)
-    out = wp.to_torch(state_out.positions)
-    out[0].copy_(x[1])  # safe in place: each row is read before it is overwritten
-    out[1].copy_(x[2])
-    out[2].copy_(next_x)
-    wp.to_torch(state_out.rotations).copy_(wxyz_to_xyzw(next_q))
-    if state_out.object_ids.ptr != state_in.object_ids.ptr:
-        wp.to_torch(state_out.object_ids).copy_(ids)
+    x = v.positions
+    next_x, next_q = model(x, xyzw_to_wxyz(v.rotations_xyzw), v.object_ids, v.offsets, plan=plan)
+    v.out_positions[0].copy_(x[1])  # safe in place: each row is read before it is overwritten
+    v.out_positions[1].copy_(x[2])
+    v.out_positions[2].copy_(next_x)
+    v.out_rotations_xyzw.copy_(wxyz_to_xyzw(next_q))
+    if v.out_object_ids is not None:
+        v.out_object_ids.copy_(v.object_ids)
 
 
 def _graph_key(model: DynamicsModel, state_in: State, state_out: State) -> tuple:
@@ -177,11 +194,10 @@ def _captured_step(model: DynamicsModel, state_in: State, state_out: State, devi
     # First call for these arrays: plan (checking the inputs), run the planned step once
     # eagerly (it loads every kernel, which a capture cannot; its result is this call's),
     # then capture it on a side stream for the calls to come.
-    x = wp.to_torch(state_in.positions)
-    plan = model.plan(x, xyzw_to_wxyz(wp.to_torch(state_in.rotations)), wp.to_torch(state_in.object_ids),
-                      None if state_in.offsets is None else wp.to_torch(state_in.offsets))
-    current = torch.cuda.current_stream(x.device)
-    side = torch.cuda.Stream(device=x.device)
+    views = _Views.of(state_in, state_out)
+    plan = model.plan(views.positions, xyzw_to_wxyz(views.rotations_xyzw), views.object_ids, views.offsets)
+    current = torch.cuda.current_stream(views.positions.device)
+    side = torch.cuda.Stream(device=views.positions.device)
     side.wait_stream(current)
     graph = torch.cuda.CUDAGraph()
     if model not in _POOLS:
@@ -189,9 +205,9 @@ def _captured_step(model: DynamicsModel, state_in: State, state_out: State, devi
     # Warp's current stream is the capture stream throughout, so no launch inside waits on a
     # stream outside the capture.
     with torch.cuda.stream(side), wp.ScopedStream(wp.stream_from_torch(side)):
-        _advance(model, state_in, state_out, plan)
+        _advance(model, views, plan)
         with torch.cuda.graph(graph, pool=_POOLS[model], stream=side):
-            _advance(model, state_in, state_out, plan)
+            _advance(model, views, plan)
     current.wait_stream(side)
     graphs[key] = _CapturedStep(graph, plan)
 
@@ -238,5 +254,5 @@ def step(model: DynamicsModel, state_in: State, state_out: State, graph: bool = 
         if graph:
             _captured_step(model, state_in, state_out, device)
         else:
-            _advance(model, state_in, state_out)
+            _advance(model, _Views.of(state_in, state_out))
     return state_out
