@@ -35,10 +35,8 @@ def cell_coord(v: float, inv_cell: float) -> int:
 
 @wp.func
 def wrap(c: int, dim: int) -> int:
-    r = c % dim
-    if r < 0:
-        r += dim
-    return r
+    """c modulo ``dim``, a power of two (a mask: also right for negative c)."""
+    return c & (dim - 1)
 
 
 @wp.func
@@ -89,9 +87,12 @@ def box_size(p: wp.vec3, rho: float, inv_cell: float, lo: wp.vec3i, dim: int) ->
 
 
 @wp.func
-def box_cell(lo: wp.vec3i, size: wp.vec3i, c: int) -> wp.vec3i:
-    """The c-th cell of the box, x fastest."""
-    return wp.vec3i(lo[0] + c % size[0], lo[1] + (c // size[0]) % size[1], lo[2] + c // (size[0] * size[1]))
+def cell_gap(u: float, cell: int) -> float:
+    """Distance, in cell units, from coordinate ``u`` (in cell units) to cell ``cell`` along one
+    axis, less a margin of 1e-3 cells: rounding in ``cell_coord`` never drops a cell holding a
+    point within the search radius."""
+    lo = float(cell)
+    return wp.max(wp.max(lo - u, u - (lo + 1.0)) - 1.0e-3, 0.0)
 
 
 KNN_MAX_K = 32  # longest neighbour list a query keeps in its thread's local arrays
@@ -139,6 +140,7 @@ def knn_kernel(
     row = query_rows[t]
     query = queries[t]
     p = wp.vec3(query[0], query[1], query[2])
+    u = p * inv_cell  # the query in cell units
     group = int(query[3])
     dist = _knn_dists()
     ids = _knn_ids()
@@ -158,36 +160,56 @@ def knn_kernel(
         worst_id = int(0)
         lo = box_lo(p, rho, inv_cell)
         size = box_size(p, rho, inv_cell, lo, dim)
-        for c in range(lane, size[0] * size[1] * size[2], lanes):
-            b = bucket(box_cell(lo, size, c), group, dim)
-            for index in range(cell_starts[b], cell_ends[b]):
-                point = points[index]
-                d2 = wp.length_sq(wp.vec3(point[0], point[1], point[2]) - p)
-                if d2 > r2 or int(point[3]) != group:
+        reach2 = (rho * inv_cell) * (rho * inv_cell)
+        # The box's cells in x-fastest order, numbered by c: lane l takes those with c = l mod
+        # lanes. Slabs, rows and cells out of reach of the sphere are skipped (the box holds
+        # ~6x the sphere's volume, mostly in its corners), c advancing as if they were seen.
+        c = int(0)
+        for iz in range(size[2]):
+            gz = cell_gap(u[2], lo[2] + iz)
+            if gz * gz > reach2:
+                c += size[0] * size[1]
+                continue
+            for iy in range(size[1]):
+                gy = cell_gap(u[1], lo[1] + iy)
+                if gy * gy + gz * gz > reach2:
+                    c += size[0]
                     continue
-                inside += 1
-                if count == k and d2 > worst:
-                    continue
-                cand = int(order[index])
-                if count == k and d2 == worst and cand > worst_id:
-                    continue
-                # Insertion into the sorted list: shift larger entries one place right.
-                j = wp.min(count, k - 1)
-                while j > 0:
-                    pd = dist[j - 1]
-                    pi = ids[j - 1]
-                    if pd > d2 or (pd == d2 and pi > cand):
-                        dist[j] = pd
-                        ids[j] = pi
-                        j -= 1
-                    else:
-                        break
-                dist[j] = d2
-                ids[j] = cand
-                count = wp.min(count + 1, k)
-                if count == k:
-                    worst = dist[k - 1]
-                    worst_id = ids[k - 1]
+                for ix in range(size[0]):
+                    mine = (c & (lanes - 1)) == lane
+                    c += 1
+                    gx = cell_gap(u[0], lo[0] + ix)
+                    if not mine or gx * gx + gy * gy + gz * gz > reach2:
+                        continue
+                    b = bucket(wp.vec3i(lo[0] + ix, lo[1] + iy, lo[2] + iz), group, dim)
+                    for index in range(cell_starts[b], cell_ends[b]):
+                        point = points[index]
+                        d2 = wp.length_sq(wp.vec3(point[0], point[1], point[2]) - p)
+                        if d2 > r2 or int(point[3]) != group:
+                            continue
+                        inside += 1
+                        if count == k and d2 > worst:
+                            continue
+                        cand = int(order[index])
+                        if count == k and d2 == worst and cand > worst_id:
+                            continue
+                        # Insertion into the sorted list: shift larger entries one place right.
+                        j = wp.min(count, k - 1)
+                        while j > 0:
+                            pd = dist[j - 1]
+                            pi = ids[j - 1]
+                            if pd > d2 or (pd == d2 and pi > cand):
+                                dist[j] = pd
+                                ids[j] = pi
+                                j -= 1
+                            else:
+                                break
+                        dist[j] = d2
+                        ids[j] = cand
+                        count = wp.min(count + 1, k)
+                        if count == k:
+                            worst = dist[k - 1]
+                            worst_id = ids[k - 1]
         # Over the query's lanes only (with lanes = 1 a warp holds 32 queries): the same on each
         # of them, so they leave the loop together.
         inside = group_sum(inside, lanes)
@@ -246,13 +268,22 @@ def radius_search_kernel(
     n = wp.int64(0)
     lo = box_lo(p, radius, inv_cell)
     size = box_size(p, radius, inv_cell, lo, dim)
-    for c in range(size[0] * size[1] * size[2]):
-        b = bucket(box_cell(lo, size, c), group, dim)
-        for index in range(cell_starts[b], cell_ends[b]):
-            point = points[index]
-            if int(point[3]) == group and wp.length_sq(wp.vec3(point[0], point[1], point[2]) - p) <= r2:
-                if fill:
-                    out_idx[slot + n] = order[index]
-                n += wp.int64(1)
+    u = p * inv_cell
+    reach2 = (radius * inv_cell) * (radius * inv_cell)
+    for iz in range(size[2]):
+        gz = cell_gap(u[2], lo[2] + iz)
+        for iy in range(size[1]):
+            gy = cell_gap(u[1], lo[1] + iy)
+            for ix in range(size[0]):
+                gx = cell_gap(u[0], lo[0] + ix)
+                if gx * gx + gy * gy + gz * gz > reach2:
+                    continue
+                b = bucket(wp.vec3i(lo[0] + ix, lo[1] + iy, lo[2] + iz), group, dim)
+                for index in range(cell_starts[b], cell_ends[b]):
+                    point = points[index]
+                    if int(point[3]) == group and wp.length_sq(wp.vec3(point[0], point[1], point[2]) - p) <= r2:
+                        if fill:
+                            out_idx[slot + n] = order[index]
+                        n += wp.int64(1)
     if not fill:
         counts[q] = n
