@@ -188,10 +188,13 @@ def knn(points, k: int, radius: float, offsets=None, queries=None, query_offsets
     idx = torch.empty(len(qs), k, dtype=torch.int64, device=pts.device)
     d2 = torch.empty(len(qs), k, dtype=torch.float32, device=pts.device)
     with torch_stream(pts.device) as wd:
+        planning_grid = None
         if stages is None:
-            stages = _knn_stages(_cell_grid(pts, radius, wd), qs, radius, k, wd)
+            planning_grid = _cell_grid(pts, radius, wd)
+            stages = _knn_stages(planning_grid, qs, radius, k, wd)
         # Cells twice the first stage radius: that stage visits at most 2 cells per axis.
-        grid = _cell_grid(pts, radius / 2 ** max(stages - 2, 0), wd)
+        cell = radius / 2 ** max(stages - 2, 0)
+        grid = planning_grid if planning_grid is not None and cell == radius else _cell_grid(pts, cell, wd)
         # Queries in cell order, so neighbouring threads search neighbouring cells.
         if qs is pts:
             rows, sorted_queries = grid.order, grid.points
