@@ -29,6 +29,7 @@ from .model.dynamics import StepPlan
 __all__ = ["State", "step", "GRAPH_CHECK_STEPS"]
 
 GRAPH_CHECK_STEPS = 64  # replays of a captured step between two reads of its plan's flags
+GRAPH_CACHE_SIZE = 8  # captured steps kept per model (for 8 pairs of states); the oldest goes first
 
 
 @dataclass
@@ -209,6 +210,8 @@ def _captured_step(model: DynamicsModel, state_in: State, state_out: State, devi
         with torch.cuda.graph(graph, pool=_POOLS[model], stream=side):
             _advance(model, views, plan)
     current.wait_stream(side)
+    while len(graphs) >= GRAPH_CACHE_SIZE:
+        del graphs[next(iter(graphs))]
     graphs[key] = _CapturedStep(graph, plan)
 
 
@@ -224,7 +227,8 @@ def step(model: DynamicsModel, state_in: State, state_out: State, graph: bool = 
 
     ``graph=True`` (CUDA, no tape) captures the step in a CUDA graph the first time it sees
     these two states (and these parameter tensors) and replays the graph afterwards; a
-    simulation that swaps two states keeps two graphs. The capture fixes what the eager step
+    simulation that swaps two states keeps two graphs (at most ``GRAPH_CACHE_SIZE`` per model:
+    new states every step would capture every step). The capture fixes what the eager step
     reads back each time (:meth:`DynamicsModel.plan`): the object count, the knn stages, and
     room for twice the coarse voxel clusters of the first state. Replays check nothing on the
     host: every ``GRAPH_CHECK_STEPS`` replays one read of the plan's flags raises a
