@@ -93,9 +93,11 @@ def test_captured_steps_replay_the_eager_steps():
         assert torch.allclose(wp.to_torch(graph_a.positions), wp.to_torch(eager_a.positions), atol=1e-5)
         assert torch.allclose(wp.to_torch(graph_a.rotations), wp.to_torch(eager_a.rotations), atol=1e-5)
     assert len(step_module._CAPTURED[model]) == 2
+    kept = []  # alive, so that no two pairs of states share memory (and so a graph)
     for _ in range(step_module.GRAPH_CACHE_SIZE + 1):  # fresh states each call: the oldest graphs go
-        fresh = wg.State.from_torch(positions, quats, ids)
-        wg.step(model, fresh, fresh.zeros_like(), graph=True)
+        kept.append(wg.State.from_torch(positions, quats, ids))
+        kept.append(kept[-1].zeros_like())
+        wg.step(model, kept[-2], kept[-1], graph=True)
     assert len(step_module._CAPTURED[model]) == step_module.GRAPH_CACHE_SIZE
     # In place, and a parameter changed in place: the replay reads it.
     in_place, eager = wg.State.from_torch(positions, quats, ids), wg.State.from_torch(positions, quats, ids)
