@@ -9,8 +9,7 @@ written against these run unchanged on both.
 
 import warp as wp
 
-__all__ = ["WARP_LANES", "warp_sum", "group_sum", "group_min", "warp_max", "warp_any", "warp_leader", "order_key",
-           "key_distance", "key_index"]
+__all__ = ["WARP_LANES", "warp_sum", "group_sum", "group_min", "warp_max", "warp_any", "warp_leader", "order_key"]
 
 WARP_LANES = 32  # lanes of a CUDA warp, the width the snippets below reduce over (1 on CPU)
 
@@ -121,22 +120,6 @@ def warp_max(x: int) -> int:
 def order_key(d: wp.float32, i: int) -> wp.uint64:
     """A key ordering (d, i) pairs with d >= 0 (not NaN) by d, then i (i >= 0)."""
     ...
-
-
-@wp.func_native("""
-    union { float f; unsigned int u; } bits;
-    bits.u = (unsigned int)(key >> 32);
-    return bits.f;
-""")
-def key_distance(key: wp.uint64) -> wp.float32:
-    """The d of ``order_key(d, i)``."""
-    ...
-
-
-@wp.func
-def key_index(key: wp.uint64) -> int:
-    """The i of ``order_key(d, i)``."""
-    return int(key & wp.uint64(0xFFFFFFFF))
 
 
 @wp.func_native("""

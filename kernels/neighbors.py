@@ -15,7 +15,7 @@ which keeps the search capturable in a CUDA graph.
 
 import warp as wp
 
-from .collectives import group_min, group_sum, key_distance, key_index, order_key
+from .collectives import group_min, group_sum, order_key
 
 __all__ = ["KNN_MAX_K", "MAX_GROUPS", "grid_keys_kernel", "grid_ranges_kernel", "knn_kernel", "radius_search_kernel"]
 
@@ -96,10 +96,8 @@ def cell_gap(u: float, cell: int) -> float:
 
 
 KNN_MAX_K = 32  # longest neighbour list a query keeps in its thread's local arrays
-# The list holds (distance, index) order keys: one compare orders by distance, then index,
-# and an insertion moves one 8-byte entry instead of a distance and an index.
-_knn_keys = wp.types.vector(length=KNN_MAX_K, dtype=wp.uint64)
-_NO_KEY = wp.constant(wp.uint64(0xFFFFFFFFFFFFFFFF))
+_knn_dists = wp.types.vector(length=KNN_MAX_K, dtype=wp.float32)
+_knn_ids = wp.types.vector(length=KNN_MAX_K, dtype=wp.int32)
 
 
 @wp.kernel(enable_backward=False)
@@ -144,7 +142,8 @@ def knn_kernel(
     p = wp.vec3(query[0], query[1], query[2])
     u = p * inv_cell  # the query in cell units
     group = int(query[3])
-    keys = _knn_keys()
+    dist = _knn_dists()
+    ids = _knn_ids()
     rho = radius
     for s in range(num_stages - 1):
         rho *= 0.5
@@ -157,8 +156,8 @@ def knn_kernel(
         r2 = rho * rho
         count = int(0)
         inside = int(0)
-        worst = float(wp.inf)  # the k-th entry's distance and key once the list is full
-        worst_key = _NO_KEY
+        worst = float(wp.inf)  # the k-th entry once the list is full
+        worst_id = int(0)
         lo = box_lo(p, rho, inv_cell)
         size = box_size(p, rho, inv_cell, lo, dim)
         reach2 = (rho * inv_cell) * (rho * inv_cell)
@@ -191,23 +190,26 @@ def knn_kernel(
                         inside += 1
                         if count == k and d2 > worst:
                             continue
-                        key = order_key(d2, int(order[index]))
-                        if count == k and key > worst_key:
+                        cand = int(order[index])
+                        if count == k and d2 == worst and cand > worst_id:
                             continue
                         # Insertion into the sorted list: shift larger entries one place right.
                         j = wp.min(count, k - 1)
                         while j > 0:
-                            previous = keys[j - 1]
-                            if previous > key:
-                                keys[j] = previous
+                            pd = dist[j - 1]
+                            pi = ids[j - 1]
+                            if pd > d2 or (pd == d2 and pi > cand):
+                                dist[j] = pd
+                                ids[j] = pi
                                 j -= 1
                             else:
                                 break
-                        keys[j] = key
+                        dist[j] = d2
+                        ids[j] = cand
                         count = wp.min(count + 1, k)
                         if count == k:
-                            worst_key = keys[k - 1]
-                            worst = key_distance(worst_key)
+                            worst = dist[k - 1]
+                            worst_id = ids[k - 1]
         # Over the query's lanes only (with lanes = 1 a warp holds 32 queries): the same on each
         # of them, so they leave the loop together.
         inside = group_sum(inside, lanes)
@@ -220,19 +222,20 @@ def knn_kernel(
             rho *= 2.0
             inside *= 8
     # Merge: the r-th nearest is the least head of the lanes' lists (a lane alone: its list).
+    none = wp.uint64(0xFFFFFFFFFFFFFFFF)
     head = int(0)
     for r in range(k):
-        key = _NO_KEY
+        key = none
         if head < count:
-            key = keys[head]
+            key = order_key(dist[head], ids[head])
         best = group_min(key, lanes)
-        if best == _NO_KEY:
+        if best == none:
             if lane == 0:
                 out_idx[row, r] = wp.int64(-1)
                 out_d2[row, r] = wp.inf
         elif key == best:
-            out_idx[row, r] = wp.int64(key_index(key))
-            out_d2[row, r] = key_distance(key)
+            out_idx[row, r] = wp.int64(ids[head])
+            out_d2[row, r] = dist[head]
             head += 1
 
 
