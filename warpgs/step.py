@@ -181,7 +181,7 @@ def _check_flags(entry: _CapturedStep) -> bool:
     return True
 
 
-def _captured_step(model: DynamicsModel, state_in: State, state_out: State, device) -> None:
+def _captured_step(model: DynamicsModel, state_in: State, state_out: State) -> None:
     graphs = _CAPTURED.setdefault(model, {})
     key = _graph_key(model, state_in, state_out)
     entry = graphs.get(key)
@@ -256,7 +256,7 @@ def step(model: DynamicsModel, state_in: State, state_out: State, graph: bool = 
         raise ValueError(f"graph: CUDA graphs need a model on a CUDA device, this one is on {device}")
     with torch.no_grad(), torch_on_warp_stream(device):
         if graph:
-            _captured_step(model, state_in, state_out, device)
+            _captured_step(model, state_in, state_out)
         else:
             _advance(model, _Views.of(state_in, state_out))
     return state_out

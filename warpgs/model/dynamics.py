@@ -67,7 +67,7 @@ class StepPlan:
     :meth:`DynamicsModel.forward` reads nothing back to the host, so it can be captured in a
     CUDA graph. Inputs that would be refused with an error are instead recorded in ``flags``.
 
-    num_objects: width M of the ID vectors (hard ids are taken modulo nothing: ids >= M flag).
+    num_objects: width M of the ID vectors (a hard id outside [0, M) sets a flag).
     capacities: rows of the 2 cm and 5 cm levels; clusters past them are dropped (and flagged).
     knn_stages: the search stages of every level pair.
     offsets: (B+1,) scene boundaries for inputs given without offsets.
@@ -185,11 +185,12 @@ class DynamicsModel(nn.Module):
         with trusted_values():  # shapes, dtypes and devices only: values are flagged on the device
             positions = check_tensor("positions", positions, (3, None, 3), dtypes=(torch.float32, torch.float64))
             n = positions.shape[1]
+            if n == 0:
+                raise ValueError("positions: the scene is empty (N=0)")
             quats = check_tensor("quats", quats, (n, 4), dtypes=(positions.dtype,), device=positions.device)
             offsets = plan.offsets if offsets is None else check_offsets("offsets", offsets, n, positions.device)
-            if offsets.shape != plan.offsets.shape or n == 0:
-                raise ValueError(f"plan: made for {len(plan.offsets) - 1} scenes, got {len(offsets) - 1} scenes of "
-                                 f"{n} Gaussians")
+            if offsets.shape != plan.offsets.shape:
+                raise ValueError(f"plan: made for {len(plan.offsets) - 1} scenes, got {len(offsets) - 1} scenes")
             m = plan.num_objects
             bad_ids = self._planned_ids_check(object_ids, n, m)
             if not self.config.object_centric:
