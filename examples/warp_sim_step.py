@@ -4,7 +4,10 @@ A ball of Gaussians rolls at a row of three pins; the bundled model (trained by
 the default `python -m warpgs.train`) advances the scene one video frame per
 step, and a Warp kernel of the user's own reads the positions each frame.
 
-    python examples/warp_sim_step.py [--device cuda] [--frames 30] [--test]
+    python examples/warp_sim_step.py [--device cuda [--graph]] [--frames 30] [--test]
+
+With --graph each step after the first two replays a CUDA graph (one per direction of
+the state swap) instead of launching its ~570 kernels one by one.
 """
 
 from __future__ import annotations
@@ -46,7 +49,10 @@ def main() -> None:
     p.add_argument("--device", default="cpu")
     p.add_argument("--frames", type=int, default=30)
     p.add_argument("--test", action="store_true", help="short run that checks the final state for NaNs")
+    p.add_argument("--graph", action="store_true", help="capture the step in a CUDA graph (CUDA only)")
     a = p.parse_args()
+    if a.graph and not a.device.startswith("cuda"):
+        p.error("--graph: CUDA graphs need --device cuda")
     frames = 3 if a.test else a.frames
     with wp.ScopedDevice(a.device):
         model = wg.DynamicsModel.from_pretrained().eval().to(a.device)
@@ -54,7 +60,7 @@ def main() -> None:
         state_out = state_in.zeros_like()
         low = wp.zeros(1, dtype=float)
         for frame in range(frames):
-            wg.step(model, state_in, state_out)
+            wg.step(model, state_in, state_out, graph=a.graph)
             state_in, state_out = state_out, state_in
             low.fill_(1e9)
             wp.launch(lowest_point, dim=state_in.num_gaussians, inputs=[state_in.positions, low])

@@ -22,8 +22,10 @@ def test_bundled_checkpoint_loads_and_predicts():
     assert bool(torch.isfinite(nx).all()) and bool(torch.isfinite(nq).all())
 
 
-def test_warp_sim_example():
-    run = subprocess.run([sys.executable, str(EXAMPLES / "warp_sim_step.py"), "--test"], capture_output=True,
+@pytest.mark.parametrize("flags", [(), pytest.param(("--device", "cuda", "--graph"), marks=[
+    pytest.mark.gpu, pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")])])
+def test_warp_sim_example(flags):
+    run = subprocess.run([sys.executable, str(EXAMPLES / "warp_sim_step.py"), "--test", *flags], capture_output=True,
                          text=True, timeout=600)
     assert run.returncode == 0, run.stderr[-2000:]
     assert "frame   3:" in run.stdout
