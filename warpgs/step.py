@@ -98,35 +98,6 @@ def _check_state(name: str, s: State, device) -> None:
             raise ValueError(f"{name}.{field}: on {getattr(s, field).device}, expected the model's device {device}")
 
 
-def _step_on_tape(model: DynamicsModel, state_in: State, state_out: State) -> State:
-    if state_out.positions.ptr == state_in.positions.ptr or state_out.rotations.ptr == state_in.rotations.ptr:
-        raise ValueError("state_out: on a wp.Tape, state_out must not share arrays with state_in")
-    ids = wp.to_torch(state_in.object_ids)
-    offsets = None if state_in.offsets is None else wp.to_torch(state_in.offsets)
-
-    def advance(x, q_xyzw):
-        next_x, next_q = model(x, xyzw_to_wxyz(q_xyzw), ids, offsets)
-        return torch.stack([x[1], x[2], next_x]), wxyz_to_xyzw(next_q)
-
-    tape_call(advance, [state_in.positions, state_in.rotations], out=[state_out.positions, state_out.rotations])
-    if state_out.object_ids.ptr != state_in.object_ids.ptr:
-        wp.to_torch(state_out.object_ids).copy_(ids)
-    return state_out
-
-
-@dataclass
-class _CapturedStep:
-    graph: torch.cuda.CUDAGraph
-    plan: StepPlan
-    replays: int = 0
-
-
-# Captured steps of each model, keyed by the arrays and parameters they read and write; the
-# graphs of one model share a memory pool (they never run at the same time).
-_CAPTURED: "weakref.WeakKeyDictionary[DynamicsModel, dict]" = weakref.WeakKeyDictionary()
-_POOLS: "weakref.WeakKeyDictionary[DynamicsModel, tuple]" = weakref.WeakKeyDictionary()
-
-
 @dataclass
 class _Views:
     """Torch views of a step's arrays (no copies)."""
@@ -146,6 +117,34 @@ class _Views:
                    None if state_in.offsets is None else wp.to_torch(state_in.offsets),
                    wp.to_torch(state_out.positions), wp.to_torch(state_out.rotations),
                    None if shared_ids else wp.to_torch(state_out.object_ids))
+
+
+def _step_on_tape(model: DynamicsModel, state_in: State, state_out: State) -> State:
+    if state_out.positions.ptr == state_in.positions.ptr or state_out.rotations.ptr == state_in.rotations.ptr:
+        raise ValueError("state_out: on a wp.Tape, state_out must not share arrays with state_in")
+    v = _Views.of(state_in, state_out)
+
+    def advance(x, q_xyzw):
+        next_x, next_q = model(x, xyzw_to_wxyz(q_xyzw), v.object_ids, v.offsets)
+        return torch.stack([x[1], x[2], next_x]), wxyz_to_xyzw(next_q)
+
+    tape_call(advance, [state_in.positions, state_in.rotations], out=[state_out.positions, state_out.rotations])
+    if v.out_object_ids is not None:
+        v.out_object_ids.copy_(v.object_ids)
+    return state_out
+
+
+@dataclass
+class _CapturedStep:
+    graph: torch.cuda.CUDAGraph
+    plan: StepPlan
+    replays: int = 0
+
+
+# Captured steps of each model, keyed by the arrays and parameters they read and write; the
+# graphs of one model share a memory pool (they never run at the same time).
+_CAPTURED: "weakref.WeakKeyDictionary[DynamicsModel, dict]" = weakref.WeakKeyDictionary()
+_POOLS: "weakref.WeakKeyDictionary[DynamicsModel, tuple]" = weakref.WeakKeyDictionary()
 
 
 def _advance(model: DynamicsModel, v: _Views, plan: StepPlan | None = None) -> None:

@@ -146,17 +146,18 @@ class DynamicsModel(nn.Module):
             return self._step(positions, quats, object_ids, ids, offsets)
 
     def _checked_inputs(self, positions, quats, object_ids, offsets):
-        positions = check_tensor("positions", positions, (3, None, 3), dtypes=(torch.float32, torch.float64))
+        positions, quats, offsets = _checked_tensors(positions, quats, offsets)
         n = positions.shape[1]
-        if n == 0:
-            raise ValueError("positions: the scene is empty (N=0)")
-        quats = check_tensor("quats", quats, (n, 4), dtypes=(positions.dtype,), device=positions.device)
-        offsets = (torch.tensor([0, n], device=positions.device) if offsets is None
-                   else check_offsets("offsets", offsets, n, positions.device))
+        if offsets is None:
+            offsets = torch.tensor([0, n], device=positions.device)
         ids = membership(object_ids, n, self.config.object_centric).to(positions.dtype)
         if ids.shape[0] != n:
             raise ValueError(f"object_ids: expected {n} rows, got {ids.shape[0]}")
         return positions, quats, ids, offsets
+
+    def _check_fixed_shapes(self) -> None:
+        if self.config.architecture != "warpgs":
+            raise ValueError(f"plan: fixed-shape steps need architecture 'warpgs', not {self.config.architecture!r}")
 
     def plan(self, positions: torch.Tensor, quats: torch.Tensor, object_ids: torch.Tensor,
              offsets: torch.Tensor | None = None) -> StepPlan:
@@ -166,8 +167,7 @@ class DynamicsModel(nn.Module):
         least ``PLAN_MIN_SPARE`` more, at most the finer level's rows); the object count M,
         the scene count and the knn stages are fixed from these inputs.
         """
-        if self.config.architecture != "warpgs":
-            raise ValueError(f"plan: fixed-shape steps need architecture 'warpgs', not {self.config.architecture!r}")
+        self._check_fixed_shapes()
         positions, quats, ids, offsets = self._checked_inputs(positions, quats, object_ids, offsets)
         stages: dict = {}
         with trusted_values(), torch.no_grad():
@@ -180,15 +180,11 @@ class DynamicsModel(nn.Module):
         return StepPlan(ids.shape[1], tuple(capacities), {pair: stages[pair] for pair in PAIRS}, offsets, flags)
 
     def _planned_forward(self, positions, quats, object_ids, offsets, plan: StepPlan):
-        if self.config.architecture != "warpgs":
-            raise ValueError(f"plan: fixed-shape steps need architecture 'warpgs', not {self.config.architecture!r}")
+        self._check_fixed_shapes()
         with trusted_values():  # shapes, dtypes and devices only: values are flagged on the device
-            positions = check_tensor("positions", positions, (3, None, 3), dtypes=(torch.float32, torch.float64))
+            positions, quats, offsets = _checked_tensors(positions, quats, offsets)
             n = positions.shape[1]
-            if n == 0:
-                raise ValueError("positions: the scene is empty (N=0)")
-            quats = check_tensor("quats", quats, (n, 4), dtypes=(positions.dtype,), device=positions.device)
-            offsets = plan.offsets if offsets is None else check_offsets("offsets", offsets, n, positions.device)
+            offsets = plan.offsets if offsets is None else offsets
             if offsets.shape != plan.offsets.shape:
                 raise ValueError(f"plan: made for {len(plan.offsets) - 1} scenes, got {len(offsets) - 1} scenes")
             m = plan.num_objects
@@ -307,6 +303,18 @@ class DynamicsModel(nn.Module):
             return cls.load(path)
         with resources.as_file(resources.files("warpgs.assets") / "checkpoints" / PRETRAINED) as bundled:
             return cls.load(bundled)
+
+
+def _checked_tensors(positions, quats, offsets):
+    """positions (3, N, 3) with N > 0, quats (N, 4) of their dtype and device, offsets (B+1,) or None
+    (value checks only outside ``trusted_values()``)."""
+    positions = check_tensor("positions", positions, (3, None, 3), dtypes=(torch.float32, torch.float64))
+    n = positions.shape[1]
+    if n == 0:
+        raise ValueError("positions: the scene is empty (N=0)")
+    quats = check_tensor("quats", quats, (n, 4), dtypes=(positions.dtype,), device=positions.device)
+    offsets = None if offsets is None else check_offsets("offsets", offsets, n, positions.device)
+    return positions, quats, offsets
 
 
 def rollout(model: DynamicsModel, positions: torch.Tensor, quats: torch.Tensor, object_ids: torch.Tensor,

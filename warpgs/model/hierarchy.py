@@ -59,13 +59,14 @@ def _pool_level(fine: Level, cell: float, capacity: int | None) -> tuple[Level, 
     if capacity is not None:
         groups = torch.where(scene < num_scenes, groups, -1)  # the finer level's padding pools nowhere
     cluster, count = ops.voxel_clusters(fine.positions, cell, groups, capacity=capacity)
+    kept = count if capacity is None else capacity
     rows = count if capacity is None else capacity + 1  # row `capacity`: overflow and padding, dropped
-    positions = ops.voxel_pool(fine.positions, cluster, rows)[:rows - (capacity is not None)]
-    ids = ops.voxel_pool(fine.ids, cluster, rows)[:len(positions)]
+    positions = ops.voxel_pool(fine.positions, cluster, rows)[:kept]
+    ids = ops.voxel_pool(fine.ids, cluster, rows)[:kept]
     # Clusters are ordered by group = scene * M + object, so each scene's clusters are contiguous;
     # rows no point pools into stay in scene B, after the last offset.
     cluster_scene = torch.full((rows,), num_scenes, dtype=torch.int64, device=scene.device).scatter_(
-        0, cluster, scene)[:len(positions)]
+        0, cluster, scene)[:kept]
     # A fixed-size scatter, not bincount (which reads the largest value on the host).
     per_scene = torch.zeros(num_scenes + 1, dtype=torch.int64, device=scene.device).scatter_add_(
         0, cluster_scene, torch.ones_like(cluster_scene))
