@@ -6,7 +6,7 @@ importable) renders the same scene with the same cameras in the same process,
 and the table reports the time ratio and the largest pixel difference.
 
     python benchmarks/raster.py                              # CPU: 20k Gaussians at 320x240
-    python benchmarks/raster.py --device cuda --sizes 100000 1000000 --width 640 --height 480
+    python benchmarks/raster.py --device cuda --sizes 100000 1000000 --width 640 --height 480 --profile 100000
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from __future__ import annotations
 import argparse
 
 import torch
-from common import median_time, peak_memory
+from common import kernel_table, median_time, peak_memory
 
 import warpgs as wg
 
@@ -69,6 +69,8 @@ def main() -> None:
     parser.add_argument("--width", type=int, default=320)
     parser.add_argument("--height", type=int, default=240)
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--profile", type=int, nargs="+", default=[], metavar="N",
+                        help="also print where the device time of each implementation's passes at N Gaussians goes")
     args = parser.parse_args()
     cams = wg.Cameras.from_rig("table4", width=args.width, height=args.height, radius=0.7, elevation=0.5).to(args.device)
     try:
@@ -93,6 +95,13 @@ def main() -> None:
                 diff = float((ours() - theirs()).detach().abs().max())
                 print(f"| {n:,} | {label} | gsplat 1.5.3 | {tg * 1e3:.2f} | {memg:.1f} | {tg / t:.2f}x | {diff:.2e} |",
                       flush=True)
+    for n in args.profile:
+        g = make_scene(n, args.device)
+        runners = {"warpgs": warpgs_runner, "gsplat 1.5.3": gsplat_runner} if have_gsplat else {"warpgs": warpgs_runner}
+        for impl, runner in runners.items():
+            for backward in (False, True):
+                print(f"\n# {impl} {'fwd+bwd' if backward else 'fwd'}, {n:,} Gaussians\n")
+                print(kernel_table(runner(g, cams, backward), args.device), flush=True)
 
 
 if __name__ == "__main__":
