@@ -12,11 +12,13 @@ and the table reports the time ratio and the largest pixel difference.
 from __future__ import annotations
 
 import argparse
+import contextlib
 
 import torch
 from common import kernel_table, median_time, peak_memory
 
 import warpgs as wg
+from warpgs.checks import trusted_values
 
 
 def make_scene(n: int, device: str, seed: int = 0) -> wg.Gaussians:
@@ -33,12 +35,15 @@ def measure(fn, device: str, repeats: int) -> tuple[float, float]:
     return median_time(fn, device, repeats), peak_memory(fn, device)
 
 
-def warpgs_runner(g: wg.Gaussians, cams: wg.Cameras, backward: bool):
+def warpgs_runner(g: wg.Gaussians, cams: wg.Cameras, backward: bool, trusted: bool = True):
+    """warpgs.render as the training loop calls it (``trusted``: inside ``trusted_values()``, no
+    host reads for NaN scans), or as a user's first call, with them."""
     fields = [t.detach().clone().requires_grad_(backward) for t in (g.means, g.quats, g.log_scales,
                                                                     g.logit_opacities, g.sh)]
 
     def run():
-        out = wg.render(wg.Gaussians(*fields), cams)
+        with trusted_values() if trusted else contextlib.nullcontext():
+            out = wg.render(wg.Gaussians(*fields), cams)
         if backward:
             (out.rgb.sum() + out.alpha.sum()).backward()
         return out.rgb
@@ -88,7 +93,10 @@ def main() -> None:
             label = "fwd+bwd" if backward else "fwd"
             ours = warpgs_runner(g, cams, backward)
             t, mem = measure(ours, args.device, args.repeats)
-            print(f"| {n:,} | {label} | warpgs | {t * 1e3:.2f} | {mem:.1f} | 1.00x | |", flush=True)
+            print(f"| {n:,} | {label} | warpgs (as training calls it) | {t * 1e3:.2f} | {mem:.1f} | 1.00x | |", flush=True)
+            tc, memc = measure(warpgs_runner(g, cams, backward, trusted=False), args.device, args.repeats)
+            print(f"| {n:,} | {label} | warpgs, with value checks | {tc * 1e3:.2f} | {memc:.1f} | {tc / t:.2f}x | |",
+                  flush=True)
             if have_gsplat:
                 theirs = gsplat_runner(g, cams, backward)
                 tg, memg = measure(theirs, args.device, args.repeats)

@@ -32,6 +32,7 @@ NEAR_PLANE = wp.constant(0.01)  # [m] Gaussians closer to (or behind) the camera
 ALPHA_MIN = wp.constant(1.0 / 255.0)
 ALPHA_MAX = wp.constant(0.99)
 T_MIN = wp.constant(1.0e-4)
+DEPTH_MIN_ALPHA = wp.constant(1.0e-6)  # expected depth is 0 where less is drawn
 LOW_PASS = wp.constant(0.3)  # [px^2] added to the 2D covariance (anti-aliasing dilation)
 FOV_CLAMP = wp.constant(1.3)  # Jacobian evaluated inside 1.3x the field of view, as 3DGS does
 
@@ -103,8 +104,12 @@ def project_kernel(
     tile_rect: wp.array2d(dtype=wp.vec4i),
     tile_count: wp.array2d(dtype=int),
 ):
-    """Pair (c, j): camera c and Gaussian scene_start[c] + j of the scene camera c renders."""
+    """Pair (c, j): camera c and Gaussian scene_start[c] + j of the scene camera c renders.
+
+    Every pair's ``tile_count`` is written (0 when culled); the other outputs only for the
+    pairs that touch a tile, the only ones later stages read, so none needs zeroing."""
     c, j = wp.tid()
+    num_tiles = int(0)
     if j < scene_count[c]:
         g = scene_start[c] + j
         T = w2c[c]
@@ -151,7 +156,8 @@ def project_kernel(
                 y1 = int(wp.clamp(wp.floor((my + ey) / fts) + 1.0, 0.0, float(tiles_y)))
                 if x1 > x0 and y1 > y0:
                     tile_rect[c, j] = wp.vec4i(x0, y0, x1, y1)
-                    tile_count[c, j] = (x1 - x0) * (y1 - y0)
+                    num_tiles = (x1 - x0) * (y1 - y0)
+    tile_count[c, j] = num_tiles
 
 
 @wp.kernel(enable_backward=False)
@@ -240,14 +246,17 @@ def rasterize_forward_kernel(
     pairs_per_camera: int,
     scene_start: wp.array(dtype=int),
     rgb: wp.array3d(dtype=wp.vec3),
+    alpha: wp.array3d(dtype=float),
+    depth_out: wp.array3d(dtype=float),
     final_t: wp.array3d(dtype=float),
-    depth_sum: wp.array3d(dtype=float),
     last: wp.array3d(dtype=wp.int32),
     gamma: wp.array3d(dtype=float),
 ):
-    """One thread per pixel, launched as (image tile, pixel of the tile). With ``labels``
-    (C, H, W) non-empty, also gamma[g, c, labels - 1] = max over the label's pixels of
-    alpha T (label 0 = background)."""
+    """One thread per pixel, launched as (image tile, pixel of the tile): colour, alpha
+    A = 1 - T, expected depth D / A (0 where A <= ``DEPTH_MIN_ALPHA``), the final
+    transmittance T and one past the last contributor (kept for the backward). With
+    ``labels`` (C, H, W) non-empty, also gamma[g, c, labels - 1] = max over the label's
+    pixels of alpha T (label 0 = background)."""
     tile, t = wp.tid()
     pix = tile_pixel(tile, t, tiles_x, tiles_per_image)
     c = pix[0]
@@ -282,8 +291,13 @@ def rasterize_forward_kernel(
         T = next_t
         end = i + 1
     rgb[c, v, u] = acc + T * background
+    a_total = 1.0 - T
+    alpha[c, v, u] = a_total
+    z = float(0.0)
+    if a_total > DEPTH_MIN_ALPHA:
+        z = dsum / a_total
+    depth_out[c, v, u] = z
     final_t[c, v, u] = T
-    depth_sum[c, v, u] = dsum
     last[c, v, u] = end
 
 
@@ -300,10 +314,11 @@ def rasterize_backward_kernel(
     tiles_x: int,
     tiles_per_image: int,
     final_t: wp.array3d(dtype=float),
+    depth_out: wp.array3d(dtype=float),
     last: wp.array3d(dtype=wp.int32),
     grad_rgb: wp.array3d(dtype=wp.vec3),
     grad_alpha: wp.array3d(dtype=float),
-    grad_depth_sum: wp.array3d(dtype=float),
+    grad_depth_out: wp.array3d(dtype=float),
     grad_mean2d: wp.array(dtype=wp.vec2),
     grad_conic: wp.array(dtype=wp.vec3),
     grad_color: wp.array(dtype=wp.vec3),
@@ -314,7 +329,8 @@ def rasterize_backward_kernel(
 
     With w_j = alpha_j T_j, C = sum w_j c_j + T_N bg, D = sum w_j z_j, A = 1 - T_N:
     dC/dalpha_j = T_j c_j - (S_j + T_N bg) / (1 - alpha_j), S_j = sum_{k>j} w_k c_k,
-    and likewise for D (without background); dA/dalpha_j = T_N / (1 - alpha_j).
+    and likewise for D (without background); dA/dalpha_j = T_N / (1 - alpha_j). The expected
+    depth D / A passes its gradient on to D (1 / A) and A (-depth / A).
 
     The lanes of a warp walk their tile's list in lockstep (from the warp's furthest
     last contributor), sum each Gaussian's gradient over the warp and let one lane
@@ -338,7 +354,11 @@ def rasterize_backward_kernel(
         t_final = final_t[c, v, u]
         g_rgb = grad_rgb[c, v, u]
         g_a = grad_alpha[c, v, u]
-        g_d = grad_depth_sum[c, v, u]
+        a_total = 1.0 - t_final
+        if a_total > DEPTH_MIN_ALPHA:
+            g_z = grad_depth_out[c, v, u]
+            g_d = g_z / a_total
+            g_a = g_a - g_z * depth_out[c, v, u] / a_total
         own_last = int(last[c, v, u])
     T = t_final
     behind_rgb = wp.vec3(0.0)

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from .atomic import atomic_write
-from .checks import as_tensor, check_offsets
+from .checks import as_tensor, check_offsets, values_trusted
 from .npzfile import load_npz
 from .plyfile import read_ply, write_ply
 
@@ -68,6 +68,10 @@ class Gaussians:
             object drawn with label m+1 in label images); or soft ids (N, M)
             float, each row a distribution over the M objects.
         offsets: ``None`` for one scene, else (B+1,) int64 scene boundaries.
+
+    Construction checks shapes, dtypes and devices, and the values (NaN / Inf, zero
+    quaternions, ids, offsets) unless inside ``warpgs.checks.trusted_values()``: those
+    checks read back from the device, which a hot loop on tensors it made itself can skip.
     """
 
     _FLOAT_FIELDS = ("means", "quats", "log_scales", "logit_opacities", "sh")
@@ -103,13 +107,20 @@ class Gaussians:
                 sh_degree_for_coeffs(t.shape[1])
             elif tuple(t.shape) != expected[name]:
                 raise ValueError(f"{name}: expected shape {expected[name]}, got {tuple(t.shape)}")
-        for name in self._FLOAT_FIELDS:
-            if not bool(torch.isfinite(getattr(self, name)).all()):
-                raise ValueError(f"{name}: contains NaN or Inf")
-        if n and not bool((self.quats.detach().norm(dim=1) > 0).all()):
-            raise ValueError("quats: a quaternion has zero norm, it cannot be normalised to a rotation")
+        if not values_trusted():
+            self._check_values()
         self._validate_object_ids(n)
         self._validate_offsets(n)
+
+    def _check_values(self) -> None:
+        """NaN / Inf in any field and zero quaternions, in one host read (each read waits for the device)."""
+        fields = [getattr(self, name).detach() for name in self._FLOAT_FIELDS]
+        bad = torch.stack([~torch.isfinite(t).all() for t in fields] + [(fields[1].norm(dim=1) == 0).any()]).tolist()
+        for name, is_bad in zip(self._FLOAT_FIELDS, bad):
+            if is_bad:
+                raise ValueError(f"{name}: contains NaN or Inf")
+        if bad[-1]:
+            raise ValueError("quats: a quaternion has zero norm, it cannot be normalised to a rotation")
 
     def _validate_object_ids(self, n: int) -> None:
         ids = self.object_ids
@@ -122,17 +133,21 @@ class Gaussians:
                 raise TypeError(f"object_ids: hard ids must be int64, got {ids.dtype}")
             if ids.shape[0] != n:
                 raise ValueError(f"object_ids: expected shape (N={n},), got {tuple(ids.shape)}")
-            if n and int(ids.min()) < 0:
+            if n and not values_trusted() and int(ids.min()) < 0:
                 raise ValueError("object_ids: hard ids must be >= 0 (object index 0..M-1)")
         elif ids.ndim == 2:
             if ids.dtype != self.means.dtype:
                 raise TypeError(f"object_ids: soft ids must have dtype {self.means.dtype}, got {ids.dtype}")
             if ids.shape[0] != n or ids.shape[1] < 1:
                 raise ValueError(f"object_ids: expected soft ids of shape (N={n}, M>=1), got {tuple(ids.shape)}")
-            if not bool(torch.isfinite(ids).all()) or (n and float(ids.min()) < 0):
-                raise ValueError("object_ids: soft ids must be finite and >= 0")
-            if n and not torch.allclose(ids.detach().sum(1), torch.ones(n, dtype=ids.dtype, device=ids.device), atol=1e-3):
-                raise ValueError("object_ids: every row of soft ids must sum to 1")
+            if n and not values_trusted():
+                d = ids.detach()
+                negative, off_one = torch.stack([~torch.isfinite(d).all() | (d.min() < 0),
+                                                 ((d.sum(1) - 1).abs() > 1e-3).any()]).tolist()
+                if negative:
+                    raise ValueError("object_ids: soft ids must be finite and >= 0")
+                if off_one:
+                    raise ValueError("object_ids: every row of soft ids must sum to 1")
         else:
             raise ValueError(f"object_ids: expected (N,) hard or (N, M) soft ids, got shape {tuple(ids.shape)}")
 

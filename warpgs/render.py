@@ -16,7 +16,7 @@ import warp as wp
 
 from .bridge import kernel_arg, to_warp, torch_stream
 from .cameras import Cameras
-from .checks import check_tensor, checked_range
+from .checks import check_tensor, checked_range, values_trusted
 from .gaussians import Gaussians
 from .kernels import raster
 
@@ -69,11 +69,13 @@ def _project(setup: _Setup, means, quats, log_scales, logit_opacities, sh, wd, a
     """Launch the projection (or, with ``adjoint`` = (pair grads, input grads), its adjoint)."""
     c, n = len(setup.cams), setup.pairs_per_camera
     dev = means.device
-    pairs = dict(mean2d=torch.zeros(c, n, 2, device=dev), conic=torch.zeros(c, n, 3, device=dev),
-                 color=torch.zeros(c, n, 3, device=dev), opacity=torch.zeros(c, n, device=dev),
-                 depth=torch.zeros(c, n, device=dev))
-    rect = torch.zeros(c, n, 4, dtype=torch.int32, device=dev)
-    count = torch.zeros(c, n, dtype=torch.int32, device=dev)
+    # Uninitialised: the kernel writes every pair's tile count and the rest only where a later
+    # stage reads it (pairs that touch a tile).
+    pairs = dict(mean2d=torch.empty(c, n, 2, device=dev), conic=torch.empty(c, n, 3, device=dev),
+                 color=torch.empty(c, n, 3, device=dev), opacity=torch.empty(c, n, device=dev),
+                 depth=torch.empty(c, n, device=dev))
+    rect = torch.empty(c, n, 4, dtype=torch.int32, device=dev)
+    count = torch.empty(c, n, dtype=torch.int32, device=dev)
     vec = {"mean2d": wp.vec2, "conic": wp.vec3, "color": wp.vec3, "opacity": None, "depth": None}
     inputs = [kernel_arg(means, wp.vec3), kernel_arg(quats, wp.vec4), kernel_arg(log_scales, wp.vec3),
               kernel_arg(logit_opacities), kernel_arg(sh, wp.vec3), *_camera_arrays(setup.cams),
@@ -118,11 +120,11 @@ def _flat(t: torch.Tensor, dtype=None):
 
 
 def _composite(setup: _Setup, pairs, ranges, values, wd, labels=None, gamma=None):
+    """rgb, alpha, expected depth, final transmittance and last contributor of every pixel."""
     c, h, w = len(setup.cams), setup.cams.height, setup.cams.width
     dev = ranges.device
     rgb = torch.empty(c, h, w, 3, device=dev)
-    final_t = torch.empty(c, h, w, device=dev)
-    depth_sum = torch.empty(c, h, w, device=dev)
+    alpha, depth, final_t = torch.empty(3, c, h, w, device=dev).unbind(0)
     last = torch.empty(c, h, w, dtype=torch.int32, device=dev)
     if labels is None:
         labels = torch.zeros(0, 0, 0, dtype=torch.int32, device=dev)
@@ -132,10 +134,16 @@ def _composite(setup: _Setup, pairs, ranges, values, wd, labels=None, gamma=None
                       _flat(pairs["conic"], wp.vec3), _flat(pairs["color"], wp.vec3), _flat(pairs["opacity"]),
                       _flat(pairs["depth"]), wp.vec3(*setup.background.tolist()), setup.tiles_x,
                       setup.tiles_per_image, kernel_arg(labels), setup.pairs_per_camera, kernel_arg(setup.scene_start)],
-              outputs=[kernel_arg(rgb, wp.vec3), kernel_arg(final_t), kernel_arg(depth_sum), kernel_arg(last),
-                       kernel_arg(gamma)],
+              outputs=[kernel_arg(rgb, wp.vec3), kernel_arg(alpha), kernel_arg(depth), kernel_arg(final_t),
+                       kernel_arg(last), kernel_arg(gamma)],
               device=wd)
-    return rgb, final_t, depth_sum, last
+    return rgb, alpha, depth, final_t, last
+
+
+def _zeros_like_each(tensors) -> list[torch.Tensor]:
+    """Zeroed tensors shaped like ``tensors``, views of one buffer (one fill instead of one each)."""
+    flat = torch.zeros(sum(t.numel() for t in tensors), device=tensors[0].device)
+    return [part.view(t.shape) for part, t in zip(flat.split([t.numel() for t in tensors]), tensors)]
 
 
 class _Rasterize(torch.autograd.Function):
@@ -144,27 +152,27 @@ class _Rasterize(torch.autograd.Function):
         with torch_stream(means.device) as wd:
             pairs, rect, count = _project(setup, means, quats, log_scales, logit_opacities, sh, wd)
             ranges, values = _bin_and_sort(setup, pairs, rect, count, wd)
-            rgb, final_t, depth_sum, last = _composite(setup, pairs, ranges, values, wd)
+            rgb, alpha, depth, final_t, last = _composite(setup, pairs, ranges, values, wd)
         ctx.setup = setup
         ctx.pairs = pairs
-        ctx.save_for_backward(means, quats, log_scales, logit_opacities, sh, ranges, values, final_t, last)
-        return rgb, 1.0 - final_t, depth_sum
+        ctx.save_for_backward(means, quats, log_scales, logit_opacities, sh, ranges, values, final_t, depth, last)
+        return rgb, alpha, depth
 
     @staticmethod
-    def backward(ctx, grad_rgb, grad_alpha, grad_depth_sum):
-        means, quats, log_scales, logit_opacities, sh, ranges, values, final_t, last = ctx.saved_tensors
+    def backward(ctx, grad_rgb, grad_alpha, grad_depth):
+        means, quats, log_scales, logit_opacities, sh, ranges, values, final_t, depth, last = ctx.saved_tensors
         setup, pairs = ctx.setup, ctx.pairs
         c, h, w = final_t.shape
-        grads = {k: torch.zeros_like(v) for k, v in pairs.items()}
-        input_grads = [torch.zeros_like(t) for t in (means, quats, log_scales, logit_opacities, sh)]
+        grads = dict(zip(pairs, _zeros_like_each(list(pairs.values()))))
+        input_grads = _zeros_like_each([means, quats, log_scales, logit_opacities, sh])
         with torch_stream(means.device) as wd:
             wp.launch(raster.rasterize_backward_kernel, dim=(c * setup.tiles_per_image, raster.TILE_SIZE ** 2),
                       inputs=[kernel_arg(ranges, wp.vec2i), kernel_arg(values), _flat(pairs["mean2d"], wp.vec2),
                               _flat(pairs["conic"], wp.vec3), _flat(pairs["color"], wp.vec3),
                               _flat(pairs["opacity"]), _flat(pairs["depth"]), wp.vec3(*setup.background.tolist()),
-                              setup.tiles_x, setup.tiles_per_image, kernel_arg(final_t), kernel_arg(last),
-                              kernel_arg(grad_rgb.contiguous(), wp.vec3), kernel_arg(grad_alpha.contiguous()),
-                              kernel_arg(grad_depth_sum.contiguous())],
+                              setup.tiles_x, setup.tiles_per_image, kernel_arg(final_t), kernel_arg(depth),
+                              kernel_arg(last), kernel_arg(grad_rgb.contiguous(), wp.vec3),
+                              kernel_arg(grad_alpha.contiguous()), kernel_arg(grad_depth.contiguous())],
                       outputs=[_flat(grads["mean2d"], wp.vec2), _flat(grads["conic"], wp.vec3),
                                _flat(grads["color"], wp.vec3), _flat(grads["opacity"]), _flat(grads["depth"])],
                       device=wd)
@@ -187,19 +195,33 @@ def _setup(gaussians, cameras, background, sh_degree, camera_scenes) -> tuple[_S
         sh_degree = gaussians.sh_degree
     if not isinstance(sh_degree, int) or not 0 <= sh_degree <= gaussians.sh_degree:
         raise ValueError(f"sh_degree: expected an int in 0..{gaussians.sh_degree} (the Gaussians' degree), got {sh_degree!r}")
-    b, c = gaussians.num_scenes, len(cameras)
+    b, c, n = gaussians.num_scenes, len(cameras), len(gaussians)
+    # What the launches need on the host, read in one go (each read waits for the device): the
+    # range of given camera_scenes (a value check) and the largest packed scene.
+    reads = []
     if camera_scenes is None:
         if c % b:
             raise ValueError(f"cameras: {c} cameras cannot be split evenly over {b} packed scenes; pass camera_scenes")
         camera_scenes = torch.arange(b, device=dev).repeat_interleave(c // b)
-    camera_scenes = check_tensor("camera_scenes", camera_scenes, (c,), dtypes=(torch.int64,), device=dev)
-    span = checked_range(camera_scenes)
-    if span and (span[0] < 0 or span[1] >= b):
+    else:
+        camera_scenes = check_tensor("camera_scenes", camera_scenes, (c,), dtypes=(torch.int64,), device=dev)
+        if c and not values_trusted():
+            reads += list(torch.aminmax(camera_scenes))
+    if b > 1:
+        reads.append((gaussians.offsets[1:] - gaussians.offsets[:-1]).max())
+    values = torch.stack(reads).tolist() if reads else []
+    if len(values) - (b > 1) == 2 and (values[0] < 0 or values[1] >= b):
         raise ValueError(f"camera_scenes: values must lie in [0, {b}) (the packed scenes)")
-    off = gaussians.scene_offsets
-    start = off[camera_scenes].to(torch.int32).contiguous()
-    count = (off[camera_scenes + 1] - off[camera_scenes]).to(torch.int32).contiguous()
-    setup = _Setup(cameras, start, count, max(int(count.max()), 1), sh_degree, background)
+    if b > 1:
+        off = gaussians.offsets
+        start = off[camera_scenes].to(torch.int32)
+        count = (off[camera_scenes + 1] - off[camera_scenes]).to(torch.int32)
+        largest = values[-1]
+    else:  # no device tensor to index (torch.tensor to the device would wait for it, too)
+        start = torch.zeros(c, dtype=torch.int32, device=dev)
+        count = torch.full((c,), n, dtype=torch.int32, device=dev)
+        largest = n
+    setup = _Setup(cameras, start, count, max(largest, 1), sh_degree, background)
     return setup, gaussians.to(dtype=torch.float32)
 
 
@@ -219,10 +241,9 @@ def render(gaussians: Gaussians, cameras: Cameras, background=None, sh_degree: i
         :class:`RenderOutput` with rgb (C, H, W, 3), alpha (C, H, W), depth (C, H, W).
     """
     setup, g = _setup(gaussians, cameras, background, sh_degree, camera_scenes)
-    rgb, alpha, depth_sum = _Rasterize.apply(setup, g.means.contiguous(), g.quats.contiguous(),
-                                             g.log_scales.contiguous(), g.logit_opacities.contiguous(),
-                                             g.sh.contiguous())
-    depth = torch.where(alpha > 1e-6, depth_sum / alpha.clamp_min(1e-6), torch.zeros_like(depth_sum))
+    rgb, alpha, depth = _Rasterize.apply(setup, g.means.contiguous(), g.quats.contiguous(),
+                                         g.log_scales.contiguous(), g.logit_opacities.contiguous(),
+                                         g.sh.contiguous())
     return RenderOutput(rgb, alpha, depth)
 
 

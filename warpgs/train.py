@@ -32,6 +32,7 @@ from tqdm import tqdm
 
 from .atomic import atomic_write
 from .cameras import Cameras
+from .checks import trusted_values
 from .checkpoint import config_hash, digest, load_checkpoint, save_checkpoint
 from .data import Sample, SceneDataset, default_dataset_root
 from .distributed import World, init_world
@@ -107,7 +108,8 @@ def batch_loss(model: DynamicsModel, samples: list[Sample], cfg: TrainConfig) ->
     for k in range(cfg.future):
         x, q = model(torch.stack(history[-3:]), q, g.object_ids, g.offsets)
         history.append(x)
-        out = render(g.replace(means=x, quats=q), cams, camera_scenes=camera_scenes)
+        with trusted_values():  # the model's own outputs; a NaN shows in the loss, which the loop checks
+            out = render(g.replace(means=x, quats=q), cams, camera_scenes=camera_scenes)
         l1 = (out.rgb - images[k]).abs().flatten(1).mean(1).reshape(len(samples), per_scene).mean(1)
         huber = torch.nn.functional.huber_loss(x, positions[3 + k], delta=cfg.huber_delta, reduction="none").mean(1)
         pos = torch.zeros(len(samples), device=device).index_add(0, scene, huber) / counts
