@@ -109,7 +109,9 @@ def _bin_and_sort(setup: _Setup, pairs, rect, count, wd):
                   inputs=[kernel_arg(rect, wp.vec4i), kernel_arg(offset.view(count.shape)), kernel_arg(count),
                           kernel_arg(depth_bits), setup.tiles_x, setup.tiles_per_image],
                   outputs=[kernel_arg(keys), kernel_arg(values)], device=wd)
-        wp.utils.radix_sort_pairs(to_warp(keys), to_warp(values), total)
+        # The sort passes cover the depth bits and the tile id's bits only (8 bits a pass).
+        tile_bits = (len(setup.cams) * setup.tiles_per_image - 1).bit_length()
+        wp.utils.radix_sort_pairs(to_warp(keys), to_warp(values), total, end_bit=32 + tile_bits)
         wp.launch(raster.tile_ranges_kernel, dim=total, inputs=[kernel_arg(keys), total],
                   outputs=[kernel_arg(ranges, wp.vec2i)], device=wd)
     return ranges, values[:max(total, 1)]
