@@ -230,6 +230,10 @@ def gaussian_alpha(m2: wp.vec2, cn: wp.vec3, o: float, px: float, py: float):
     return wp.vec4(alpha, dx, dy, G)
 
 
+TILE_PIXELS = wp.constant(TILE_SIZE * TILE_SIZE)  # a tile's pixels: the threads of its block
+_batch_gaussian = wp.types.vector(length=6, dtype=float)  # mean x, y, conic a, b, c, opacity
+
+
 @wp.kernel(enable_backward=False)
 def rasterize_forward_kernel(
     ranges: wp.array(dtype=wp.vec2i),
@@ -252,19 +256,26 @@ def rasterize_forward_kernel(
     last: wp.array3d(dtype=wp.int32),
     gamma: wp.array3d(dtype=float),
 ):
-    """One thread per pixel, launched as (image tile, pixel of the tile): colour, alpha
-    A = 1 - T, expected depth D / A (0 where A <= ``DEPTH_MIN_ALPHA``), the final
-    transmittance T and one past the last contributor (kept for the backward). With
-    ``labels`` (C, H, W) non-empty, also gamma[g, c, labels - 1] = max over the label's
-    pixels of alpha T (label 0 = background)."""
+    """One thread per pixel, launched as (image tile, pixel of the tile) with a block per
+    tile: colour, alpha A = 1 - T, expected depth D / A (0 where A <= ``DEPTH_MIN_ALPHA``),
+    the final transmittance T and one past the last contributor (kept for the backward).
+    With ``labels`` (C, H, W) non-empty, also gamma[g, c, labels - 1] = max over the label's
+    pixels of alpha T (label 0 = background).
+
+    The block walks its tile's list in batches of one Gaussian per thread: each thread loads
+    one into shared memory, then every pixel composites the batch from there (the loads of a
+    batch overlap instead of each pixel waiting on each Gaussian in turn). The block stops
+    once all its pixels are saturated. On CPU a block is one thread, so a batch one Gaussian.
+    """
     tile, t = wp.tid()
     pix = tile_pixel(tile, t, tiles_x, tiles_per_image)
     c = pix[0]
     v = pix[1]
     u = pix[2]
-    if v >= rgb.shape[1] or u >= rgb.shape[2]:
-        return
+    inside = v < rgb.shape[1] and u < rgb.shape[2]
     rng = ranges[tile]
+    lanes = wp.block_dim()
+    lane = t % lanes
     px = float(u) + 0.5
     py = float(v) + 0.5
     T = float(1.0)
@@ -272,33 +283,57 @@ def rasterize_forward_kernel(
     dsum = float(0.0)
     end = rng[0]
     label = int(0)
-    if labels.shape[0] > 0:
+    if inside and labels.shape[0] > 0:
         label = labels[c, v, u]
-    for i in range(rng[0], rng[1]):
-        pair = values[i]
-        a = gaussian_alpha(mean2d[pair], conic[pair], opacity[pair], px, py)[0]
-        if a == 0.0:
-            continue
-        next_t = T * (1.0 - a)
-        if next_t < T_MIN:
+    done = int(1)
+    if inside:
+        done = 0
+    batch_pair = wp.tile_zeros(shape=TILE_PIXELS, dtype=int, storage="shared")
+    batch = wp.tile_zeros(shape=TILE_PIXELS, dtype=_batch_gaussian, storage="shared")
+    start = rng[0]
+    while start < rng[1]:
+        # A block-wide reduction: also the barrier before this batch overwrites the last one.
+        if wp.tile_extract(wp.tile_sum(wp.tile(done)), 0) == lanes:
             break
-        wgt = a * T
-        acc = acc + wgt * color[pair]
-        dsum = dsum + wgt * depth[pair]
-        if label > 0:
-            g = scene_start[c] + (int(pair) - c * pairs_per_camera)
-            wp.atomic_max(gamma, g, c, label - 1, wgt)
-        T = next_t
-        end = i + 1
-    rgb[c, v, u] = acc + T * background
-    a_total = 1.0 - T
-    alpha[c, v, u] = a_total
-    z = float(0.0)
-    if a_total > DEPTH_MIN_ALPHA:
-        z = dsum / a_total
-    depth_out[c, v, u] = z
-    final_t[c, v, u] = T
-    last[c, v, u] = end
+        i = start + lane
+        has = i < rng[1]
+        pair = int(0)
+        if has:
+            pair = int(values[i])
+        m2 = mean2d[pair]
+        cn = conic[pair]
+        wp.tile_scatter_masked(batch_pair, lane, pair, has)
+        wp.tile_scatter_masked(batch, lane, _batch_gaussian(m2[0], m2[1], cn[0], cn[1], cn[2], opacity[pair]), has)
+        count = wp.min(lanes, rng[1] - start)
+        if done == 0:
+            for b in range(count):
+                gb = wp.tile_extract(batch, b)
+                a = gaussian_alpha(wp.vec2(gb[0], gb[1]), wp.vec3(gb[2], gb[3], gb[4]), gb[5], px, py)[0]
+                if a == 0.0:
+                    continue
+                next_t = T * (1.0 - a)
+                if next_t < T_MIN:
+                    done = 1
+                    break
+                g = wp.tile_extract(batch_pair, b)
+                wgt = a * T
+                acc = acc + wgt * color[g]
+                dsum = dsum + wgt * depth[g]
+                if label > 0:
+                    wp.atomic_max(gamma, scene_start[c] + (g - c * pairs_per_camera), c, label - 1, wgt)
+                T = next_t
+                end = start + b + 1
+        start += lanes
+    if inside:
+        rgb[c, v, u] = acc + T * background
+        a_total = 1.0 - T
+        alpha[c, v, u] = a_total
+        z = float(0.0)
+        if a_total > DEPTH_MIN_ALPHA:
+            z = dsum / a_total
+        depth_out[c, v, u] = z
+        final_t[c, v, u] = T
+        last[c, v, u] = end
 
 
 @wp.kernel(enable_backward=False)

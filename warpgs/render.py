@@ -131,14 +131,14 @@ def _composite(setup: _Setup, pairs, ranges, values, wd, labels=None, gamma=None
     if labels is None:
         labels = torch.zeros(0, 0, 0, dtype=torch.int32, device=dev)
         gamma = torch.zeros(0, 0, 0, device=dev)
-    wp.launch(raster.rasterize_forward_kernel, dim=(c * setup.tiles_per_image, raster.TILE_SIZE ** 2),
+    wp.launch(raster.rasterize_forward_kernel, dim=(c * setup.tiles_per_image, raster.TILE_PIXELS),
               inputs=[kernel_arg(ranges, wp.vec2i), kernel_arg(values), _flat(pairs["mean2d"], wp.vec2),
                       _flat(pairs["conic"], wp.vec3), _flat(pairs["color"], wp.vec3), _flat(pairs["opacity"]),
                       _flat(pairs["depth"]), wp.vec3(*setup.background.tolist()), setup.tiles_x,
                       setup.tiles_per_image, kernel_arg(labels), setup.pairs_per_camera, kernel_arg(setup.scene_start)],
               outputs=[kernel_arg(rgb, wp.vec3), kernel_arg(alpha), kernel_arg(depth), kernel_arg(final_t),
                        kernel_arg(last), kernel_arg(gamma)],
-              device=wd)
+              block_dim=raster.TILE_PIXELS, device=wd)
     return rgb, alpha, depth, final_t, last
 
 
@@ -168,7 +168,7 @@ class _Rasterize(torch.autograd.Function):
         grads = dict(zip(pairs, _zeros_like_each(list(pairs.values()))))
         input_grads = _zeros_like_each([means, quats, log_scales, logit_opacities, sh])
         with torch_stream(means.device) as wd:
-            wp.launch(raster.rasterize_backward_kernel, dim=(c * setup.tiles_per_image, raster.TILE_SIZE ** 2),
+            wp.launch(raster.rasterize_backward_kernel, dim=(c * setup.tiles_per_image, raster.TILE_PIXELS),
                       inputs=[kernel_arg(ranges, wp.vec2i), kernel_arg(values), _flat(pairs["mean2d"], wp.vec2),
                               _flat(pairs["conic"], wp.vec3), _flat(pairs["color"], wp.vec3),
                               _flat(pairs["opacity"]), _flat(pairs["depth"]), wp.vec3(*setup.background.tolist()),
