@@ -89,7 +89,8 @@ def project_kernel(
     logit_opacities: wp.array(dtype=float),
     sh: wp.array2d(dtype=wp.vec3),
     w2c: wp.array(dtype=wp.mat44),
-    intrinsics: wp.array(dtype=wp.mat33),
+    intrinsics: wp.array(dtype=wp.vec4),
+    centers: wp.array(dtype=wp.vec3),
     scene_start: wp.array(dtype=int),
     scene_count: wp.array(dtype=int),
     sh_degree: int,
@@ -115,9 +116,9 @@ def project_kernel(
         R = wp.mat33(T[0, 0], T[0, 1], T[0, 2], T[1, 0], T[1, 1], T[1, 2], T[2, 0], T[2, 1], T[2, 2])
         p = R * means[g] + wp.vec3(T[0, 3], T[1, 3], T[2, 3])
         if p[2] > NEAR_PLANE:
-            K = intrinsics[c]
-            fx = K[0, 0]
-            fy = K[1, 1]
+            k = intrinsics[c]
+            fx = k[0]
+            fy = k[1]
             inv_z = 1.0 / p[2]
             lim_x = FOV_CLAMP * 0.5 * float(width) / fx
             lim_y = FOV_CLAMP * 0.5 * float(height) / fy
@@ -135,14 +136,13 @@ def project_kernel(
             o = 1.0 / (1.0 + wp.exp(-logit_opacities[g]))
             if det > 0.0 and o > ALPHA_MIN:
                 inv_det = 1.0 / det
-                mx = fx * p[0] * inv_z + K[0, 2]
-                my = fy * p[1] * inv_z + K[1, 2]
+                mx = fx * p[0] * inv_z + k[2]
+                my = fy * p[1] * inv_z + k[3]
                 mean2d[c, j] = wp.vec2(mx, my)
                 conic[c, j] = wp.vec3(d * inv_det, -b * inv_det, a * inv_det)
                 opacity[c, j] = o
                 depth[c, j] = p[2]
-                center = -(wp.transpose(R) * wp.vec3(T[0, 3], T[1, 3], T[2, 3]))  # the camera's, in world
-                color[c, j] = sh_to_rgb(sh, g, sh_degree, wp.normalize(means[g] - center))
+                color[c, j] = sh_to_rgb(sh, g, sh_degree, wp.normalize(means[g] - centers[c]))
                 # Bounding box of the ellipse where alpha = o exp(-r^2 / 2) stays >= 1/255.
                 r2 = 2.0 * wp.log(o / ALPHA_MIN)
                 ex = wp.sqrt(a * r2)
