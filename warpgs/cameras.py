@@ -132,8 +132,8 @@ class Cameras:
 
     @property
     def centers(self) -> torch.Tensor:
-        """Camera centres in world coordinates [m], (C, 3)."""
-        return self.c2w[:, :3, 3]
+        """Camera centres in world coordinates [m], (C, 3): -R^T t (one op; the renderer asks each call)."""
+        return -torch.einsum("cji,cj->ci", self.w2c[:, :3, :3], self.w2c[:, :3, 3])
 
     def world_to_camera(self, points: torch.Tensor) -> torch.Tensor:
         """World points (N, 3) -> camera-frame points (C, N, 3)."""

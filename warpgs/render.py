@@ -65,33 +65,39 @@ def _camera_arrays(cams: Cameras):
             kernel_arg(cams.centers.float().contiguous(), wp.vec3))
 
 
+_PAIR_VECS = {"mean2d": wp.vec2, "conic": wp.vec3, "color": wp.vec3, "opacity": None, "depth": None}
+
+
 def _project(setup: _Setup, means, quats, log_scales, logit_opacities, sh, wd, adjoint=None):
-    """Launch the projection (or, with ``adjoint`` = (pair grads, input grads), its adjoint)."""
+    """Launch the projection; returns the per-pair arrays, tile rectangles and tile counts.
+
+    With ``adjoint`` = (the forward's pair arrays, their gradients, input gradients) it launches
+    the adjoint instead, which replays the forward into the same pair arrays.
+    """
     c, n = len(setup.cams), setup.pairs_per_camera
     dev = means.device
-    # Uninitialised: the kernel writes every pair's tile count and the rest only where a later
-    # stage reads it (pairs that touch a tile).
-    pairs = dict(mean2d=torch.empty(c, n, 2, device=dev), conic=torch.empty(c, n, 3, device=dev),
-                 color=torch.empty(c, n, 3, device=dev), opacity=torch.empty(c, n, device=dev),
-                 depth=torch.empty(c, n, device=dev))
+    if adjoint is None:
+        # Uninitialised: the kernel writes every pair's tile count and the rest only where a
+        # later stage reads it (pairs that touch a tile).
+        pairs = {k: torch.empty(c, n, *([] if v is None else [v._length_]), device=dev) for k, v in _PAIR_VECS.items()}
+    else:
+        pairs, pair_grads, input_grads = adjoint
     rect = torch.empty(c, n, 4, dtype=torch.int32, device=dev)
     count = torch.empty(c, n, dtype=torch.int32, device=dev)
-    vec = {"mean2d": wp.vec2, "conic": wp.vec3, "color": wp.vec3, "opacity": None, "depth": None}
     inputs = [kernel_arg(means, wp.vec3), kernel_arg(quats, wp.vec4), kernel_arg(log_scales, wp.vec3),
               kernel_arg(logit_opacities), kernel_arg(sh, wp.vec3), *_camera_arrays(setup.cams),
               kernel_arg(setup.scene_start), kernel_arg(setup.scene_count), setup.sh_degree,
               setup.cams.width, setup.cams.height]
-    outputs = [kernel_arg(pairs[k], vec[k]) for k in pairs] + [kernel_arg(rect, wp.vec4i), kernel_arg(count)]
+    outputs = [kernel_arg(pairs[k], v) for k, v in _PAIR_VECS.items()] + [kernel_arg(rect, wp.vec4i), kernel_arg(count)]
     if adjoint is None:
         wp.launch(raster.project_kernel, dim=(c, n), inputs=inputs, outputs=outputs, device=wd)
-        return pairs, rect, count
-    pair_grads, input_grads = adjoint
-    vecs = [wp.vec3, wp.vec4, wp.vec3, None, wp.vec3]
-    adj_inputs = [kernel_arg(t, v) for t, v in zip(input_grads, vecs)] + [None] * (len(inputs) - 5)
-    adj_outputs = [kernel_arg(pair_grads[k], vec[k]) for k in pairs] + [None, None]
-    wp.launch(raster.project_kernel, dim=(c, n), inputs=inputs, outputs=outputs, adj_inputs=adj_inputs,
-              adj_outputs=adj_outputs, adjoint=True, device=wd)
-    return None
+    else:
+        vecs = [wp.vec3, wp.vec4, wp.vec3, None, wp.vec3]
+        adj_inputs = [kernel_arg(t, v) for t, v in zip(input_grads, vecs)] + [None] * (len(inputs) - 5)
+        adj_outputs = [kernel_arg(pair_grads[k], v) for k, v in _PAIR_VECS.items()] + [None, None]
+        wp.launch(raster.project_kernel, dim=(c, n), inputs=inputs, outputs=outputs, adj_inputs=adj_inputs,
+                  adj_outputs=adj_outputs, adjoint=True, device=wd)
+    return pairs, rect, count
 
 
 def _bin_and_sort(setup: _Setup, pairs, rect, count, wd):
@@ -178,7 +184,7 @@ class _Rasterize(torch.autograd.Function):
                       outputs=[_flat(grads["mean2d"], wp.vec2), _flat(grads["conic"], wp.vec3),
                                _flat(grads["color"], wp.vec3), _flat(grads["opacity"]), _flat(grads["depth"])],
                       device=wd)
-            _project(setup, means, quats, log_scales, logit_opacities, sh, wd, adjoint=(grads, input_grads))
+            _project(setup, means, quats, log_scales, logit_opacities, sh, wd, adjoint=(pairs, grads, input_grads))
         return (None, *input_grads)
 
 
