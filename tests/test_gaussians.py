@@ -4,6 +4,7 @@ import torch
 from conftest import DEVICES, random_gaussians
 
 import warpgs as wg
+from warpgs.checks import trusted_values
 from warpgs.plyfile import read_ply
 
 
@@ -55,6 +56,28 @@ def test_validation_names_the_bad_field(field, value, err, match):
     fields[field] = value
     with pytest.raises(err, match=match):
         wg.Gaussians(**fields)
+
+
+@pytest.mark.parametrize("field,value", [
+    ("quats", torch.zeros(4, 4)),
+    ("means", torch.tensor([[0.0, float("nan"), 0]] * 4)),
+    ("sh", torch.full((4, 1, 3), float("inf"))),
+    ("object_ids", torch.tensor([0, 1, -1, 0])),
+    ("object_ids", torch.full((4, 2), 0.7)),
+    ("offsets", torch.tensor([0, 3, 2, 4])),
+])
+def test_trusted_values_skip_the_value_checks_only(field, value):
+    """Inside trusted_values() construction reads nothing back (a hot loop on its own tensors);
+    shapes and dtypes are still checked."""
+    fields = dict(means=torch.zeros(4, 3), quats=torch.tensor([[1.0, 0, 0, 0]] * 4), log_scales=torch.zeros(4, 3),
+                  logit_opacities=torch.zeros(4), sh=torch.zeros(4, 1, 3))
+    with trusted_values():
+        g = wg.Gaussians(**{**fields, field: value})
+        assert getattr(g, field) is value
+        with pytest.raises(ValueError, match="means: expected shape"):
+            wg.Gaussians(**{**fields, field: value, "means": torch.zeros(4, 2)})
+    with pytest.raises(ValueError):
+        wg.Gaussians(**{**fields, field: value})
 
 
 def test_non_tensor_inputs_are_refused_and_numpy_accepted():

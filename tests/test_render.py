@@ -5,6 +5,7 @@ import torch
 from conftest import DEVICES, random_gaussians
 
 import warpgs as wg
+from warpgs.checks import trusted_values
 from warpgs.kernels import reference as ref
 
 W, H = 40, 30
@@ -82,6 +83,11 @@ def test_packed_scenes_render_like_separate_scenes(device):
     assert (out.rgb - sep).abs().max() <= 1e-5
     out = wg.render(packed, cams, camera_scenes=torch.tensor([1, 1, 0, 0], device=device))
     assert (out.rgb[0] - wg.render(b.to(device), cams[:1]).rgb[0]).abs().max() <= 1e-5
+    with trusted_values():  # only the largest scene is read back
+        trusted = wg.render(packed, cams, camera_scenes=torch.tensor([1, 1, 0, 0], device=device))
+    assert torch.equal(trusted.rgb, out.rgb)
+    with pytest.raises(ValueError, match=r"camera_scenes: values must lie in \[0, 2\)"):
+        wg.render(packed, cams, camera_scenes=torch.tensor([0, 2, 0, 0], device=device))
 
 
 def _grads(fn, g: wg.Gaussians, cotangents):
