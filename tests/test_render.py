@@ -2,6 +2,7 @@
 
 import pytest
 import torch
+import warp as wp
 from conftest import DEVICES, random_gaussians
 
 import warpgs as wg
@@ -116,6 +117,32 @@ def test_gradients_match_reference_autograd(device, kind):
                           _grads(theirs, g, cot)):
         rel = (a - b).norm() / b.norm().clamp_min(1e-12)
         assert rel <= 1e-3, f"{name}: relative error {rel:.2e}"
+
+
+@pytest.fixture
+def cpu_blocks():
+    """CPU launches with real blocks (Warp's cooperative fibers): the compositing's block-wide
+    batches and barriers then run with 256 lanes, as on CUDA, instead of one."""
+    previous = wp.config.enable_cpu_blocks
+    wp.config.enable_cpu_blocks = True
+    yield
+    wp.config.enable_cpu_blocks = previous
+
+
+@pytest.mark.parametrize("kind", ["plain", "opacity_extremes"])
+def test_block_batches_match_the_reference_with_cpu_blocks(cpu_blocks, kind):
+    g = scene(kind, n=800, seed=5)  # up to ~620 Gaussians a tile: several batches of 256
+    cams = cameras(2)
+    gen = torch.Generator().manual_seed(2)
+    cot = [torch.randn(2, H, W, 3, generator=gen), torch.randn(2, H, W, generator=gen), torch.randn(2, H, W, generator=gen)]
+    rgb, alpha, depth = ref.render(g.means, g.quats, g.log_scales, g.logit_opacities, g.sh, cams.K, cams.w2c, W, H)
+    out = wg.render(g, cams)
+    for ours, theirs in ((out.rgb, rgb), (out.alpha, alpha), (out.depth, depth)):
+        assert (ours - theirs).abs().max() <= 1e-4
+    grads = _grads(lambda f: (lambda o: [o.rgb, o.alpha, o.depth])(wg.render(wg.Gaussians(*f), cams)), g, cot)
+    expected = _grads(lambda f: ref.render(*f, cams.K, cams.w2c, W, H), g, cot)
+    for name, a, b in zip(["means", "quats", "log_scales", "logit_opacities", "sh"], grads, expected):
+        assert (a - b).norm() / b.norm().clamp_min(1e-12) <= 1e-3, name
 
 
 def test_gradients_match_float64_finite_differences():
