@@ -206,19 +206,17 @@ def _setup(gaussians, cameras, background, sh_degree, camera_scenes) -> tuple[_S
     b, c, n = gaussians.num_scenes, len(cameras), len(gaussians)
     # What the launches need on the host, read in one go (each read waits for the device): the
     # range of given camera_scenes (a value check) and the largest packed scene.
-    reads = []
+    check_range = camera_scenes is not None and c > 0 and not values_trusted()
     if camera_scenes is None:
         if c % b:
             raise ValueError(f"cameras: {c} cameras cannot be split evenly over {b} packed scenes; pass camera_scenes")
         camera_scenes = torch.arange(b, device=dev).repeat_interleave(c // b)
-    else:
-        camera_scenes = check_tensor("camera_scenes", camera_scenes, (c,), dtypes=(torch.int64,), device=dev)
-        if c and not values_trusted():
-            reads += list(torch.aminmax(camera_scenes))
+    camera_scenes = check_tensor("camera_scenes", camera_scenes, (c,), dtypes=(torch.int64,), device=dev)
+    reads = list(torch.aminmax(camera_scenes)) if check_range else []
     if b > 1:
         reads.append((gaussians.offsets[1:] - gaussians.offsets[:-1]).max())
     values = torch.stack(reads).tolist() if reads else []
-    if len(values) - (b > 1) == 2 and (values[0] < 0 or values[1] >= b):
+    if check_range and (values[0] < 0 or values[1] >= b):
         raise ValueError(f"camera_scenes: values must lie in [0, {b}) (the packed scenes)")
     if b > 1:
         off = gaussians.offsets
