@@ -123,10 +123,9 @@ class Cameras:
     @property
     def c2w(self) -> torch.Tensor:
         """Camera-to-world transforms, (C, 4, 4)."""
-        R, t = self.w2c[:, :3, :3], self.w2c[:, :3, 3:]
         out = torch.zeros_like(self.w2c)
-        out[:, :3, :3] = R.transpose(1, 2)
-        out[:, :3, 3:] = -R.transpose(1, 2) @ t
+        out[:, :3, :3] = self.w2c[:, :3, :3].transpose(1, 2)
+        out[:, :3, 3] = self.centers
         out[:, 3, 3] = 1
         return out
 
