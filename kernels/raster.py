@@ -96,34 +96,38 @@ def project_kernel(
     sh_degree: int,
     width: int,
     height: int,
-    mean2d: wp.array2d(dtype=wp.vec2),
-    conic: wp.array2d(dtype=wp.vec3),
-    color: wp.array2d(dtype=wp.vec3),
-    opacity: wp.array2d(dtype=float),
-    depth: wp.array2d(dtype=float),
-    tile_rect: wp.array2d(dtype=wp.vec4i),
-    tile_count: wp.array2d(dtype=int),
+    pairs_per_camera: int,
+    mean2d: wp.array(dtype=wp.vec2),
+    conic: wp.array(dtype=wp.vec3),
+    color: wp.array(dtype=wp.vec3),
+    opacity: wp.array(dtype=float),
+    depth: wp.array(dtype=float),
+    tile_rect: wp.array(dtype=wp.vec4i),
+    tile_count: wp.array(dtype=int),
 ):
-    """Pair (c, j): camera c and Gaussian scene_start[c] + j of the scene camera c renders.
+    """Pair p = c * pairs_per_camera + j: camera c and Gaussian scene_start[c] + j of the
+    scene camera c renders (the per-pair outputs are flat, as the compositing reads them).
 
     Every pair's ``tile_count`` is written (0 when culled); the other outputs only for the
     pairs that touch a tile, the only ones later stages read, so none needs zeroing."""
-    c, j = wp.tid()
+    p = wp.tid()
+    c = p // pairs_per_camera
+    j = p - c * pairs_per_camera
     num_tiles = int(0)
     if j < scene_count[c]:
         g = scene_start[c] + j
         T = w2c[c]
         R = wp.mat33(T[0, 0], T[0, 1], T[0, 2], T[1, 0], T[1, 1], T[1, 2], T[2, 0], T[2, 1], T[2, 2])
-        p = R * means[g] + wp.vec3(T[0, 3], T[1, 3], T[2, 3])
-        if p[2] > NEAR_PLANE:
+        pc = R * means[g] + wp.vec3(T[0, 3], T[1, 3], T[2, 3])
+        if pc[2] > NEAR_PLANE:
             k = intrinsics[c]
             fx = k[0]
             fy = k[1]
-            inv_z = 1.0 / p[2]
+            inv_z = 1.0 / pc[2]
             lim_x = FOV_CLAMP * 0.5 * float(width) / fx
             lim_y = FOV_CLAMP * 0.5 * float(height) / fy
-            tx = wp.clamp(p[0] * inv_z, -lim_x, lim_x)
-            ty = wp.clamp(p[1] * inv_z, -lim_y, lim_y)
+            tx = wp.clamp(pc[0] * inv_z, -lim_x, lim_x)
+            ty = wp.clamp(pc[1] * inv_z, -lim_y, lim_y)
             J = wp.mat33(fx * inv_z, 0.0, -fx * tx * inv_z, 0.0, fy * inv_z, -fy * ty * inv_z, 0.0, 0.0, 0.0)
             ls = log_scales[g]
             M = quat_wxyz_to_matrix(quats[g]) * wp.diag(wp.vec3(wp.exp(ls[0]), wp.exp(ls[1]), wp.exp(ls[2])))
@@ -136,13 +140,13 @@ def project_kernel(
             o = 1.0 / (1.0 + wp.exp(-logit_opacities[g]))
             if det > 0.0 and o > ALPHA_MIN:
                 inv_det = 1.0 / det
-                mx = fx * p[0] * inv_z + k[2]
-                my = fy * p[1] * inv_z + k[3]
-                mean2d[c, j] = wp.vec2(mx, my)
-                conic[c, j] = wp.vec3(d * inv_det, -b * inv_det, a * inv_det)
-                opacity[c, j] = o
-                depth[c, j] = p[2]
-                color[c, j] = sh_to_rgb(sh, g, sh_degree, wp.normalize(means[g] - centers[c]))
+                mx = fx * pc[0] * inv_z + k[2]
+                my = fy * pc[1] * inv_z + k[3]
+                mean2d[p] = wp.vec2(mx, my)
+                conic[p] = wp.vec3(d * inv_det, -b * inv_det, a * inv_det)
+                opacity[p] = o
+                depth[p] = pc[2]
+                color[p] = sh_to_rgb(sh, g, sh_degree, wp.normalize(means[g] - centers[c]))
                 # Bounding box of the ellipse where alpha = o exp(-r^2 / 2) stays >= 1/255.
                 r2 = 2.0 * wp.log(o / ALPHA_MIN)
                 ex = wp.sqrt(a * r2)
@@ -155,31 +159,33 @@ def project_kernel(
                 y0 = int(wp.clamp(wp.floor((my - ey) / fts), 0.0, float(tiles_y)))
                 y1 = int(wp.clamp(wp.floor((my + ey) / fts) + 1.0, 0.0, float(tiles_y)))
                 if x1 > x0 and y1 > y0:
-                    tile_rect[c, j] = wp.vec4i(x0, y0, x1, y1)
+                    tile_rect[p] = wp.vec4i(x0, y0, x1, y1)
                     num_tiles = (x1 - x0) * (y1 - y0)
-    tile_count[c, j] = num_tiles
+    tile_count[p] = num_tiles
 
 
 @wp.kernel(enable_backward=False)
 def tile_keys_kernel(
-    tile_rect: wp.array2d(dtype=wp.vec4i),
-    tile_offset: wp.array2d(dtype=wp.int64),
-    tile_count: wp.array2d(dtype=int),
-    depth_bits: wp.array2d(dtype=wp.int32),
+    tile_rect: wp.array(dtype=wp.vec4i),
+    tile_end: wp.array(dtype=wp.int64),
+    tile_count: wp.array(dtype=int),
+    depth_bits: wp.array(dtype=wp.int32),
+    pairs_per_camera: int,
     tiles_x: int,
     tiles_per_image: int,
     keys: wp.array(dtype=wp.int64),
     values: wp.array(dtype=wp.int32),
 ):
-    """Key = image tile << 32 | depth bits (positive floats order as their int32 bits); value = flat pair id."""
-    c, j = wp.tid()
-    n = tile_count[c, j]
+    """Key = image tile << 32 | depth bits (positive floats order as their int32 bits); value =
+    pair id. Pair p's keys fill [tile_end[p] - tile_count[p], tile_end[p]) (an inclusive scan)."""
+    pair = wp.tid()
+    n = tile_count[pair]
     if n == 0:
         return
-    r = tile_rect[c, j]
-    slot = tile_offset[c, j]
-    pair = c * tile_count.shape[1] + j
-    dbits = wp.int64(depth_bits[c, j])
+    c = pair // pairs_per_camera
+    r = tile_rect[pair]
+    slot = tile_end[pair] - wp.int64(n)
+    dbits = wp.int64(depth_bits[pair])
     for ty in range(r[1], r[3]):
         for tx in range(r[0], r[2]):
             tile = wp.int64(c * tiles_per_image + ty * tiles_x + tx)

@@ -119,6 +119,30 @@ def test_gradients_match_reference_autograd(device, kind):
         assert rel <= 1e-3, f"{name}: relative error {rel:.2e}"
 
 
+@pytest.mark.parametrize("device", DEVICES)
+def test_render_graph_is_freed_without_the_garbage_collector(device):
+    """The autograd node must not hold its own outputs: that cycle kept every render's buffers
+    (~70 MB a call at 100k Gaussians) until a collection, and each call allocated afresh."""
+    import gc
+    import weakref
+
+    g = scene("plain", n=30)
+    fields = [t.to(device).requires_grad_(True) for t in (g.means, g.quats, g.log_scales, g.logit_opacities, g.sh)]
+    cams = cameras(2, device)
+    gc.collect()
+    gc.disable()
+    try:
+        for backward in (False, True):
+            out = wg.render(wg.Gaussians(*fields), cams)
+            refs = [weakref.ref(t) for t in (out.rgb, out.alpha, out.depth)]
+            if backward:
+                (out.rgb.sum() + out.depth.sum()).backward()
+            del out
+            assert all(r() is None for r in refs), f"outputs outlived their last reference (backward={backward})"
+    finally:
+        gc.enable()
+
+
 @pytest.fixture
 def cpu_blocks():
     """CPU launches with real blocks (Warp's cooperative fibers): the compositing's block-wide

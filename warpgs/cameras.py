@@ -45,6 +45,7 @@ class Cameras:
         c = self.K.shape[0] if self.K.ndim == 3 else -1
         self.names = [f"cam{i}" for i in range(max(c, 0))] if names is None else [str(n) for n in names]
         self._validate()
+        self._derived: dict = {}
 
     def _validate(self) -> None:
         K, w2c = self.K, self.w2c
@@ -89,6 +90,18 @@ class Cameras:
         sel = torch.arange(len(self))[idx].reshape(-1)
         return Cameras(self.K[sel.to(self.device)], self.w2c[sel.to(self.device)], self.width, self.height,
                        [self.names[i] for i in sel.tolist()])
+
+    def derived(self, key: str, build):
+        """``build(self)``, computed on the first call per ``key`` and kept: for values a caller
+        derives from ``K`` and ``w2c`` on every use (the renderer's kernel arguments). Cameras
+        are values: change them by building new ones, never by writing into ``K`` or ``w2c``."""
+        if key not in self._derived:
+            self._derived[key] = build(self)
+        return self._derived[key]
+
+    def __getstate__(self) -> dict:
+        # Derived values may hold device pointers: pickles and copies build their own.
+        return {**self.__dict__, "_derived": {}}
 
     @property
     def num_cameras(self) -> int:

@@ -9,6 +9,7 @@ pure-torch twin the tests compare against.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -47,7 +48,7 @@ class _Setup:
     scene_count: torch.Tensor  # (C,) its number of Gaussians
     pairs_per_camera: int
     sh_degree: int
-    background: torch.Tensor  # (3,)
+    background: wp.vec3
 
     @property
     def tiles_x(self) -> int:
@@ -57,63 +58,82 @@ class _Setup:
     def tiles_per_image(self) -> int:
         return self.tiles_x * -(-self.cams.height // raster.TILE_SIZE)
 
-
-def _camera_arrays(cams: Cameras):
-    K = cams.K.float()
-    intr = torch.stack([K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2]], dim=1).contiguous()
-    return (kernel_arg(cams.w2c.float().contiguous(), wp.mat44), kernel_arg(intr, wp.vec4),
-            kernel_arg(cams.centers.float().contiguous(), wp.vec3))
+    @property
+    def num_pairs(self) -> int:
+        return len(self.cams) * self.pairs_per_camera
 
 
-_PAIR_VECS = {"mean2d": wp.vec2, "conic": wp.vec3, "color": wp.vec3, "opacity": None, "depth": None}
+def _camera_args(cams: Cameras) -> list:
+    """The projection's camera arrays (w2c, fx fy cx cy, centres), built once per Cameras: the
+    training loop renders the same cameras K times, and at 100k Gaussians the host is the bottleneck."""
+    def build(cams):
+        K = cams.K.float()
+        intr = torch.stack([K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2]], dim=1).contiguous()
+        return [kernel_arg(cams.w2c.float().contiguous(), wp.mat44), kernel_arg(intr, wp.vec4),
+                kernel_arg(cams.centers.float().contiguous(), wp.vec3)]
+    return cams.derived("raster_camera_args", build)
 
 
-def _project(setup: _Setup, means, quats, log_scales, logit_opacities, sh, wd, adjoint=None):
-    """Launch the projection; returns the per-pair arrays, tile rectangles and tile counts.
-
-    With ``adjoint`` = (the forward's pair arrays, their gradients, input gradients) it launches
-    the adjoint instead, which replays the forward into the same pair arrays.
-    """
-    c, n = len(setup.cams), setup.pairs_per_camera
-    dev = means.device
-    if adjoint is None:
-        # Uninitialised: the kernel writes every pair's tile count and the rest only where a
-        # later stage reads it (pairs that touch a tile).
-        pairs = {k: torch.empty(c, n, *([] if v is None else [v._length_]), device=dev) for k, v in _PAIR_VECS.items()}
-    else:
-        pairs, pair_grads, input_grads = adjoint
-    rect = torch.empty(c, n, 4, dtype=torch.int32, device=dev)
-    count = torch.empty(c, n, dtype=torch.int32, device=dev)
-    inputs = [kernel_arg(means, wp.vec3), kernel_arg(quats, wp.vec4), kernel_arg(log_scales, wp.vec3),
-              kernel_arg(logit_opacities), kernel_arg(sh, wp.vec3), *_camera_arrays(setup.cams),
-              kernel_arg(setup.scene_start), kernel_arg(setup.scene_count), setup.sh_degree,
-              setup.cams.width, setup.cams.height]
-    outputs = [kernel_arg(pairs[k], v) for k, v in _PAIR_VECS.items()] + [kernel_arg(rect, wp.vec4i), kernel_arg(count)]
-    if adjoint is None:
-        wp.launch(raster.project_kernel, dim=(c, n), inputs=inputs, outputs=outputs, device=wd)
-    else:
-        vecs = [wp.vec3, wp.vec4, wp.vec3, None, wp.vec3]
-        adj_inputs = [kernel_arg(t, v) for t, v in zip(input_grads, vecs)] + [None] * (len(inputs) - 5)
-        adj_outputs = [kernel_arg(pair_grads[k], v) for k, v in _PAIR_VECS.items()] + [None, None]
-        wp.launch(raster.project_kernel, dim=(c, n), inputs=inputs, outputs=outputs, adj_inputs=adj_inputs,
-                  adj_outputs=adj_outputs, adjoint=True, device=wd)
-    return pairs, rect, count
+# The per-pair arrays the projection writes and the compositing reads, flat over (camera, Gaussian).
+_PAIR_FIELDS = {"mean2d": wp.vec2, "conic": wp.vec3, "color": wp.vec3, "opacity": None, "depth": None}
 
 
-def _bin_and_sort(setup: _Setup, pairs, rect, count, wd):
+def _views_of_one_buffer(shapes, device, zero: bool, dtype=torch.float32) -> list[torch.Tensor]:
+    """Contiguous tensors of ``shapes``, views of one allocation (one fill or none instead of one each)."""
+    sizes = [math.prod(s) for s in shapes]
+    buffer = (torch.zeros if zero else torch.empty)(sum(sizes), dtype=dtype, device=device)
+    return [part.view(s) for part, s in zip(buffer.split(sizes), shapes)]
+
+
+def _pair_shapes(rows: int) -> list[tuple]:
+    return [(rows, *([] if v is None else [v._length_])) for v in _PAIR_FIELDS.values()]
+
+
+@dataclass
+class _Projection:
+    """The projection's launch arguments (kept for its adjoint) and its per-pair outputs."""
+
+    inputs: list
+    outputs: list
+    pairs: list[torch.Tensor]  # _PAIR_FIELDS' tensors
+    tile_rect: torch.Tensor
+    tile_count: torch.Tensor
+
+    @property
+    def pair_args(self) -> list:
+        return self.outputs[:len(_PAIR_FIELDS)]
+
+
+def _project(setup: _Setup, fields, wd) -> _Projection:
+    """Launch the projection of ``fields`` (means, quats, log_scales, logit_opacities, sh)."""
+    dev = fields[0].device
+    m = setup.num_pairs
+    # Uninitialised: the kernel writes every pair's tile count and the rest only where a
+    # later stage reads it (pairs that touch a tile).
+    pairs = _views_of_one_buffer(_pair_shapes(m), dev, zero=False)
+    rect, count = _views_of_one_buffer([(m, 4), (m,)], dev, zero=False, dtype=torch.int32)
+    inputs = [kernel_arg(t, v) for t, v in zip(fields, (wp.vec3, wp.vec4, wp.vec3, None, wp.vec3))]
+    inputs += [*_camera_args(setup.cams), kernel_arg(setup.scene_start), kernel_arg(setup.scene_count),
+               setup.sh_degree, setup.cams.width, setup.cams.height, setup.pairs_per_camera]
+    outputs = [kernel_arg(t, v) for t, v in zip(pairs, _PAIR_FIELDS.values())]
+    outputs += [kernel_arg(rect, wp.vec4i), kernel_arg(count)]
+    wp.launch(raster.project_kernel, dim=m, inputs=inputs, outputs=outputs, device=wd)
+    return _Projection(inputs, outputs, pairs, rect, count)
+
+
+def _bin_and_sort(setup: _Setup, proj: _Projection, wd):
     """Pair-tile intersections sorted by (image tile, depth); returns per-tile ranges and pair ids."""
-    dev = rect.device
-    flat = count.reshape(-1).to(torch.int64)
-    offset = torch.cumsum(flat, 0) - flat
-    total = int(flat.sum())
+    dev = proj.tile_count.device
+    tile_end = torch.cumsum(proj.tile_count, 0, dtype=torch.int64)
+    total = int(tile_end[-1])
     keys = torch.empty(max(2 * total, 2), dtype=torch.int64, device=dev)
     values = torch.empty(max(2 * total, 2), dtype=torch.int32, device=dev)
     ranges = torch.zeros(len(setup.cams) * setup.tiles_per_image, 2, dtype=torch.int32, device=dev)
     if total:
-        depth_bits = pairs["depth"].view(torch.int32)  # positive floats sort like their bit patterns
-        wp.launch(raster.tile_keys_kernel, dim=tuple(count.shape),
-                  inputs=[kernel_arg(rect, wp.vec4i), kernel_arg(offset.view(count.shape)), kernel_arg(count),
-                          kernel_arg(depth_bits), setup.tiles_x, setup.tiles_per_image],
+        depth_bits = proj.pairs[-1].view(torch.int32)  # positive floats sort like their bit patterns
+        wp.launch(raster.tile_keys_kernel, dim=setup.num_pairs,
+                  inputs=[proj.outputs[-2], kernel_arg(tile_end), proj.outputs[-1], kernel_arg(depth_bits),
+                          setup.pairs_per_camera, setup.tiles_x, setup.tiles_per_image],
                   outputs=[kernel_arg(keys), kernel_arg(values)], device=wd)
         # The sort passes cover the depth bits and the tile id's bits only (8 bits a pass).
         tile_bits = (len(setup.cams) * setup.tiles_per_image - 1).bit_length()
@@ -123,68 +143,74 @@ def _bin_and_sort(setup: _Setup, pairs, rect, count, wd):
     return ranges, values[:max(total, 1)]
 
 
-def _flat(t: torch.Tensor, dtype=None):
-    return kernel_arg(t.reshape(-1, *t.shape[2:]), dtype)
+@dataclass
+class _Images:
+    """The compositing's outputs, and the arguments its adjoint launch shares with it."""
+
+    rgb: torch.Tensor
+    alpha: torch.Tensor
+    depth: torch.Tensor
+    list_args: list  # tile ranges, sorted pair ids, then the pair arrays
+    final_t_arg: object  # final transmittance (C, H, W)
+    last_arg: object  # one past the last contributor (C, H, W)
 
 
-def _composite(setup: _Setup, pairs, ranges, values, wd, labels=None, gamma=None):
+def _composite(setup: _Setup, proj: _Projection, ranges, values, wd, labels=None, gamma=None) -> _Images:
     """rgb, alpha, expected depth, final transmittance and last contributor of every pixel."""
     c, h, w = len(setup.cams), setup.cams.height, setup.cams.width
     dev = ranges.device
-    rgb = torch.empty(c, h, w, 3, device=dev)
-    alpha, depth, final_t = torch.empty(3, c, h, w, device=dev).unbind(0)
+    rgb, alpha, depth, final_t = _views_of_one_buffer([(c, h, w, 3), (c, h, w), (c, h, w), (c, h, w)], dev, zero=False)
     last = torch.empty(c, h, w, dtype=torch.int32, device=dev)
-    if labels is None:
-        labels = torch.zeros(0, 0, 0, dtype=torch.int32, device=dev)
-        gamma = torch.zeros(0, 0, 0, device=dev)
+    list_args = [kernel_arg(ranges, wp.vec2i), kernel_arg(values), *proj.pair_args]
+    final_t_arg, last_arg = kernel_arg(final_t), kernel_arg(last)
+    # No labels: null arrays (shape 0), so the kernel skips the contributions.
     wp.launch(raster.rasterize_forward_kernel, dim=(c * setup.tiles_per_image, raster.TILE_PIXELS),
-              inputs=[kernel_arg(ranges, wp.vec2i), kernel_arg(values), _flat(pairs["mean2d"], wp.vec2),
-                      _flat(pairs["conic"], wp.vec3), _flat(pairs["color"], wp.vec3), _flat(pairs["opacity"]),
-                      _flat(pairs["depth"]), wp.vec3(*setup.background.tolist()), setup.tiles_x,
-                      setup.tiles_per_image, kernel_arg(labels), setup.pairs_per_camera, kernel_arg(setup.scene_start)],
-              outputs=[kernel_arg(rgb, wp.vec3), kernel_arg(alpha), kernel_arg(depth), kernel_arg(final_t),
-                       kernel_arg(last), kernel_arg(gamma)],
+              inputs=[*list_args, setup.background, setup.tiles_x, setup.tiles_per_image,
+                      None if labels is None else kernel_arg(labels), setup.pairs_per_camera,
+                      kernel_arg(setup.scene_start)],
+              outputs=[kernel_arg(rgb, wp.vec3), kernel_arg(alpha), kernel_arg(depth), final_t_arg, last_arg,
+                       None if gamma is None else kernel_arg(gamma)],
               block_dim=raster.TILE_PIXELS, device=wd)
-    return rgb, alpha, depth, final_t, last
-
-
-def _zeros_like_each(tensors) -> list[torch.Tensor]:
-    """Zeroed tensors shaped like ``tensors``, views of one buffer (one fill instead of one each)."""
-    flat = torch.zeros(sum(t.numel() for t in tensors), device=tensors[0].device)
-    return [part.view(t.shape) for part, t in zip(flat.split([t.numel() for t in tensors]), tensors)]
+    return _Images(rgb, alpha, depth, list_args, final_t_arg, last_arg)
 
 
 class _Rasterize(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, setup, means, quats, log_scales, logit_opacities, sh):
-        with torch_stream(means.device) as wd:
-            pairs, rect, count = _project(setup, means, quats, log_scales, logit_opacities, sh, wd)
-            ranges, values = _bin_and_sort(setup, pairs, rect, count, wd)
-            rgb, alpha, depth, final_t, last = _composite(setup, pairs, ranges, values, wd)
-        ctx.setup = setup
-        ctx.pairs = pairs
-        ctx.save_for_backward(means, quats, log_scales, logit_opacities, sh, ranges, values, final_t, depth, last)
-        return rgb, alpha, depth
+    def forward(ctx, setup, *fields):
+        with torch_stream(fields[0].device) as wd:
+            proj = _project(setup, fields, wd)
+            ranges, values = _bin_and_sort(setup, proj, wd)
+            images = _composite(setup, proj, ranges, values, wd)
+        # The launch arguments are kept for the backward (they hold their tensors). Tensors
+        # go through save_for_backward: the inputs, so that autograd refuses a backward after
+        # they were changed in place, and the depth output, which ctx must not hold itself
+        # (an output refers to ctx: a cycle only the garbage collector would free).
+        ctx.setup, ctx.proj = setup, proj
+        ctx.list_args, ctx.final_t_arg, ctx.last_arg = images.list_args, images.final_t_arg, images.last_arg
+        ctx.save_for_backward(*fields, images.depth)
+        return images.rgb, images.alpha, images.depth
 
     @staticmethod
     def backward(ctx, grad_rgb, grad_alpha, grad_depth):
-        means, quats, log_scales, logit_opacities, sh, ranges, values, final_t, depth, last = ctx.saved_tensors
-        setup, pairs = ctx.setup, ctx.pairs
-        c, h, w = final_t.shape
-        grads = dict(zip(pairs, _zeros_like_each(list(pairs.values()))))
-        input_grads = _zeros_like_each([means, quats, log_scales, logit_opacities, sh])
-        with torch_stream(means.device) as wd:
+        *fields, depth = ctx.saved_tensors
+        setup, proj = ctx.setup, ctx.proj
+        c = len(setup.cams)
+        # The pair gradients and the input gradients: one zeroed allocation.
+        grads = _views_of_one_buffer(_pair_shapes(setup.num_pairs) + [t.shape for t in fields], fields[0].device,
+                                     zero=True)
+        pair_grads = [kernel_arg(t, v) for t, v in zip(grads, _PAIR_FIELDS.values())]
+        input_grads = grads[len(_PAIR_FIELDS):]
+        with torch_stream(fields[0].device) as wd:
             wp.launch(raster.rasterize_backward_kernel, dim=(c * setup.tiles_per_image, raster.TILE_PIXELS),
-                      inputs=[kernel_arg(ranges, wp.vec2i), kernel_arg(values), _flat(pairs["mean2d"], wp.vec2),
-                              _flat(pairs["conic"], wp.vec3), _flat(pairs["color"], wp.vec3),
-                              _flat(pairs["opacity"]), _flat(pairs["depth"]), wp.vec3(*setup.background.tolist()),
-                              setup.tiles_x, setup.tiles_per_image, kernel_arg(final_t), kernel_arg(depth),
-                              kernel_arg(last), kernel_arg(grad_rgb.contiguous(), wp.vec3),
+                      inputs=[*ctx.list_args, setup.background, setup.tiles_x, setup.tiles_per_image,
+                              ctx.final_t_arg, kernel_arg(depth), ctx.last_arg, kernel_arg(grad_rgb.contiguous(), wp.vec3),
                               kernel_arg(grad_alpha.contiguous()), kernel_arg(grad_depth.contiguous())],
-                      outputs=[_flat(grads["mean2d"], wp.vec2), _flat(grads["conic"], wp.vec3),
-                               _flat(grads["color"], wp.vec3), _flat(grads["opacity"]), _flat(grads["depth"])],
-                      device=wd)
-            _project(setup, means, quats, log_scales, logit_opacities, sh, wd, adjoint=(pairs, grads, input_grads))
+                      outputs=pair_grads, device=wd)
+            # The projection's adjoint replays the forward into the forward's own outputs.
+            adj_inputs = [kernel_arg(t, v) for t, v in zip(input_grads, (wp.vec3, wp.vec4, wp.vec3, None, wp.vec3))]
+            wp.launch(raster.project_kernel, dim=setup.num_pairs, inputs=proj.inputs, outputs=proj.outputs,
+                      adj_inputs=adj_inputs + [None] * (len(proj.inputs) - len(adj_inputs)),
+                      adj_outputs=pair_grads + [None, None], adjoint=True, device=wd)
         return (None, *input_grads)
 
 
@@ -227,8 +253,13 @@ def _setup(gaussians, cameras, background, sh_degree, camera_scenes) -> tuple[_S
         start = torch.zeros(c, dtype=torch.int32, device=dev)
         count = torch.full((c,), n, dtype=torch.int32, device=dev)
         largest = n
-    setup = _Setup(cameras, start, count, max(largest, 1), sh_degree, background)
+    setup = _Setup(cameras, start, count, max(largest, 1), sh_degree, wp.vec3(*background.tolist()))
     return setup, gaussians.to(dtype=torch.float32)
+
+
+def _fields(g: Gaussians) -> list[torch.Tensor]:
+    """The fields the projection reads, in its argument order."""
+    return [t.contiguous() for t in (g.means, g.quats, g.log_scales, g.logit_opacities, g.sh)]
 
 
 def render(gaussians: Gaussians, cameras: Cameras, background=None, sh_degree: int | None = None,
@@ -247,9 +278,7 @@ def render(gaussians: Gaussians, cameras: Cameras, background=None, sh_degree: i
         :class:`RenderOutput` with rgb (C, H, W, 3), alpha (C, H, W), depth (C, H, W).
     """
     setup, g = _setup(gaussians, cameras, background, sh_degree, camera_scenes)
-    rgb, alpha, depth = _Rasterize.apply(setup, g.means.contiguous(), g.quats.contiguous(),
-                                         g.log_scales.contiguous(), g.logit_opacities.contiguous(),
-                                         g.sh.contiguous())
+    rgb, alpha, depth = _Rasterize.apply(setup, *_fields(g))
     return RenderOutput(rgb, alpha, depth)
 
 
@@ -274,10 +303,9 @@ def rendering_contributions(gaussians: Gaussians, cameras: Cameras, labels, num_
         raise ValueError(f"labels: values must lie in 0..num_objects={num_objects}")
     gamma = torch.zeros(len(g), c, num_objects, device=g.device)
     with torch.no_grad(), torch_stream(g.device) as wd:
-        fields = [t.contiguous() for t in (g.means, g.quats, g.log_scales, g.logit_opacities, g.sh)]
-        pairs, rect, count = _project(setup, *fields, wd)
-        ranges, values = _bin_and_sort(setup, pairs, rect, count, wd)
-        _composite(setup, pairs, ranges, values, wd, labels.to(torch.int32).contiguous(), gamma)
+        proj = _project(setup, _fields(g), wd)
+        ranges, values = _bin_and_sort(setup, proj, wd)
+        _composite(setup, proj, ranges, values, wd, labels.to(torch.int32).contiguous(), gamma)
     return gamma
 
 
