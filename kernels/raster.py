@@ -15,7 +15,8 @@ Stages (each a kernel, launched in order by ``warpgs.render``):
    transmittance falls under 1e-4); optionally the per-object maximum of each
    Gaussian's contribution alpha T to the label masks (paper Sec. 3.4).
 5. ``rasterize_backward_kernel``: hand-written adjoint of stage 4, walking
-   each tile's list back to front, gradients summed over each warp before the atomics.
+   each tile's list back to front in the same shared-memory batches, gradients summed
+   over each warp before the atomics.
 
 Pixel (u, v) covers [u, u+1) x [v, v+1); its centre is (u + 0.5, v + 0.5).
 """
@@ -373,10 +374,12 @@ def rasterize_backward_kernel(
     and likewise for D (without background); dA/dalpha_j = T_N / (1 - alpha_j). The expected
     depth D / A passes its gradient on to D (1 / A) and A (-depth / A).
 
-    The lanes of a warp walk their tile's list in lockstep (from the warp's furthest
-    last contributor), sum each Gaussian's gradient over the warp and let one lane
-    add it: ten atomics per Gaussian and warp instead of per pixel. So no lane may
-    leave early; pixels outside the image contribute zeros.
+    The block walks its tile's list from its furthest last contributor back to the front, in
+    batches of one Gaussian per thread loaded into shared memory (as the forward does). The
+    lanes of a warp walk each batch in lockstep (skipping what lies past the warp's furthest
+    last contributor), sum each Gaussian's gradient over the warp and let one lane add it:
+    ten atomics per Gaussian and warp instead of per pixel. So no lane may leave early;
+    pixels outside the image contribute zeros.
     """
     tile, t = wp.tid()
     pix = tile_pixel(tile, t, tiles_x, tiles_per_image)
@@ -384,6 +387,8 @@ def rasterize_backward_kernel(
     v = pix[1]
     u = pix[2]
     start = ranges[tile][0]
+    lanes = wp.block_dim()
+    lane = t % lanes
     px = float(u) + 0.5
     py = float(v) + 0.5
     t_final = float(1.0)
@@ -405,54 +410,76 @@ def rasterize_backward_kernel(
     behind_rgb = wp.vec3(0.0)
     behind_d = float(0.0)
     bg_term = t_final * wp.dot(g_rgb, background)
-    i = warp_max(own_last) - 1
-    while i >= start:
-        pair = values[i]
+    warp_last = warp_max(own_last)
+    end = wp.tile_extract(wp.tile_max(wp.tile(own_last)), 0)
+    batch_pair = wp.tile_zeros(shape=TILE_PIXELS, dtype=int, storage="shared")
+    batch = wp.tile_zeros(shape=TILE_PIXELS, dtype=_batch_gaussian, storage="shared")
+    batch_color_depth = wp.tile_zeros(shape=TILE_PIXELS, dtype=wp.vec4, storage="shared")
+    while end > start:
+        count = wp.min(lanes, end - start)
+        # Thread `lane` loads the batch's lane-th Gaussian from the back.
+        has = lane < count
+        pair = int(0)
+        if has:
+            pair = int(values[end - 1 - lane])
         m2 = mean2d[pair]
         cn = conic[pair]
-        o = opacity[pair]
-        res = gaussian_alpha(m2, cn, o, px, py)
-        a = res[0]
-        if i >= own_last:
-            a = 0.0
-        d_color = wp.vec3(0.0)
-        d_depth = float(0.0)
-        d_opacity = float(0.0)
-        d_mean2d = wp.vec2(0.0)
-        d_conic = wp.vec3(0.0)
-        hit = int(0)
-        if a > 0.0:
-            hit = 1
-            one_minus = 1.0 - a
-            T = T / one_minus
-            wgt = a * T
-            col = color[pair]
-            z = depth[pair]
-            d_color = wgt * g_rgb
-            d_depth = wgt * g_d
-            g_alpha = (T * wp.dot(col, g_rgb) - (wp.dot(behind_rgb, g_rgb) + bg_term) / one_minus
-                       + g_d * (T * z - behind_d / one_minus) + g_a * t_final / one_minus)
-            behind_rgb = behind_rgb + wgt * col
-            behind_d = behind_d + wgt * z
-            # alpha = o G below the 0.99 clamp; at the clamp it is constant.
-            if o * res[3] < ALPHA_MAX:
-                G = res[3]
-                dx = res[1]
-                dy = res[2]
-                d_opacity = g_alpha * G
-                g_power = g_alpha * a
-                d_mean2d = g_power * wp.vec2(cn[0] * dx + cn[1] * dy, cn[1] * dx + cn[2] * dy)
-                d_conic = g_power * wp.vec3(-0.5 * dx * dx, -dx * dy, -0.5 * dy * dy)
-        if warp_any(hit) != 0:
-            d_color = wp.vec3(warp_sum(d_color[0]), warp_sum(d_color[1]), warp_sum(d_color[2]))
-            d_depth = warp_sum(d_depth)
-            d_opacity = warp_sum(d_opacity)
-            d_mean2d = wp.vec2(warp_sum(d_mean2d[0]), warp_sum(d_mean2d[1]))
-            d_conic = wp.vec3(warp_sum(d_conic[0]), warp_sum(d_conic[1]), warp_sum(d_conic[2]))
-            if warp_leader() != 0:
-                wp.atomic_add(grad_color, int(pair), d_color)
-                wp.atomic_add(grad_depth, int(pair), d_depth)
-                wp.atomic_add(grad_opacity, int(pair), d_opacity)
-                wp.atomic_add(grad_mean2d, int(pair), d_mean2d)
-                wp.atomic_add(grad_conic, int(pair), d_conic)
-        i -= 1
+        col = color[pair]
+        wp.tile_scatter_masked(batch_pair, lane, pair, has)
+        wp.tile_scatter_masked(batch, lane, _batch_gaussian(m2[0], m2[1], cn[0], cn[1], cn[2], opacity[pair]), has)
+        wp.tile_scatter_masked(batch_color_depth, lane, wp.vec4(col[0], col[1], col[2], depth[pair]), has)
+        for b in range(count):
+            i = end - 1 - b
+            if i >= warp_last:
+                continue  # the whole warp skips: none of its pixels reaches this far
+            gb = wp.tile_extract(batch, b)
+            cn_b = wp.vec3(gb[2], gb[3], gb[4])
+            res = gaussian_alpha(wp.vec2(gb[0], gb[1]), cn_b, gb[5], px, py)
+            a = res[0]
+            if i >= own_last:
+                a = 0.0
+            d_color = wp.vec3(0.0)
+            d_depth = float(0.0)
+            d_opacity = float(0.0)
+            d_mean2d = wp.vec2(0.0)
+            d_conic = wp.vec3(0.0)
+            hit = int(0)
+            if a > 0.0:
+                hit = 1
+                one_minus = 1.0 - a
+                T = T / one_minus
+                wgt = a * T
+                cd = wp.tile_extract(batch_color_depth, b)
+                col_b = wp.vec3(cd[0], cd[1], cd[2])
+                z = cd[3]
+                d_color = wgt * g_rgb
+                d_depth = wgt * g_d
+                g_alpha = (T * wp.dot(col_b, g_rgb) - (wp.dot(behind_rgb, g_rgb) + bg_term) / one_minus
+                           + g_d * (T * z - behind_d / one_minus) + g_a * t_final / one_minus)
+                behind_rgb = behind_rgb + wgt * col_b
+                behind_d = behind_d + wgt * z
+                # alpha = o G below the 0.99 clamp; at the clamp it is constant.
+                if gb[5] * res[3] < ALPHA_MAX:
+                    G = res[3]
+                    dx = res[1]
+                    dy = res[2]
+                    d_opacity = g_alpha * G
+                    g_power = g_alpha * a
+                    d_mean2d = g_power * wp.vec2(cn_b[0] * dx + cn_b[1] * dy, cn_b[1] * dx + cn_b[2] * dy)
+                    d_conic = g_power * wp.vec3(-0.5 * dx * dx, -dx * dy, -0.5 * dy * dy)
+            if warp_any(hit) != 0:
+                d_color = wp.vec3(warp_sum(d_color[0]), warp_sum(d_color[1]), warp_sum(d_color[2]))
+                d_depth = warp_sum(d_depth)
+                d_opacity = warp_sum(d_opacity)
+                d_mean2d = wp.vec2(warp_sum(d_mean2d[0]), warp_sum(d_mean2d[1]))
+                d_conic = wp.vec3(warp_sum(d_conic[0]), warp_sum(d_conic[1]), warp_sum(d_conic[2]))
+                if warp_leader() != 0:
+                    g = wp.tile_extract(batch_pair, b)
+                    wp.atomic_add(grad_color, g, d_color)
+                    wp.atomic_add(grad_depth, g, d_depth)
+                    wp.atomic_add(grad_opacity, g, d_opacity)
+                    wp.atomic_add(grad_mean2d, g, d_mean2d)
+                    wp.atomic_add(grad_conic, g, d_conic)
+        end -= count
+        # A block-wide reduction as the barrier before the next batch overwrites this one.
+        wp.tile_sum(wp.tile(count))

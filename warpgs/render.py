@@ -205,7 +205,7 @@ class _Rasterize(torch.autograd.Function):
                       inputs=[*ctx.list_args, setup.background, setup.tiles_x, setup.tiles_per_image,
                               ctx.final_t_arg, kernel_arg(depth), ctx.last_arg, kernel_arg(grad_rgb.contiguous(), wp.vec3),
                               kernel_arg(grad_alpha.contiguous()), kernel_arg(grad_depth.contiguous())],
-                      outputs=pair_grads, device=wd)
+                      outputs=pair_grads, block_dim=raster.TILE_PIXELS, device=wd)
             # The projection's adjoint replays the forward into the forward's own outputs.
             adj_inputs = [kernel_arg(t, v) for t, v in zip(input_grads, (wp.vec3, wp.vec4, wp.vec3, None, wp.vec3))]
             wp.launch(raster.project_kernel, dim=setup.num_pairs, inputs=proj.inputs, outputs=proj.outputs,
