@@ -7,9 +7,10 @@ Prints one markdown table of median time and peak memory:
   vs gather + einsum (forward and forward+backward).
 
 The warpgs rows run the ops as the dynamics model calls them, inside
-``warpgs.checks.trusted_values()`` (the model checks its inputs once per step);
-the "with value checks" rows add the public ops' NaN scans and index-range reads,
-each a host read that waits for the device.
+``warpgs.checks.trusted_values()`` (the model checks its inputs once per step), knn with
+its search stages planned once and reused (as the model does); the "with value checks"
+rows add the public ops' NaN scans and index-range reads, each a host read that waits for
+the device, and knn's stage planning (a density sample and one more read) in every call.
 
 Peak memory (see common.py) is torch's peak allocation on CUDA (the search grid's
 buffers are torch tensors, so they count) and the rise of resident memory on CPU.
@@ -81,6 +82,19 @@ def trusted(fn):
     return run
 
 
+def planned_knn(radius: float):
+    """knn as the model calls it: its search stages planned once (``ops.knn_stages``, one host
+    read) and reused, as the model does for ``KNN_REPLAN_STEPS`` steps; the plan is made in the
+    untimed warm-up call."""
+    plan = {}
+
+    def run(points):
+        if "stages" not in plan:
+            plan["stages"] = wg.ops.knn_stages(points, K, radius)
+        return wg.ops.knn(points, K, radius, stages=plan["stages"])
+    return run
+
+
 def forward_backward(fn):
     def run(x, w, idx, m):
         out = fn(x, w, idx, m)
@@ -92,8 +106,8 @@ def cases(n: int, device: str):
     """(operation, implementation, setup -> args, call) for one size."""
     r = knn_radius(n)
     pts = lambda: (make_points(n, device),)
-    yield "knn k=16", "warpgs (cell grid)", pts, trusted(lambda p: wg.ops.knn(p, K, r))
-    yield "knn k=16", "warpgs, with value checks", pts, lambda p: wg.ops.knn(p, K, r)
+    yield "knn k=16", "warpgs (cell grid, as the model calls it)", pts, trusted(planned_knn(r))
+    yield "knn k=16", "warpgs, with value checks and planning", pts, lambda p: wg.ops.knn(p, K, r)
     if device == "cpu":
         yield "knn k=16", "KD-tree (scipy cKDTree)", pts, lambda p: kdtree(p, K, r)
     if device != "cpu" or n <= 100_000:

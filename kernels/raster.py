@@ -108,6 +108,7 @@ def project_kernel(
 ):
     """Pair p = c * pairs_per_camera + j: camera c and Gaussian scene_start[c] + j of the
     scene camera c renders (the per-pair outputs are flat, as the compositing reads them).
+    Null ``scene_start`` / ``scene_count`` (shape 0): one scene, every camera renders all means.
 
     Every pair's ``tile_count`` is written (0 when culled); the other outputs only for the
     pairs that touch a tile, the only ones later stages read, so none needs zeroing."""
@@ -115,8 +116,12 @@ def project_kernel(
     c = p // pairs_per_camera
     j = p - c * pairs_per_camera
     num_tiles = int(0)
-    if j < scene_count[c]:
+    g = j
+    count = means.shape[0]
+    if scene_count.shape[0] > 0:
         g = scene_start[c] + j
+        count = scene_count[c]
+    if j < count:
         T = w2c[c]
         R = wp.mat33(T[0, 0], T[0, 1], T[0, 2], T[1, 0], T[1, 1], T[1, 2], T[2, 0], T[2, 1], T[2, 2])
         pc = R * means[g] + wp.vec3(T[0, 3], T[1, 3], T[2, 3])
@@ -327,7 +332,10 @@ def rasterize_forward_kernel(
                 acc = acc + wgt * color[g]
                 dsum = dsum + wgt * depth[g]
                 if label > 0:
-                    wp.atomic_max(gamma, scene_start[c] + (g - c * pairs_per_camera), c, label - 1, wgt)
+                    first = int(0)
+                    if scene_start.shape[0] > 0:
+                        first = scene_start[c]
+                    wp.atomic_max(gamma, first + (g - c * pairs_per_camera), c, label - 1, wgt)
                 T = next_t
                 end = start + b + 1
         start += lanes
@@ -358,7 +366,7 @@ def rasterize_backward_kernel(
     final_t: wp.array3d(dtype=float),
     depth_out: wp.array3d(dtype=float),
     last: wp.array3d(dtype=wp.int32),
-    grad_rgb: wp.array3d(dtype=wp.vec3),
+    grad_rgb: wp.array4d(dtype=float),
     grad_alpha: wp.array3d(dtype=float),
     grad_depth_out: wp.array3d(dtype=float),
     grad_mean2d: wp.array(dtype=wp.vec2),
@@ -367,7 +375,9 @@ def rasterize_backward_kernel(
     grad_opacity: wp.array(dtype=float),
     grad_depth: wp.array(dtype=float),
 ):
-    """Adjoint of the compositing, back to front, launched as the forward is.
+    """Adjoint of the compositing, back to front, launched as the forward is. The output
+    gradients may have any strides (a sum's gradient is one broadcast value) or be null
+    arrays (outputs the loss does not use).
 
     With w_j = alpha_j T_j, C = sum w_j c_j + T_N bg, D = sum w_j z_j, A = 1 - T_N:
     dC/dalpha_j = T_j c_j - (S_j + T_N bg) / (1 - alpha_j), S_j = sum_{k>j} w_k c_k,
@@ -398,10 +408,12 @@ def rasterize_backward_kernel(
     own_last = start
     if v < final_t.shape[1] and u < final_t.shape[2]:
         t_final = final_t[c, v, u]
-        g_rgb = grad_rgb[c, v, u]
-        g_a = grad_alpha[c, v, u]
+        if grad_rgb.shape[0] > 0:
+            g_rgb = wp.vec3(grad_rgb[c, v, u, 0], grad_rgb[c, v, u, 1], grad_rgb[c, v, u, 2])
+        if grad_alpha.shape[0] > 0:
+            g_a = grad_alpha[c, v, u]
         a_total = 1.0 - t_final
-        if a_total > DEPTH_MIN_ALPHA:
+        if a_total > DEPTH_MIN_ALPHA and grad_depth_out.shape[0] > 0:
             g_z = grad_depth_out[c, v, u]
             g_d = g_z / a_total
             g_a = g_a - g_z * depth_out[c, v, u] / a_total

@@ -78,11 +78,41 @@ def test_kernel_args_keep_their_tensor_alive_and_launch_typed_overloads(device):
                   device=wd)
     assert torch.equal(out, 2 * x)
     assert typed_kernel(_scaled, torch.float64) is typed_kernel(_scaled, torch.float64)  # cached
-    with pytest.raises(ValueError, match="contiguous"):
-        kernel_arg(torch.zeros(4, 6, device=device)[:, ::2])
+    # Strided views keep their strides (a transpose; a broadcast gradient of stride 0).
+    out_t = torch.empty(3, 4, dtype=torch.float64, device=device)
+    with torch_stream(device) as wd:
+        wp.launch(typed_kernel(_scaled, torch.float64), dim=(3, 4), inputs=[kernel_arg(x.t()), 2.0],
+                  outputs=[kernel_arg(out_t)], device=wd)
+        wp.launch(typed_kernel(_scaled, torch.float64), dim=(4, 3),
+                  inputs=[kernel_arg(torch.ones((), dtype=torch.float64, device=device).expand(4, 3)), 3.0],
+                  outputs=[kernel_arg(out)], device=wd)
+    assert torch.equal(out_t, 2 * x.t()) and torch.equal(out, torch.full_like(out, 3.0))
+    with pytest.raises(ValueError, match="contiguous"):  # a vec3's components must be adjacent
+        kernel_arg(torch.zeros(4, 6, device=device)[:, ::2], wp.vec3)
 
 
 def test_device_mapping():
     assert warp_device("cpu").is_cpu
     with pytest.raises(ValueError, match="not supported by Warp"):
         warp_device("meta")
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+def test_torch_stream_follows_torch_and_keeps_one_wrapper_per_stream():
+    side = torch.cuda.Stream()
+    seen = []
+    for stream in (torch.cuda.current_stream(), side, side):
+        with torch.cuda.stream(stream), torch_stream("cuda") as wd:
+            seen.append(wp.get_stream(wd))
+            assert seen[-1].cuda_stream == stream.cuda_stream
+    assert seen[1] is seen[2] and seen[0] is not seen[1]
+    x = torch.arange(6.0, device="cuda")
+    out = torch.empty_like(x)
+    side.wait_stream(torch.cuda.current_stream())
+    with torch.cuda.stream(side), torch_stream("cuda") as wd:  # a launch on the side stream, read there
+        wp.launch(typed_kernel(_scaled, torch.float32), dim=(6, 1), inputs=[kernel_arg(x.view(6, 1)), 2.0],
+                  outputs=[kernel_arg(out.view(6, 1))], device=wd)
+        result = out.clone()
+    side.synchronize()
+    assert torch.equal(result, 2 * x)

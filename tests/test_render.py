@@ -120,6 +120,22 @@ def test_gradients_match_reference_autograd(device, kind):
 
 
 @pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("used", ["rgb", "alpha", "depth"])
+def test_gradients_of_one_summed_output(device, used):
+    """A loss of one output: its gradient is a broadcast scalar (stride 0), the others' None."""
+    g = scene("plain", n=40, seed=3)
+    cams = cameras(2)
+    fields = [t.detach().clone().requires_grad_() for t in (g.means, g.quats, g.log_scales, g.logit_opacities, g.sh)]
+    out = wg.render(wg.Gaussians(*[t.to(device) for t in fields]), cams.to(device))
+    ours = torch.autograd.grad(getattr(out, used).sum(), fields)
+    rgb, alpha, depth = ref.render(*fields, cams.K, cams.w2c, W, H)
+    theirs = torch.autograd.grad({"rgb": rgb, "alpha": alpha, "depth": depth}[used].sum(), fields,
+                                 allow_unused=True, materialize_grads=True)  # alpha does not depend on sh
+    for name, a, b in zip(["means", "quats", "log_scales", "logit_opacities", "sh"], ours, theirs):
+        assert (a - b).norm() <= 1e-3 * b.norm(), name
+
+
+@pytest.mark.parametrize("device", DEVICES)
 def test_render_graph_is_freed_without_the_garbage_collector(device):
     """The autograd node must not hold its own outputs: that cycle kept every render's buffers
     (~70 MB a call at 100k Gaussians) until a collection, and each call allocated afresh."""

@@ -4,7 +4,7 @@
 - :func:`to_warp` wraps a torch tensor as a ``wp.array`` without copying,
   after checking it is contiguous and of the expected dtype; :func:`kernel_arg`
   wraps it as the bare array descriptor a ``wp.launch`` argument needs (a
-  quarter of the cost: a step passes ~200 of them).
+  quarter of the cost: a step passes ~200 of them), with its strides.
 - :func:`torch_stream` makes Warp launch on the CUDA stream torch is using,
   so neither side reads memory the other has not finished writing.
 - :func:`wxyz_to_xyzw` / :func:`xyzw_to_wxyz`: warpgs stores quaternions
@@ -88,11 +88,14 @@ def typed_kernel(kernel: wp.Kernel, dtype: torch.dtype) -> wp.Kernel:
 
 def kernel_arg(t: torch.Tensor, dtype=None):
     """``t`` as a ``wp.launch`` argument sharing its memory: the array descriptor alone, holding
-    a reference to ``t`` so the memory outlives the launch. For Warp APIs that take a
-    ``wp.array`` (``wp.utils.radix_sort_pairs``), use :func:`to_warp`."""
-    if not t.is_contiguous():
-        raise ValueError("tensor: expected a contiguous tensor (call .contiguous())")
-    arg = wp.from_torch(t, dtype=dtype, requires_grad=False, return_ctype=True)
+    a reference to ``t`` so the memory outlives the launch. Any strides Warp can index are kept
+    (a broadcast gradient has stride 0); a vector or matrix ``dtype`` needs contiguous trailing
+    components. For Warp APIs that take a ``wp.array`` (``wp.utils.radix_sort_pairs``), use
+    :func:`to_warp`."""
+    try:
+        arg = wp.from_torch(t, dtype=dtype, requires_grad=False, return_ctype=True)
+    except RuntimeError as e:
+        raise ValueError(f"tensor: {e}") from None
     arg.owner = t
     return arg
 
@@ -108,11 +111,29 @@ def torch_stream(device: torch.device | str) -> Iterator[wp.context.Device]:
     wd = warp_device(device)
     with paused_tape():
         if wd.is_cuda:
-            with wp.ScopedDevice(wd), wp.ScopedStream(wp.stream_from_torch(torch.device(device))):
+            with wp.ScopedDevice(wd), wp.ScopedStream(_warp_stream(torch.cuda.current_stream(torch.device(device)))):
                 yield wd
         else:
             with wp.ScopedDevice(wd):
                 yield wd
+
+
+_WARP_STREAMS: dict = {}  # (device index, CUDA stream handle) -> wp.Stream
+_WARP_STREAMS_KEPT = 16
+
+
+def _warp_stream(stream: torch.cuda.Stream) -> wp.Stream:
+    """The ``wp.Stream`` of a torch stream, made once: each new wrapper registers the stream with
+    Warp's runtime (and unregisters it when collected), and a render enters two scopes. A kept
+    wrapper holds its torch stream, so the handle cannot be reused by another stream meanwhile;
+    the oldest are dropped past 16."""
+    key = (stream.device_index, stream.cuda_stream)
+    ws = _WARP_STREAMS.get(key)
+    if ws is None:
+        if len(_WARP_STREAMS) >= _WARP_STREAMS_KEPT:
+            del _WARP_STREAMS[next(iter(_WARP_STREAMS))]
+        ws = _WARP_STREAMS[key] = wp.stream_from_torch(stream)
+    return ws
 
 
 def torch_on_warp_stream(device: wp.context.Device):

@@ -44,8 +44,8 @@ class _Setup:
     """Per-call camera-to-scene layout and image sizes, shared by forward and backward."""
 
     cams: Cameras
-    scene_start: torch.Tensor  # (C,) first Gaussian of the scene camera c renders
-    scene_count: torch.Tensor  # (C,) its number of Gaussians
+    scene_start: torch.Tensor | None  # (C,) first Gaussian of the scene camera c renders; None: one scene
+    scene_count: torch.Tensor | None  # (C,) its number of Gaussians
     pairs_per_camera: int
     sh_degree: int
     background: wp.vec3
@@ -85,6 +85,11 @@ def _views_of_one_buffer(shapes, device, zero: bool, dtype=torch.float32) -> lis
     return [part.view(s) for part, s in zip(buffer.split(sizes), shapes)]
 
 
+def _optional_arg(t: torch.Tensor | None, dtype=None):
+    """A launch argument, or a null array (shape 0: the kernels read it as absent) for None."""
+    return None if t is None else kernel_arg(t, dtype)
+
+
 def _pair_shapes(rows: int) -> list[tuple]:
     return [(rows, *([] if v is None else [v._length_])) for v in _PAIR_FIELDS.values()]
 
@@ -113,7 +118,7 @@ def _project(setup: _Setup, fields, wd) -> _Projection:
     pairs = _views_of_one_buffer(_pair_shapes(m), dev, zero=False)
     rect, count = _views_of_one_buffer([(m, 4), (m,)], dev, zero=False, dtype=torch.int32)
     inputs = [kernel_arg(t, v) for t, v in zip(fields, (wp.vec3, wp.vec4, wp.vec3, None, wp.vec3))]
-    inputs += [*_camera_args(setup.cams), kernel_arg(setup.scene_start), kernel_arg(setup.scene_count),
+    inputs += [*_camera_args(setup.cams), _optional_arg(setup.scene_start), _optional_arg(setup.scene_count),
                setup.sh_degree, setup.cams.width, setup.cams.height, setup.pairs_per_camera]
     outputs = [kernel_arg(t, v) for t, v in zip(pairs, _PAIR_FIELDS.values())]
     outputs += [kernel_arg(rect, wp.vec4i), kernel_arg(count)]
@@ -125,10 +130,10 @@ def _bin_and_sort(setup: _Setup, proj: _Projection, wd):
     """Pair-tile intersections sorted by (image tile, depth); returns per-tile ranges and pair ids."""
     dev = proj.tile_count.device
     tile_end = torch.cumsum(proj.tile_count, 0, dtype=torch.int64)
-    total = int(tile_end[-1])
+    ranges = torch.zeros(len(setup.cams) * setup.tiles_per_image, 2, dtype=torch.int32, device=dev)
+    total = int(tile_end[-1])  # the one host read: it sizes the sort
     keys = torch.empty(max(2 * total, 2), dtype=torch.int64, device=dev)
     values = torch.empty(max(2 * total, 2), dtype=torch.int32, device=dev)
-    ranges = torch.zeros(len(setup.cams) * setup.tiles_per_image, 2, dtype=torch.int32, device=dev)
     if total:
         depth_bits = proj.pairs[-1].view(torch.int32)  # positive floats sort like their bit patterns
         wp.launch(raster.tile_keys_kernel, dim=setup.num_pairs,
@@ -163,13 +168,11 @@ def _composite(setup: _Setup, proj: _Projection, ranges, values, wd, labels=None
     last = torch.empty(c, h, w, dtype=torch.int32, device=dev)
     list_args = [kernel_arg(ranges, wp.vec2i), kernel_arg(values), *proj.pair_args]
     final_t_arg, last_arg = kernel_arg(final_t), kernel_arg(last)
-    # No labels: null arrays (shape 0), so the kernel skips the contributions.
     wp.launch(raster.rasterize_forward_kernel, dim=(c * setup.tiles_per_image, raster.TILE_PIXELS),
               inputs=[*list_args, setup.background, setup.tiles_x, setup.tiles_per_image,
-                      None if labels is None else kernel_arg(labels), setup.pairs_per_camera,
-                      kernel_arg(setup.scene_start)],
+                      _optional_arg(labels), setup.pairs_per_camera, _optional_arg(setup.scene_start)],
               outputs=[kernel_arg(rgb, wp.vec3), kernel_arg(alpha), kernel_arg(depth), final_t_arg, last_arg,
-                       None if gamma is None else kernel_arg(gamma)],
+                       _optional_arg(gamma)],
               block_dim=raster.TILE_PIXELS, device=wd)
     return _Images(rgb, alpha, depth, list_args, final_t_arg, last_arg)
 
@@ -188,6 +191,7 @@ class _Rasterize(torch.autograd.Function):
         ctx.setup, ctx.proj = setup, proj
         ctx.list_args, ctx.final_t_arg, ctx.last_arg = images.list_args, images.final_t_arg, images.last_arg
         ctx.save_for_backward(*fields, images.depth)
+        ctx.set_materialize_grads(False)  # an unused output's gradient stays None: no zero images
         return images.rgb, images.alpha, images.depth
 
     @staticmethod
@@ -203,8 +207,8 @@ class _Rasterize(torch.autograd.Function):
         with torch_stream(fields[0].device) as wd:
             wp.launch(raster.rasterize_backward_kernel, dim=(c * setup.tiles_per_image, raster.TILE_PIXELS),
                       inputs=[*ctx.list_args, setup.background, setup.tiles_x, setup.tiles_per_image,
-                              ctx.final_t_arg, kernel_arg(depth), ctx.last_arg, kernel_arg(grad_rgb.contiguous(), wp.vec3),
-                              kernel_arg(grad_alpha.contiguous()), kernel_arg(grad_depth.contiguous())],
+                              ctx.final_t_arg, kernel_arg(depth), ctx.last_arg, _optional_arg(grad_rgb),
+                              _optional_arg(grad_alpha), _optional_arg(grad_depth)],
                       outputs=pair_grads, block_dim=raster.TILE_PIXELS, device=wd)
             # The projection's adjoint replays the forward into the forward's own outputs.
             adj_inputs = [kernel_arg(t, v) for t, v in zip(input_grads, (wp.vec3, wp.vec4, wp.vec3, None, wp.vec3))]
@@ -222,9 +226,8 @@ def _setup(gaussians, cameras, background, sh_degree, camera_scenes) -> tuple[_S
     if cameras.device != gaussians.device:
         raise ValueError(f"cameras: on device {cameras.device}, expected {gaussians.device} (the Gaussians' device)")
     dev = gaussians.device
-    if background is None:
-        background = torch.zeros(3)
-    background = check_tensor("background", background, (3,)).detach().float().cpu()
+    if background is not None:
+        background = wp.vec3(*check_tensor("background", background, (3,)).detach().float().cpu().tolist())
     if sh_degree is None:
         sh_degree = gaussians.sh_degree
     if not isinstance(sh_degree, int) or not 0 <= sh_degree <= gaussians.sh_degree:
@@ -236,8 +239,10 @@ def _setup(gaussians, cameras, background, sh_degree, camera_scenes) -> tuple[_S
     if camera_scenes is None:
         if c % b:
             raise ValueError(f"cameras: {c} cameras cannot be split evenly over {b} packed scenes; pass camera_scenes")
-        camera_scenes = torch.arange(b, device=dev).repeat_interleave(c // b)
-    camera_scenes = check_tensor("camera_scenes", camera_scenes, (c,), dtypes=(torch.int64,), device=dev)
+        if b > 1:
+            camera_scenes = torch.arange(b, device=dev).repeat_interleave(c // b)
+    else:
+        camera_scenes = check_tensor("camera_scenes", camera_scenes, (c,), dtypes=(torch.int64,), device=dev)
     reads = list(torch.aminmax(camera_scenes)) if check_range else []
     if b > 1:
         reads.append((gaussians.offsets[1:] - gaussians.offsets[:-1]).max())
@@ -249,11 +254,11 @@ def _setup(gaussians, cameras, background, sh_degree, camera_scenes) -> tuple[_S
         start = off[camera_scenes].to(torch.int32)
         count = (off[camera_scenes + 1] - off[camera_scenes]).to(torch.int32)
         largest = values[-1]
-    else:  # no device tensor to index (torch.tensor to the device would wait for it, too)
-        start = torch.zeros(c, dtype=torch.int32, device=dev)
-        count = torch.full((c,), n, dtype=torch.int32, device=dev)
+    else:  # the kernels read absent scene arrays as one scene that every camera renders
+        start = count = None
         largest = n
-    setup = _Setup(cameras, start, count, max(largest, 1), sh_degree, wp.vec3(*background.tolist()))
+    setup = _Setup(cameras, start, count, max(largest, 1), sh_degree,
+                   wp.vec3(0.0, 0.0, 0.0) if background is None else background)
     return setup, gaussians.to(dtype=torch.float32)
 
 
