@@ -74,6 +74,8 @@ def _camera_args(cams: Cameras) -> list:
     return cams.derived("raster_camera_args", build)
 
 
+# The Warp dtypes of the fields the projection reads (means, quats, log_scales, logit_opacities, sh).
+_FIELD_DTYPES = (wp.vec3, wp.vec4, wp.vec3, None, wp.vec3)
 # The per-pair arrays the projection writes and the compositing reads, flat over (camera, Gaussian).
 _PAIR_FIELDS = {"mean2d": wp.vec2, "conic": wp.vec3, "color": wp.vec3, "opacity": None, "depth": None}
 
@@ -99,14 +101,21 @@ class _Projection:
     """The projection's launch arguments (kept for its adjoint) and its per-pair outputs."""
 
     inputs: list
-    outputs: list
-    pairs: list[torch.Tensor]  # _PAIR_FIELDS' tensors
-    tile_rect: torch.Tensor
+    outputs: list  # the pair arrays (in _PAIR_FIELDS' order), tile rectangles, tile counts
+    pairs: dict[str, torch.Tensor]  # _PAIR_FIELDS' tensors
     tile_count: torch.Tensor
 
     @property
     def pair_args(self) -> list:
         return self.outputs[:len(_PAIR_FIELDS)]
+
+    @property
+    def tile_rect_arg(self):
+        return self.outputs[-2]
+
+    @property
+    def tile_count_arg(self):
+        return self.outputs[-1]
 
 
 def _project(setup: _Setup, fields, wd) -> _Projection:
@@ -115,15 +124,15 @@ def _project(setup: _Setup, fields, wd) -> _Projection:
     m = setup.num_pairs
     # Uninitialised: the kernel writes every pair's tile count and the rest only where a
     # later stage reads it (pairs that touch a tile).
-    pairs = _views_of_one_buffer(_pair_shapes(m), dev, zero=False)
+    pairs = dict(zip(_PAIR_FIELDS, _views_of_one_buffer(_pair_shapes(m), dev, zero=False)))
     rect, count = _views_of_one_buffer([(m, 4), (m,)], dev, zero=False, dtype=torch.int32)
-    inputs = [kernel_arg(t, v) for t, v in zip(fields, (wp.vec3, wp.vec4, wp.vec3, None, wp.vec3))]
+    inputs = [kernel_arg(t, v) for t, v in zip(fields, _FIELD_DTYPES)]
     inputs += [*_camera_args(setup.cams), _optional_arg(setup.scene_start), _optional_arg(setup.scene_count),
                setup.sh_degree, setup.cams.width, setup.cams.height, setup.pairs_per_camera]
-    outputs = [kernel_arg(t, v) for t, v in zip(pairs, _PAIR_FIELDS.values())]
+    outputs = [kernel_arg(pairs[k], v) for k, v in _PAIR_FIELDS.items()]
     outputs += [kernel_arg(rect, wp.vec4i), kernel_arg(count)]
     wp.launch(raster.project_kernel, dim=m, inputs=inputs, outputs=outputs, device=wd)
-    return _Projection(inputs, outputs, pairs, rect, count)
+    return _Projection(inputs, outputs, pairs, count)
 
 
 def _bin_and_sort(setup: _Setup, proj: _Projection, wd):
@@ -135,9 +144,9 @@ def _bin_and_sort(setup: _Setup, proj: _Projection, wd):
     keys = torch.empty(max(2 * total, 2), dtype=torch.int64, device=dev)
     values = torch.empty(max(2 * total, 2), dtype=torch.int32, device=dev)
     if total:
-        depth_bits = proj.pairs[-1].view(torch.int32)  # positive floats sort like their bit patterns
+        depth_bits = proj.pairs["depth"].view(torch.int32)  # positive floats sort like their bit patterns
         wp.launch(raster.tile_keys_kernel, dim=setup.num_pairs,
-                  inputs=[proj.outputs[-2], kernel_arg(tile_end), proj.outputs[-1], kernel_arg(depth_bits),
+                  inputs=[proj.tile_rect_arg, kernel_arg(tile_end), proj.tile_count_arg, kernel_arg(depth_bits),
                           setup.pairs_per_camera, setup.tiles_x, setup.tiles_per_image],
                   outputs=[kernel_arg(keys), kernel_arg(values)], device=wd)
         # The sort passes cover the depth bits and the tile id's bits only (8 bits a pass).
@@ -211,7 +220,7 @@ class _Rasterize(torch.autograd.Function):
                               _optional_arg(grad_alpha), _optional_arg(grad_depth)],
                       outputs=pair_grads, block_dim=raster.TILE_PIXELS, device=wd)
             # The projection's adjoint replays the forward into the forward's own outputs.
-            adj_inputs = [kernel_arg(t, v) for t, v in zip(input_grads, (wp.vec3, wp.vec4, wp.vec3, None, wp.vec3))]
+            adj_inputs = [kernel_arg(t, v) for t, v in zip(input_grads, _FIELD_DTYPES)]
             wp.launch(raster.project_kernel, dim=setup.num_pairs, inputs=proj.inputs, outputs=proj.outputs,
                       adj_inputs=adj_inputs + [None] * (len(proj.inputs) - len(adj_inputs)),
                       adj_outputs=pair_grads + [None, None], adjoint=True, device=wd)
