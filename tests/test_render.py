@@ -135,6 +135,22 @@ def test_gradients_of_one_summed_output(device, used):
         assert (a - b).norm() <= 1e-3 * b.norm(), name
 
 
+def test_cached_camera_arguments_follow_reassigned_matrices():
+    """The renderer keeps each Cameras' kernel arguments; assigning K / w2c drops them, and
+    copies and pickles build their own."""
+    import copy
+    import pickle
+
+    g = scene("plain", n=30)
+    cams, other = cameras(2), wg.Cameras.ring(num_cameras=2, width=W, height=H, radius=0.8, elevation=0.2,
+                                              target=(0.0, 0.0, 0.1))
+    wg.render(g, cams)
+    cams.w2c, cams.K = other.w2c, other.K
+    assert torch.equal(wg.render(g, cams).rgb, wg.render(g, other).rgb)
+    for clone in (copy.deepcopy(cams), pickle.loads(pickle.dumps(cams))):
+        assert torch.equal(wg.render(g, clone).rgb, wg.render(g, other).rgb)
+
+
 @pytest.mark.parametrize("device", DEVICES)
 def test_render_graph_is_freed_without_the_garbage_collector(device):
     """The autograd node must not hold its own outputs: that cycle kept every render's buffers

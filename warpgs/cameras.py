@@ -93,11 +93,17 @@ class Cameras:
 
     def derived(self, key: str, build):
         """``build(self)``, computed on the first call per ``key`` and kept: for values a caller
-        derives from ``K`` and ``w2c`` on every use (the renderer's kernel arguments). Cameras
-        are values: change them by building new ones, never by writing into ``K`` or ``w2c``."""
+        derives from ``K`` and ``w2c`` on every use (the renderer's kernel arguments). Assigning
+        ``K`` or ``w2c`` clears them; writing into those tensors in place is not seen (cameras are
+        values: build new ones to change them)."""
         if key not in self._derived:
             self._derived[key] = build(self)
         return self._derived[key]
+
+    def __setattr__(self, name: str, value) -> None:
+        if name in ("K", "w2c") and "_derived" in self.__dict__:
+            self._derived.clear()  # derived from the old matrices
+        super().__setattr__(name, value)
 
     def __getstate__(self) -> dict:
         # Derived values may hold device pointers: pickles and copies build their own.
