@@ -150,7 +150,7 @@ class Cameras:
 
     @property
     def centers(self) -> torch.Tensor:
-        """Camera centres in world coordinates [m], (C, 3): -R^T t (one op; the renderer asks each call)."""
+        """Camera centres in world coordinates [m], (C, 3): -R^T t."""
         return -torch.einsum("cji,cj->ci", self.w2c[:, :3, :3], self.w2c[:, :3, 3])
 
     def world_to_camera(self, points: torch.Tensor) -> torch.Tensor:

@@ -244,7 +244,7 @@ def _setup(gaussians, cameras, background, sh_degree, camera_scenes) -> tuple[_S
     b, c, n = gaussians.num_scenes, len(cameras), len(gaussians)
     # What the launches need on the host, read in one go (each read waits for the device): the
     # range of given camera_scenes (a value check) and the largest packed scene.
-    check_range = camera_scenes is not None and c > 0 and not values_trusted()
+    check_range = camera_scenes is not None and not values_trusted()  # Cameras hold C >= 1
     if camera_scenes is None:
         if c % b:
             raise ValueError(f"cameras: {c} cameras cannot be split evenly over {b} packed scenes; pass camera_scenes")
