@@ -51,7 +51,7 @@ def knn_pair_table(model, state, device: str, repeats: int) -> str:
             radius = max(cfg.radii[q], cfg.radii[s])
             src, qry = levels[s], levels[q]
             stages = plan.knn_stages[(q, s)]
-            search = lambda: wg.ops.knn(src.positions, cfg.k, radius, offsets=src.offsets,  # noqa: E731
+            search = lambda: wg.ops.knn(src.positions, cfg.k[q], radius, offsets=src.offsets,  # noqa: E731
                                         queries=qry.positions, query_offsets=qry.offsets, stages=stages)
             t = median_time(search, device, repeats)
             rows.append(f"| {q} <- {s} | {len(qry.positions):,} | {len(src.positions):,} | {radius} | {stages} "

@@ -78,7 +78,7 @@ def test_object_conv_ignores_other_objects_and_relational_its_own():
     nb = h.neighbours[(0, 0)]
     assert bool(((nb.same_object < 1) & (nb.idx >= 0)).any()), "the scene must have cross-object neighbours"
     torch.manual_seed(0)
-    obj_conv, rel_conv = PointConv(5, 7, 4, 8, "object"), PointConv(5, 7, 4, 8, "relational")
+    obj_conv, rel_conv = PointConv(5, 7, 4, (8,), "object"), PointConv(5, 7, 4, (8,), "relational")
     x = torch.randn(len(ids), 5)
     x_other = x.clone()
     x_other[ids != 0] = torch.randn(int((ids != 0).sum()), 5)  # change every point not of object 0

@@ -9,10 +9,35 @@ from ..kernels.neighbors import KNN_MAX_K
 
 __all__ = ["ModelConfig"]
 
+BLOCKS = ("conv_norm", "bottleneck")
+POOLINGS = ("object_mean", "random_point")
+ID_SIMILARITIES = ("dot", "cosine")
+NORMALISERS = ("mask_sum", "mask_sum_plus_one")
+RIGID_FIT_IDS = ("membership", "argmax")
+
+
+def _int_tuple(name: str, value, length: int | None) -> tuple[int, ...]:
+    """``value`` as a tuple of ints >= 1 (of ``length`` where given); an int is repeated ``length`` times."""
+    if isinstance(value, int) and not isinstance(value, bool):
+        value = (value,) * (length or 1)
+    try:
+        values = tuple(value)
+    except TypeError:
+        raise ValueError(f"{name}: expected an int or a sequence of ints, got {value!r}") from None
+    if (not values or any(isinstance(v, bool) or not isinstance(v, int) or v < 1 for v in values)
+            or (length is not None and len(values) != length)):
+        count = "some" if length is None else str(length)
+        raise ValueError(f"{name}: expected {count} ints >= 1, got {value!r}")
+    return values
+
 
 @dataclass(kw_only=True)
 class ModelConfig:
-    """Dynamics-model configuration (defaults: the paper's main model, ARCHITECTURE.md).
+    """Dynamics-model configuration.
+
+    The defaults are warpgs's CPU-sized model; :meth:`paper` gives the capacity and layers of
+    the authors' released code (docs/architecture.md, "Model options: where each value comes
+    from", says which value comes from where).
 
     Attributes:
         architecture: "warpgs" (the paper's object-centric U-Net on the dense Gaussians) or
@@ -24,9 +49,30 @@ class ModelConfig:
             disables pose fitting.
         pose_fitting: per-object rigid fit (Kabsch) of the predicted motion gives positions
             and rotations; False = positions as predicted, rotations from a 6D head.
-        k: neighbours per convolution.
+        k: neighbours per convolution at the dense, 2 cm and 5 cm levels (an int: the same k
+            at every level); a conv takes the k of its query level.
         c_mid: kernel-MLP output width (Cmid of eq. 11).
-        kernel_hidden: hidden width of the kernel MLP h.
+        kernel_hidden: hidden widths of the kernel MLP h (an int: one hidden layer).
+        block: "conv_norm" (PointConv, LayerNorm, GELU; residual relational refinement; skips
+            added after a decoder block) or "bottleneck" (the released residual bottleneck
+            blocks: unary in -> out/4 with BatchNorm, a BatchNorm kernel MLP with ReLU, a
+            positional encoding beside the features of same-level and downsampling object
+            convs, LeakyReLU 0.2, a max-pool shortcut across levels, decoder skips through a
+            Linear + BatchNorm inside the upsampling conv; the input MLP gets BatchNorm and
+            LeakyReLU 0.2, the head LeakyReLU).
+        head_hidden: hidden widths of the prediction head (dense features -> outputs).
+        pooling: how a voxel level is made from the finer one: "object_mean" (the mean of each
+            (scene, object, cell)) or "random_point" (one point of each (scene, cell), objects
+            mixed: a random one in training mode, the one nearest the cell's mean in eval mode).
+        id_similarity: the object mask's similarity of two ID vectors: "dot" (w_i . w_0) or
+            "cosine" (w_i . w_0 / (|w_i| |w_0|)).
+        normaliser: what a conv's masked sum is divided by: "mask_sum" (max(sum_k m, eps)) or
+            "mask_sum_plus_one" (sum_k m + 1).
+        isolated_relational_shortcut: a relational conv at a point with at most one neighbour
+            in reach (itself) gives its shortcut only, not the activated conv + shortcut.
+        rigid_fit_ids: IDs of the per-object rigid fit with soft IDs: "membership" (every
+            Gaussian enters every object's fit with its membership as weight) or "argmax" (each
+            Gaussian enters its most likely object's fit only, as with hard IDs).
         widths: feature widths of the dense, 2 cm and 5 cm levels.
         voxel_sizes: [m] grid sizes of the two pooled levels.
         radii: [m] neighbour-search radius at the dense, 2 cm and 5 cm levels; a
@@ -40,14 +86,21 @@ class ModelConfig:
     parameterisation: str = "velocity"
     object_centric: bool = True
     pose_fitting: bool = True
-    k: int = 16
+    k: tuple[int, int, int] = (16, 16, 16)
     c_mid: int = 4
-    kernel_hidden: int = 16
+    kernel_hidden: tuple[int, ...] = (16,)
     widths: tuple[int, int, int] = (32, 64, 128)
     voxel_sizes: tuple[float, float] = (0.02, 0.05)
     radii: tuple[float, float, float] = (0.03, 0.06, 0.15)
     velocity_scale: float = 0.01
     height_scale: float = 0.1
+    block: str = "conv_norm"
+    head_hidden: tuple[int, ...] = (32,)
+    pooling: str = "object_mean"
+    id_similarity: str = "dot"
+    normaliser: str = "mask_sum"
+    isolated_relational_shortcut: bool = False
+    rigid_fit_ids: str = "membership"
     gs_dynamics: dict = field(default_factory=dict)  # GSDynamicsConfig fields (architecture="gs_dynamics")
     extra: dict = field(default_factory=dict)  # free-form notes kept with checkpoints
 
@@ -56,17 +109,28 @@ class ModelConfig:
             raise ValueError(f"architecture: expected 'warpgs' or 'gs_dynamics', got {self.architecture!r}")
         if self.parameterisation not in ("velocity", "acceleration"):
             raise ValueError(f"parameterisation: expected 'velocity' or 'acceleration', got {self.parameterisation!r}")
-        for name in ("k", "c_mid", "kernel_hidden"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"{name}: expected an int >= 1, got {v!r}")
-        if self.k > KNN_MAX_K:
+        for name, choices in (("block", BLOCKS), ("pooling", POOLINGS), ("id_similarity", ID_SIMILARITIES),
+                              ("normaliser", NORMALISERS), ("rigid_fit_ids", RIGID_FIT_IDS)):
+            if getattr(self, name) not in choices:
+                raise ValueError(f"{name}: expected one of {choices}, got {getattr(self, name)!r}")
+        if isinstance(self.c_mid, bool) or not isinstance(self.c_mid, int) or self.c_mid < 1:
+            raise ValueError(f"c_mid: expected an int >= 1, got {self.c_mid!r}")
+        if not isinstance(self.isolated_relational_shortcut, bool):
+            raise ValueError(f"isolated_relational_shortcut: expected a bool, "
+                             f"got {self.isolated_relational_shortcut!r}")
+        self.k = _int_tuple("k", self.k, 3)
+        self.kernel_hidden = _int_tuple("kernel_hidden", self.kernel_hidden, None)
+        self.head_hidden = _int_tuple("head_hidden", self.head_hidden, None)
+        if max(self.k) > KNN_MAX_K:
             raise ValueError(f"k: at most {KNN_MAX_K} neighbours (warpgs.ops.knn's limit), got {self.k}")
         self.widths = tuple(int(w) for w in self.widths)
         self.voxel_sizes = tuple(float(v) for v in self.voxel_sizes)
         self.radii = tuple(float(r) for r in self.radii)
         if len(self.widths) != 3 or min(self.widths) < 1:
             raise ValueError(f"widths: expected three positive ints, got {self.widths}")
+        if self.block == "bottleneck" and min(self.widths) < 4:
+            raise ValueError(f"widths: bottleneck blocks narrow to a quarter of the width, so need widths >= 4, "
+                             f"got {self.widths}")
         if len(self.voxel_sizes) != 2 or not 0 < self.voxel_sizes[0] < self.voxel_sizes[1]:
             raise ValueError(f"voxel_sizes: expected two increasing sizes > 0, got {self.voxel_sizes}")
         if len(self.radii) != 3 or min(self.radii) <= 0:
@@ -76,13 +140,30 @@ class ModelConfig:
         if not self.object_centric:
             self.pose_fitting = False
 
+    @classmethod
+    def paper(cls, **overrides) -> "ModelConfig":
+        """The capacity and layers of the authors' released code (``overrides``: other fields).
+
+        Its 0.15 m neighbour cutoff is the search radius of every level: a kNN within a radius
+        keeps exactly the neighbours an unbounded kNN keeps unmasked by that distance cutoff.
+        """
+        released = dict(k=(32, 16, 8), kernel_hidden=(8, 8), radii=(0.15, 0.15, 0.15), block="bottleneck",
+                        head_hidden=(256, 256, 256), pooling="random_point", id_similarity="cosine",
+                        normaliser="mask_sum_plus_one", isolated_relational_shortcut=True, rigid_fit_ids="argmax")
+        return cls(**{**released, **overrides})
+
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
     @classmethod
     def from_dict(cls, d: dict) -> "ModelConfig":
+        """The config :meth:`to_dict` wrote. Fields a checkpoint lacks (it predates them) take the
+        value of the model it was saved from: its head's one hidden layer was as wide as the
+        dense level; every other field's default is that model's choice."""
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = set(d) - known
         if unknown:
             raise ValueError(f"config: unknown ModelConfig fields {sorted(unknown)}")
+        if "head_hidden" not in d:
+            d = {**d, "head_hidden": (d.get("widths", cls.widths)[0],)}
         return cls(**d)

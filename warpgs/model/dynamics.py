@@ -230,15 +230,16 @@ class DynamicsModel(nn.Module):
             if self._knn_plan_steps % KNN_REPLAN_STEPS == 0:
                 self._knn_stages.clear()
             self._knn_plan_steps += 1
-            hierarchy = build_hierarchy(x_t, ids, offsets, cfg, self._knn_stages)
+            hierarchy = build_hierarchy(x_t, ids, offsets, cfg, self._knn_stages, training=self.training)
         else:
-            hierarchy = build_hierarchy(x_t, ids, offsets, cfg, plan.knn_stages, plan.capacities)
+            hierarchy = build_hierarchy(x_t, ids, offsets, cfg, plan.knn_stages, plan.capacities, self.training)
             overflow = torch.stack([count > cap for count, cap in zip(hierarchy.counts, plan.capacities)]).any()
             plan.flags.bitwise_or_(overflow.int() * StepPlan.FLAG_OVERFLOW)
         out = self.net(self._features(positions), hierarchy)
         predicted = self._predict(x_t, v_t, out[:, :3])
         if cfg.pose_fitting:
-            next_x, delta = self._fit_objects(x_t, predicted, ids, offsets, hard=object_ids.ndim == 1)
+            hard = object_ids.ndim == 1 or cfg.rigid_fit_ids == "argmax"
+            next_x, delta = self._fit_objects(x_t, predicted, ids, offsets, hard)
         else:
             next_x = predicted
             delta = rotation_6d_to_matrix(out[:, 3:] + self._identity_6d.to(out.dtype))
@@ -260,8 +261,9 @@ class DynamicsModel(nn.Module):
     def _fit_objects(x_t, predicted, ids, offsets, hard: bool):
         """Best rigid motion of every (scene, object) from the predicted one, weighted by membership.
 
-        Each Gaussian then moves with the rigid motion of its most likely object. Hard ids
-        fit each Gaussian into its own object only (the same sums, without the zero weights).
+        Each Gaussian then moves with the rigid motion of its most likely object. ``hard`` fits
+        each Gaussian into that object only (for hard ids the same sums, without the zero
+        weights; for soft ids ``ModelConfig.rigid_fit_ids="argmax"``).
         """
         num_scenes, m = len(offsets) - 1, ids.shape[1]
         scene = scene_index(offsets, len(x_t))
