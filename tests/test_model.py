@@ -101,7 +101,8 @@ def test_one_hot_soft_ids_equal_hard_ids(model):
 
 
 @pytest.mark.parametrize("cfg", [wg.ModelConfig(), wg.ModelConfig(object_centric=False),
-                                 wg.ModelConfig(pose_fitting=False, parameterisation="acceleration")])
+                                 wg.ModelConfig(pose_fitting=False, parameterisation="acceleration"),
+                                 wg.ModelConfig.paper(), wg.ModelConfig.paper(pose_fitting=False)])
 def test_gradients_reach_every_parameter(cfg):
     torch.manual_seed(0)
     model = wg.DynamicsModel(cfg)

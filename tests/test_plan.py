@@ -24,15 +24,16 @@ def _packed(device):
 
 
 @pytest.mark.parametrize("device", DEVICES)
-@pytest.mark.parametrize("variant", ["hard", "soft", "packed", "not_object_centric", "rotation_head"])
+@pytest.mark.parametrize("variant", ["hard", "soft", "packed", "not_object_centric", "rotation_head", "paper_packed"])
 def test_planned_step_equals_the_eager_step(device, variant):
     torch.manual_seed(0)
     config = {"not_object_centric": wg.ModelConfig(object_centric=False),
-              "rotation_head": wg.ModelConfig(pose_fitting=False)}.get(variant, wg.ModelConfig())
+              "rotation_head": wg.ModelConfig(pose_fitting=False),
+              "paper_packed": wg.ModelConfig.paper()}.get(variant, wg.ModelConfig())
     model = wg.DynamicsModel(config).eval().to(device)
     positions, quats, ids = [t.to(device) for t in touching_objects(120)]
     offsets = None
-    if variant == "packed":
+    if variant in ("packed", "paper_packed"):
         positions, quats, ids, offsets = _packed(device)
     if variant == "soft":
         ids = torch.softmax(torch.randn(len(ids), 3, device=device) * 3, 1)
@@ -128,10 +129,11 @@ class _NoHostTraffic(torch.utils._python_dispatch.TorchDispatchMode):
         return func(*args, **(kwargs or {}))
 
 
-@pytest.mark.parametrize("variant", ["hard", "packed", "rotation_head"])
+@pytest.mark.parametrize("variant", ["hard", "packed", "rotation_head", "paper"])
 def test_planned_step_reads_nothing_back(variant):
     torch.manual_seed(0)
-    model = wg.DynamicsModel(wg.ModelConfig(pose_fitting=variant != "rotation_head")).eval()
+    config = wg.ModelConfig.paper() if variant == "paper" else wg.ModelConfig(pose_fitting=variant != "rotation_head")
+    model = wg.DynamicsModel(config).eval()
     positions, quats, ids = touching_objects(60)
     offsets = None
     if variant == "packed":
