@@ -1,7 +1,5 @@
 """ModelConfig's options from the authors' released code: each changes what it claims (small, hand-checked cases)."""
 
-import dataclasses
-
 import pytest
 import torch
 from test_model import touching_objects
