@@ -5,10 +5,15 @@ harmless) or raises ValueError whose message names the file. Any other exception
 huge allocation fails the test (absurd counts must be refused before anything is allocated).
 """
 
+import io
 import json
+import math
 import os
+import pickle
 import shutil
 import tempfile
+import tracemalloc
+import zipfile
 from pathlib import Path
 
 import cv2
@@ -16,10 +21,12 @@ import numpy as np
 import pytest
 import torch
 from conftest import FIXTURE_SCENE, random_gaussians
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
+from numpy._core.multiarray import _reconstruct
 
 import warpgs as wg
+from warpgs import npzfile
 from warpgs.data import Scene, load_npz
 
 # WARPGS_FUZZ_EXAMPLES=2000 for a long local fuzzing session (fresh random examples each run);
@@ -262,3 +269,194 @@ def test_usd_damage(work, how):
     rollouts = _clean(wg.read_usd, damaged)
     if rollouts is not None:
         assert all(torch.isfinite(r.positions).all() for r in rollouts)
+
+
+# -- bounded reading: no array larger than its file's data, whatever its header or pickle says -----
+def _npy_entry(header: dict, body: bytes) -> bytes:
+    h = io.BytesIO()
+    np.lib.format.write_array_header_1_0(h, header)
+    return h.getvalue() + body
+
+
+def _write_npz(path: Path, entries: dict, compress: bool = False) -> None:
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED if compress else zipfile.ZIP_STORED) as z:
+        for name, data in entries.items():
+            z.writestr(name + ".npy", data)
+
+
+def _peak_bytes(read, path: Path):
+    """``_clean(read, path)`` and the most memory Python and numpy allocated meanwhile."""
+    tracemalloc.start()
+    try:
+        out = _clean(read, path)
+        return out, tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+
+
+_MB = 1 << 20
+shapes = st.lists(st.one_of(st.integers(0, 40), st.integers(2**20, 2**40), st.integers(2**61, 2**63 - 1)),
+                  max_size=4).map(tuple)
+small_shapes = st.lists(st.integers(0, 8), max_size=3).map(tuple)
+dtypes = st.sampled_from(["<f4", "<f8", "|u1", "<i8", "|b1", "<c16", "|S7", "|V3", "<U2", "[('a', '<f4'), ('b', '|u1')]",
+                          "[('a', '<f4', (1000, 1000))]", "[('m', '<f8', (2, 3))]"])
+
+
+@FUZZ
+@given(shape=st.one_of(small_shapes, shapes), descr=dtypes, fortran=st.booleans(), data_bytes=st.one_of(st.just("exact"), st.integers(0, 4096)),
+       compress=st.booleans())
+def test_npz_header_shape_and_dtype_lies(work, shape, descr, fortran, data_bytes, compress):
+    """Any shape (up to 2^63 per axis) and dtype over any amount of data: an array whose bytes the entry
+    holds, or a ValueError before anything near the declared size is allocated."""
+    dtype = np.dtype(eval(descr) if descr[0] == "[" else descr)
+    if data_bytes == "exact":
+        data_bytes = min(math.prod(shape) * dtype.itemsize, 4096)
+    path = work / "lying_header.npz"
+    body = np.random.default_rng(data_bytes).integers(0, 256, data_bytes, dtype=np.uint8).tobytes()
+    _write_npz(path, {"a": _npy_entry({"descr": np.lib.format.dtype_to_descr(dtype), "fortran_order": fortran,
+                                      "shape": shape}, body)}, compress)
+    out, peak = _peak_bytes(load_npz, path)
+    event("read" if out is not None else "refused")
+    assert peak < 2 * data_bytes + _MB
+    if out is not None:
+        a = out["a"]
+        assert a.shape == shape and a.dtype == dtype and a.nbytes <= data_bytes
+
+
+class _Pickled:
+    """Pickles as numpy's array pickles do: ``_reconstruct(ndarray, placeholder, b"b")`` then ``state``."""
+
+    def __init__(self, placeholder, state):
+        self.placeholder, self.state = placeholder, state
+
+    def __reduce__(self):
+        return _reconstruct, (np.ndarray, self.placeholder, b"b"), self.state
+
+
+def _filling(shape: tuple, dtype: np.dtype, held):
+    """``held`` bytes (or objects, for an object array); "exact": what ``shape`` needs, if that is small."""
+    if held == "exact":
+        held = math.prod(shape) * (1 if dtype.hasobject else dtype.itemsize)
+        held = held if held <= 4096 else 7
+    return [0] * held if dtype.hasobject else bytes(held)
+
+
+@FUZZ
+@given(placeholder=st.one_of(st.just((0,)), st.just((0,)), shapes), shape=st.one_of(small_shapes, shapes),
+       descr=st.sampled_from(["<f4", "|u1", "<i8", "|O", "('<f4', (1000, 1000))"]),
+       held=st.one_of(st.just("exact"), st.integers(0, 64)), wrap=st.sampled_from(["top", "in_dict", "in_list"]))
+def test_pickled_array_shapes_against_the_data_they_carry(work, placeholder, shape, descr, held, wrap):
+    """numpy's array reconstruction with any placeholder and __setstate__ shape over any amount of data
+    (bytes, or a list of objects for object arrays), as the file's array or inside it: exactly that
+    data, or a ValueError, never an uninitialised array of the declared size (nor numpy's crash on a
+    short object list)."""
+    dtype = np.dtype(eval(descr) if descr[0] == "(" else descr)
+    data = _filling(shape, dtype, held)
+    value = _Pickled(placeholder, (1, shape, dtype, False, data))
+    header = {"descr": "|O", "fortran_order": False, "shape": shape}
+    if wrap != "top":  # np.save's 0-d object array holding a dict, or a (1,) one holding the array
+        header["shape"] = () if wrap == "in_dict" else (1,)
+        value = _Pickled((0,), (1, header["shape"], np.dtype(object), False, [{"x": value} if wrap == "in_dict"
+                                                                               else value]))
+    path = work / "gaussian_ids_to_object_ids.npz"
+    _write_npz(path, {"a": _npy_entry(header, pickle.dumps(value, protocol=3))})
+    out, peak = _peak_bytes(load_npz, path)
+    event("read" if out is not None else "refused")
+    assert peak < 64 * len(data) + _MB
+    if out is not None:
+        a = {"top": lambda v: v, "in_dict": lambda v: v["x"], "in_list": lambda v: v[0]}[wrap](out["a"])
+        assert placeholder == (0,)
+        if wrap == "top" and shape == ():  # the object a 0-d object array holds
+            assert dtype.hasobject and a == 0
+        else:
+            assert a.shape == shape and a.dtype == dtype
+        assert math.prod(shape) * (1 if dtype.hasobject else dtype.itemsize) == len(data)
+
+
+def _opcodes(*parts: bytes) -> bytes:
+    return b"\x80\x02" + b"".join(parts) + b"."
+
+
+def _args(*args) -> bytes:
+    return pickle.dumps(args, protocol=2)[2:-1]  # the tuple's opcodes, without PROTO and STOP
+
+
+@pytest.mark.parametrize("payload", [
+    _opcodes(b"cnumpy\nndarray\n", _args((600, 4, 200000), "b"), b"R"),  # ndarray(shape) by REDUCE
+    _opcodes(b"cnumpy\nndarray\n", _args((600, 4, 200000),), b"\x81"),  # ... by NEWOBJ
+    _opcodes(b"cbuiltins\nbytes\n", _args(300 * _MB), b"R"),  # bytes(n): n zero bytes from a few
+])
+def test_tiny_pickles_cannot_allocate(tmp_path, payload):
+    """Pickle opcodes that would make a huge array or bytes object from a few bytes are refused."""
+    path = tmp_path / "obj_poses.npz"
+    _write_npz(path, {"a": _npy_entry({"descr": "|O", "fortran_order": False, "shape": ()}, payload)})
+    out, peak = _peak_bytes(load_npz, path)
+    assert out is None and peak < _MB
+
+
+def test_issue_30_reproduction_is_refused(tmp_path):
+    """The issue's 94-byte pickle that became a 0.48 GB uninitialised array."""
+    class Huge:
+        def __reduce__(self):
+            return _reconstruct, (np.ndarray, (600, 4, 200000), b"b")
+
+    path = tmp_path / "r.npz"
+    _write_npz(path, {"gaussian_ids_to_object_ids": _npy_entry({"descr": "|O", "fortran_order": False, "shape": ()},
+                                                               pickle.dumps(Huge(), protocol=4))})
+    with pytest.raises(ValueError, match=r"r.npz: key 'gaussian_ids_to_object_ids': refusing _reconstruct"):
+        load_npz(path)
+
+
+def _declare_sizes(path: Path, entries: dict, file_size: int | None, compress: bool) -> None:
+    """An archive of ``entries`` whose central directory claims ``file_size`` bytes for each (None: the truth)."""
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED if compress else zipfile.ZIP_STORED) as z:
+        for name, data in entries.items():
+            z.writestr(name + ".npy", data)
+        for info in z.infolist():
+            info.file_size = info.file_size if file_size is None else file_size
+
+
+@FUZZ
+@given(count=st.integers(1, 5), claimed=st.one_of(st.none(), st.integers(0, 10_000), st.integers(2**20, 2**32 - 1)),
+       compress=st.booleans())
+def test_npz_declared_sizes_are_checked_against_the_archive(work, count, claimed, compress):
+    """Entries claiming more uncompressed bytes than their compressed bytes can hold (a zip bomb's
+    central directory), or more than the limits, are refused before any is read."""
+    arrays = {f"a{i}": np.arange(100, dtype=np.float32) for i in range(count)}
+    entries = {}
+    for name, a in arrays.items():
+        buf = io.BytesIO()
+        np.lib.format.write_array(buf, a)
+        entries[name] = buf.getvalue()
+    path = work / "bomb.npz"
+    _declare_sizes(path, entries, claimed, compress)
+    out, peak = _peak_bytes(load_npz, path)
+    event("read" if out is not None else "refused")
+    assert peak < _MB
+    if out is not None:
+        assert all(np.array_equal(out[k], arrays[k]) for k in arrays)
+
+
+def test_npz_limits_per_array_and_per_file(tmp_path, monkeypatch):
+    """MAX_ARRAY_BYTES bounds one array, MAX_NPZ_BYTES all of a file's arrays together, both from the
+    sizes the archive declares (a zip bomb: 3 MB of zeros in 9 KB) before anything is decompressed."""
+    path = tmp_path / "bomb.npz"
+    np.savez_compressed(path, a=np.zeros(_MB, np.uint8), b=np.zeros(_MB, np.uint8), c=np.zeros(_MB, np.uint8))
+    assert path.stat().st_size < 10_000 and set(load_npz(path)) == {"a", "b", "c"}
+    monkeypatch.setattr(npzfile, "MAX_NPZ_BYTES", 2 * _MB + 1000)
+    out, peak = _peak_bytes(load_npz, path)
+    assert out is None and peak < 100_000
+    with pytest.raises(ValueError, match=rf"bomb.npz: its entries are \d+ bytes uncompressed, over the "
+                                         rf"{2 * _MB + 1000}-byte limit of one file \(MAX_NPZ_BYTES\)"):
+        load_npz(path)
+    monkeypatch.setattr(npzfile, "MAX_ARRAY_BYTES", _MB)
+    with pytest.raises(ValueError, match=rf"bomb.npz: key 'a' is {_MB + 128} bytes uncompressed, over the "
+                                         rf"{_MB}-byte limit of one array \(MAX_ARRAY_BYTES\)"):
+        load_npz(path)
+    # An object array's 8-byte pointers count, though its pickle may carry each object in 2 bytes.
+    pickled = tmp_path / "pickled.npz"
+    np.savez(pickled, d=np.array([0] * 1000, dtype=object))
+    assert pickled.stat().st_size < 3000 and load_npz(pickled, max_bytes=8000)["d"].tolist() == [0] * 1000
+    with pytest.raises(ValueError, match=r"pickled.npz: key 'd': a pickled array of shape \(1000,\) object "
+                                         r"\(8000 bytes\) is over the limit"):
+        load_npz(pickled, max_bytes=5000)
