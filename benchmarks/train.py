@@ -21,6 +21,7 @@ from step import tower
 import warpgs as wg
 from warpgs.data import Sample
 from warpgs.train import PRESETS, TrainConfig, batch_loss
+from warpgs.typed_config import build
 
 PAPER_TRAIN_SCENES = 452  # the paper's training videos (bowling + cube stacks)
 
@@ -59,9 +60,9 @@ def main() -> None:
     torch.manual_seed(0)
     cams = wg.Cameras.from_rig("table4", width=a.width, height=a.height)
     samples = [synthetic_sample(a.gaussians, a.future, cams, a.device, seed) for seed in range(a.batch)]
-    cfg = TrainConfig(**{**paper, "batch_size": a.batch, "future": a.future})
+    cfg = build(TrainConfig, {**paper, "batch_size": a.batch, "future": a.future, "scenarios": ("bowling",)})
     model = wg.DynamicsModel().to(a.device)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.optimizer.lr, weight_decay=cfg.optimizer.weight_decay)
 
     def iteration():
         loss = batch_loss(model, samples, cfg).mean()

@@ -15,6 +15,7 @@ from pathlib import Path
 import warpgs as wg
 from warpgs.data.generate import generate_dataset
 from warpgs.train import PRESETS, TrainConfig, train
+from warpgs.typed_config import build
 
 
 def main() -> None:
@@ -30,9 +31,10 @@ def main() -> None:
         for split in ("train", "test"):
             generate_dataset(Path(a.data), "bowling", split, scenes=1, width=64, height=48, num_frames=6,
                              gaussians_per_object=60)
-        settings.update(data=a.data, scenarios=("bowling",), epochs=1, samples_per_scene=1, evaluate=False)
+        settings.update(data=a.data, scenarios=("bowling",), epochs=1, samples_per_scene=1, evaluate=False,
+                        validation_scenes=0)
 
-    model = train(TrainConfig(**settings), a.run)
+    model = train(build(TrainConfig, settings), a.run, overwrite=True)
     root = settings["data"] or wg.data.default_dataset_root()
     scene = wg.data.SceneDataset(root, "bowling", "test").scenes[0]
     wg.export_usd(wg.Rollout.predict(model, scene), a.out)

@@ -8,7 +8,8 @@ import pytest
 import torch
 
 import warpgs as wg
-from warpgs.data import SceneDataset, colour_key, load_npz
+from warpgs.data import Scene, SceneDataset, colour_key, load_npz
+from warpgs.data.scene import RELEASE_EXCLUDED_SCENES
 from warpgs.npzfile import safe_loads
 
 
@@ -38,7 +39,9 @@ def test_restricted_unpickler_refuses_code(tmp_path):
 def test_fixture_loads_unchanged(fixture_scene):
     ds = SceneDataset(fixture_scene.parents[2], "bowling", "test", future=3)
     scene = ds.scenes[0]
-    assert scene.num_frames == 23 and len(scene.gs_frames) == 20 and scene.num_objects == 5
+    assert scene.first_frame == 35 and scene.video_frame(0) == 35  # numbered by video frame, as released
+    assert scene.num_frames == 23 and scene.num_gs_frames == 20 and scene.num_objects == 5
+    assert scene.rgb_files[0][0].name == "00035.png" and scene.gs_folder(19).name == "54"
     assert len(ds) == 18  # windows start at 0..17: frames s..s+5 all have rgb
     assert colour_key((255, 0, 128)) == "1.0_0.0_0.5019607843137255"
     s = ds[4]
@@ -70,22 +73,131 @@ def test_pose_of_lowest_error_camera_is_used(fixture_scene, tmp_path):
     path = scene_dir / "obj_poses" / "cam1" / "obj_poses.npz"
     data = load_npz(path)
     key = colour_key((255, 0, 255))
-    data["obj_poses"][key][3] = np.diag([1.0, 1.0, 1.0, 1.0])
-    data["obj_poses"][key][3][:3, 3] = [9.0, 9.0, 9.0]
-    data["obj_poses_error"][key][3] = -1.0  # better than every other camera
+    data["obj_poses"][key][38] = np.diag([1.0, 1.0, 1.0, 1.0])  # video frame 38 = offset 3
+    data["obj_poses"][key][38][:3, 3] = [9.0, 9.0, 9.0]
+    data["obj_poses_error"][key][38] = -1.0  # better than every other camera
     np.savez(path, obj_poses=np.array(data["obj_poses"], dtype=object),
              obj_poses_error=np.array(data["obj_poses_error"], dtype=object))
     scene = SceneDataset(tmp_path, "bowling", "test").scenes[0]
     assert np.allclose(scene.poses[3, 0, :3, 3], 9.0)
 
 
+def _copy_fixture(fixture_scene, root, name="scene_00000"):
+    scene_dir = root / "bowling" / "test" / name
+    shutil.copytree(fixture_scene, scene_dir)
+    return scene_dir
+
+
+def _rewrite_npz(path, **changed):
+    data = load_npz(path)
+    data.update(changed)
+    np.savez(path, **{k: np.array(v, dtype=object) if isinstance(v, dict) else v for k, v in data.items()})
+
+
 def test_bad_layouts(fixture_scene, tmp_path):
     with pytest.raises(ValueError, match="does not exist"):
         SceneDataset(tmp_path, "bowling", "test")
-    scene_dir = tmp_path / "bowling" / "test" / "scene_00000"
-    shutil.copytree(fixture_scene, scene_dir)
-    (scene_dir / "rgb" / "cam2" / "00022.png").unlink()
-    with pytest.raises(ValueError, match="disagree on the number of frames"):
+    scene_dir = _copy_fixture(fixture_scene, tmp_path)
+    (scene_dir / "rgb" / "cam2" / "00057.png").unlink()
+    with pytest.raises(ValueError, match="rgb/cam2 misses video frame 57"):
         SceneDataset(tmp_path, "bowling", "test")
     with pytest.raises(ValueError, match="id_mode"):
         SceneDataset(fixture_scene.parents[2], "bowling", "test", id_mode="max")
+
+
+def test_gap_in_gs_frames_is_named(fixture_scene, tmp_path):
+    scene_dir = _copy_fixture(fixture_scene, tmp_path)
+    shutil.rmtree(scene_dir / "gs" / "40")
+    with pytest.raises(ValueError, match="scene_00000: gs/ frames 35..54 miss frame 40"):
+        SceneDataset(tmp_path, "bowling", "test")
+
+
+def test_rgb_beyond_the_range_is_refused(fixture_scene, tmp_path):
+    scene_dir = _copy_fixture(fixture_scene, tmp_path)
+    shutil.rmtree(scene_dir / "gs" / "54")  # the last gs/ frame: rgb/ now holds four frames more
+    with pytest.raises(ValueError, match="holds video frame 57"):
+        SceneDataset(tmp_path, "bowling", "test")
+
+
+def test_start_frame_is_the_smallest_gs_folder(fixture_scene, tmp_path):
+    scene_dir = _copy_fixture(fixture_scene, tmp_path)
+    shutil.rmtree(scene_dir / "gs" / "35")
+    for kind in ("rgb", "seg", "depth"):
+        for cam in ("cam0", "cam1", "cam2", "cam3"):
+            (scene_dir / kind / cam / "00035.png").unlink()
+    scene = Scene(scene_dir)
+    original = Scene(fixture_scene)
+    assert scene.first_frame == 36 and scene.num_gs_frames == 19
+    assert np.allclose(scene.poses, original.poses[1:])  # poses keyed by video frame line up
+    assert torch.equal(scene.images(0), original.images(1))
+    assert torch.equal(scene.gaussians(0).means, original.gaussians(1).means)
+
+
+def test_colour_map_is_the_union_over_cameras(fixture_scene, tmp_path):
+    scene_dir = _copy_fixture(fixture_scene, tmp_path)
+    for frame in (scene_dir / "gs").iterdir():
+        path = frame / "gs_soft_ids_coarse.npz"
+        table = load_npz(path)["obj_id_to_color"]
+        table["cam0"] = table["cam0"][:2]  # objects 3..5 only in other cameras' lists
+        table["cam1"] = table["cam1"][2:4]
+        table["cam2"], table["cam3"] = [], [table["cam3"][4]]
+        _rewrite_npz(path, obj_id_to_color=table)
+    scene = Scene(scene_dir)
+    assert np.array_equal(scene.object_colours, Scene(fixture_scene).object_colours)
+    path = scene_dir / "gs" / "35" / "gs_soft_ids_coarse.npz"
+    table = load_npz(path)["obj_id_to_color"]
+    table["cam2"] = [(2, [255, 0, 255])]  # object 1's colour given to object 2 as well
+    _rewrite_npz(path, obj_id_to_color=table)
+    with pytest.raises(ValueError, match=r"colour \[255, 0, 255\] two ids, 1 and 2"):
+        Scene(scene_dir)
+
+
+def test_unmatched_pose_key_is_an_error(fixture_scene, tmp_path):
+    scene_dir = _copy_fixture(fixture_scene, tmp_path)
+    path = scene_dir / "obj_poses" / "cam2" / "obj_poses.npz"
+    data = load_npz(path)
+    key = colour_key((255, 0, 255))
+    data["obj_poses"]["0.2_0.2_0.2"] = data["obj_poses"].pop(key)
+    data["obj_poses_error"]["0.2_0.2_0.2"] = data["obj_poses_error"].pop(key)
+    _rewrite_npz(path, **data)
+    with pytest.raises(ValueError, match="cam2/obj_poses.npz: obj_poses key '0.2_0.2_0.2' matches no object colour"):
+        Scene(scene_dir)
+
+
+def test_non_rigid_pose_is_an_error(fixture_scene, tmp_path):
+    scene_dir = _copy_fixture(fixture_scene, tmp_path)
+    path = scene_dir / "obj_poses" / "cam1" / "obj_poses.npz"
+    data = load_npz(path)
+    key = colour_key((0, 255, 255))
+    data["obj_poses"][key][40] = np.diag([2.0, 2.0, 2.0, 1.0])
+    _rewrite_npz(path, **data)
+    with pytest.raises(ValueError, match=r"obj_poses\['0.0_1.0_1.0'\]\[40\] is not a finite rigid 4x4 pose"):
+        Scene(scene_dir)
+
+
+def test_excluded_scene_numbers_are_skipped(fixture_scene, tmp_path, capsys):
+    _copy_fixture(fixture_scene, tmp_path, "scene_00013")  # bowling 13: excluded by the paper
+    _copy_fixture(fixture_scene, tmp_path, "scene_00014")
+    ds = SceneDataset(tmp_path, "bowling", "test")
+    assert [s.name for s in ds.scenes] == ["scene_00014"] and ds.skipped == {"scene_00013": "excluded by the paper"}
+    assert "skipped 1 scene(s) the paper excluded" in capsys.readouterr().out
+    assert len(SceneDataset(tmp_path, "bowling", "test", include_excluded=True).scenes) == 2
+    assert 13 in RELEASE_EXCLUDED_SCENES["bowling"] and len(RELEASE_EXCLUDED_SCENES["cube_stacks"]) == 22
+
+
+def test_scene_too_short_for_the_rollout_is_skipped(fixture_scene, tmp_path, capsys):
+    _copy_fixture(fixture_scene, tmp_path, "scene_00001")
+    short = _copy_fixture(fixture_scene, tmp_path, "scene_00002")
+    for v in range(39, 55):  # keep gs/ 35..38: four gs/ frames, rgb/ seg/ 35..41
+        shutil.rmtree(short / "gs" / str(v))
+    for kind in ("rgb", "seg", "depth"):
+        for cam in ("cam0", "cam1", "cam2", "cam3"):
+            for v in range(42, 58):
+                (short / kind / cam / f"{v:05d}.png").unlink()
+    ds = SceneDataset(tmp_path, "bowling", "test", future=5)
+    assert [s.name for s in ds.scenes] == ["scene_00001"] and len(ds) == 20 - 5 + 1
+    assert "skipping scene_00002: 4 gs/ frames, fewer than the 5 needed" in capsys.readouterr().out
+    assert len(SceneDataset(tmp_path, "bowling", "test", future=4).scenes) == 2
+    shutil.rmtree(tmp_path / "bowling" / "test" / "scene_00001")
+    with pytest.raises(ValueError, match="no usable scene"):
+        SceneDataset(tmp_path, "bowling", "test", future=5)

@@ -148,12 +148,12 @@ def test_npz_field_damage(work, npz_arrays, key, how):
 @FUZZ
 @given(how=byte_damage)
 def test_npz_byte_damage(work, how):
-    src = FIXTURE_SCENE / "gs" / "0" / "params_coarse.npz"
+    src = FIXTURE_SCENE / "gs" / "35" / "params_coarse.npz"
     path = work / "params_coarse.npz"
     path.write_bytes(_damage(src.read_bytes(), how))
     _clean(wg.Gaussians.load, path)
     ids = work / "gs_soft_ids_coarse.npz"
-    ids.write_bytes(_damage((FIXTURE_SCENE / "gs" / "0" / "gs_soft_ids_coarse.npz").read_bytes(), how))
+    ids.write_bytes(_damage((FIXTURE_SCENE / "gs" / "35" / "gs_soft_ids_coarse.npz").read_bytes(), how))
     _clean(load_npz, ids)
 
 
@@ -242,7 +242,7 @@ def test_mismatched_frame_numbers(work, kind, cam, frame):
     shutil.copytree(FIXTURE_SCENE, dst)
     scene = Scene(dst)
     if kind == "gs":
-        victim = dst / "gs" / str(min(frame, len(scene.gs_frames) - 1))
+        victim = scene.gs_folder(min(frame, scene.num_gs_frames - 1))
         shutil.rmtree(victim)
     else:
         files = sorted((dst / kind / scene.cameras.names[cam]).glob("*.png"))

@@ -184,7 +184,7 @@ def test_npz_has_the_paper_layout(tmp_path):
 
 
 def test_reads_the_fixture_scene_unchanged(fixture_scene):
-    path = fixture_scene / "gs" / "0" / "params_coarse.npz"
+    path = fixture_scene / "gs" / "35" / "params_coarse.npz"
     g = wg.Gaussians.load(path)
     with np.load(path) as d:
         assert torch.equal(g.means, torch.from_numpy(d["means3D"][0]))

@@ -74,7 +74,7 @@ def test_images_masks_depth_and_gaussians_agree(sim_root, scenario):
     assert out.alpha[inside].mean() > 0.85 and out.alpha[~inside].mean() < 0.05
     # Depth matches the geometry: the frame's own Gaussians (sampled on the true surfaces) render to it.
     frame = s.start + 3
-    own = wg.render(wg.Gaussians.load(scene.path / "gs" / str(frame) / "params_coarse.npz"), s.cameras)
+    own = wg.render(wg.Gaussians.load(scene.gs_folder(frame) / "params_coarse.npz"), s.cameras)
     depth = scene.depth(frame)
     same = lambda a, b: a == b  # noqa: E731
     lab = scene.labels(frame)

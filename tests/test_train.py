@@ -10,7 +10,9 @@ import torch
 import warpgs as wg
 from warpgs.data.generate import generate_dataset
 from warpgs.data import SceneDataset
-from warpgs.train import TrainConfig, _sample_to, batch_loss, config_from_args, train
+from warpgs.train import (PRESETS, LossConfig, OptimizerConfig, TrainConfig, _sample_to, batch_loss, config_from_args,
+                          lr_factor, plot_learning_curve, position_loss, train)
+from warpgs.typed_config import build, merge
 
 
 @pytest.fixture(scope="module")
@@ -26,7 +28,7 @@ def tiny_config(root, **overrides):
     values = dict(data=str(root), scenarios=("bowling",), batch_size=2, epochs=2, samples_per_scene=4,
                   hard_example_mining=True, rotation_augmentation=True, seed=1, evaluate=False,
                   model={"widths": [8, 16, 16], "k": 8})
-    return TrainConfig(**{**values, **overrides})
+    return build(TrainConfig, merge(values, overrides))
 
 
 def test_resume_after_interruption_matches_an_uninterrupted_run(tiny_root, tmp_path):
@@ -47,16 +49,16 @@ def test_resume_after_interruption_matches_an_uninterrupted_run(tiny_root, tmp_p
 
 
 def test_training_reduces_the_loss_and_evaluates(tiny_root, tmp_path):
-    cfg = tiny_config(tiny_root, evaluate=True, epochs=4, samples_per_scene=8, hard_example_mining=False, lr=3e-3,
-                      rotation_augmentation=False)
+    cfg = tiny_config(tiny_root, evaluate=True, epochs=4, samples_per_scene=8, hard_example_mining=False,
+                      optimizer={"lr": 3e-3, "warmup_epochs": 0.0}, rotation_augmentation=False)
     torch.manual_seed(cfg.seed)
-    initial = wg.DynamicsModel(wg.ModelConfig(**cfg.model))  # the run starts from these weights
+    initial = wg.DynamicsModel(cfg.model)  # the run starts from these weights
     trained = train(cfg, tmp_path / "run", progress=False)
     ds = SceneDataset(tiny_root, "bowling", "train", cfg.future)
     samples = [ds[i] for i in range(len(ds))]
     # The rendering term is dominated by what no motion can fix (imperfect Gaussians); the position
     # term measures the motion itself.
-    pos_only = dataclasses.replace(cfg, lambda_rend=0.0)
+    pos_only = dataclasses.replace(cfg, loss=dataclasses.replace(cfg.loss, lambda_rend=0.0))
     with torch.no_grad():
         before = batch_loss(initial.eval(), samples, pos_only).mean()
         after = batch_loss(trained.eval(), samples, pos_only).mean()
@@ -74,21 +76,109 @@ def test_training_reduces_the_loss_and_evaluates(tiny_root, tmp_path):
 def test_resume_refuses_a_different_configuration(tiny_root, tmp_path):
     train(tiny_config(tiny_root), tmp_path / "r", stop_after_steps=1, progress=False)
     with pytest.raises(ValueError, match="differs from this run"):
-        train(tiny_config(tiny_root, lr=0.5), tmp_path / "r", resume=True, progress=False)
+        train(tiny_config(tiny_root, optimizer={"lr": 0.5}), tmp_path / "r", resume=True, progress=False)
 
 
 def test_config_presets_files_and_overrides(tmp_path):
     cfg = config_from_args("quick", None, ["epochs=7", "scenarios=[\"bowling\"]"], None)
     assert cfg.epochs == 7 and cfg.scenarios == ("bowling",) and not cfg.hard_example_mining
-    (tmp_path / "c.json").write_text(json.dumps({"lr": 0.01}))
-    assert config_from_args("paper", tmp_path / "c.json", [], "/data").lr == 0.01
-    assert config_from_args("paper", None, [], None).batch_size == 12
+    assert config_from_args("quick", None, ["scenarios=bowling,cube_stacks"], None).scenarios == ("bowling", "cube_stacks")
+    assert config_from_args("quick", None, ["scenarios=bowling"], None).scenarios == ("bowling",)  # not letters
+    (tmp_path / "c.json").write_text(json.dumps({"optimizer": {"lr": 0.01}}))
+    cfg = config_from_args("paper", tmp_path / "c.json", ["model.k=8", "loss.position_sum_xyz=false"], "/data", "bowling")
+    assert cfg.optimizer.lr == 0.01 and cfg.optimizer.name == "adamw" and cfg.model.k == (8, 8, 8)
+    assert cfg.model.block == "bottleneck" and cfg.model.head_hidden == (256, 256, 256)  # the released model
+    assert cfg.loss.position_sum_xyz is False and cfg.scenarios == ("bowling",) and cfg.batch_size == 12
+    with pytest.raises(ValueError, match="--scenario: the paper preset trains one scenario per run"):
+        config_from_args("paper", None, [], None)
     with pytest.raises(ValueError, match="--preset"):
         config_from_args("huge", None, [], None)
-    with pytest.raises(ValueError, match="unknown TrainConfig fields"):
+    with pytest.raises(ValueError, match="unknown TrainConfig field 'epoch'"):
         config_from_args("quick", None, ["epoch=3"], None)
+    with pytest.raises(ValueError, match="unknown OptimizerConfig field 'optimizer.rate'"):
+        config_from_args("quick", None, ["optimizer.rate=3"], None)
     with pytest.raises(ValueError, match="key=value"):
         config_from_args("quick", None, ["epochs"], None)
+    with pytest.raises(ValueError, match="epochs: expected an integer, got 1.5"):
+        config_from_args("quick", None, ["epochs=1.5"], None)
+    with pytest.raises(ValueError, match="cannot read 'abc'"):
+        config_from_args("quick", None, ["epochs=abc"], None)
+    with pytest.raises(ValueError, match="epochs: expected an int >= 1, got -1"):
+        config_from_args("quick", None, ["epochs=-1"], None)
+    with pytest.raises(ValueError, match="samples_per_scene: expected an int >= 1, got 0"):
+        config_from_args("quick", None, ["samples_per_scene=0"], None)
+
+
+def test_cli_errors_are_one_line_with_exit_code_2(capsys):
+    from warpgs.train import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["--set", "epochs=abc"])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert err.strip().count("\n") == 0 and "epochs" in err and "Traceback" not in err
+
+
+def test_released_position_loss_is_300_times_the_metre_mean():
+    # Hand-computed: one Gaussian 1 cm off in x only, 2 cm off in y (inside every Huber's quadratic zone).
+    x, target = torch.tensor([[0.01, 0.02, 0.0]]), torch.zeros(1, 3)
+    released = position_loss(x, target, LossConfig())  # 10x positions, delta 0.5, summed over xyz
+    assert torch.allclose(released, torch.tensor([0.5 * (0.1 ** 2 + 0.2 ** 2)]))
+    metre_mean = position_loss(x, target, LossConfig(position_scale=1.0, huber_delta=0.05, position_sum_xyz=False))
+    assert torch.allclose(metre_mean, torch.tensor([0.5 * (0.01 ** 2 + 0.02 ** 2) / 3]))
+    assert torch.allclose(released, 300 * metre_mean)
+    far = position_loss(torch.tensor([[1.0, 0.0, 0.0]]), target, LossConfig())  # linear zone: 0.5 (10 - 0.25)
+    assert torch.allclose(far, torch.tensor([0.5 * (10.0 - 0.25)]))
+
+
+def test_lr_schedule_warms_up_then_steps_down_as_released():
+    opt = OptimizerConfig()  # released: 2 epochs of linear warm-up, x0.1 after epochs 25 and 47 of 50
+    per_epoch = 10
+    lr = [lr_factor(step, per_epoch, 50, opt) for step in range(50 * per_epoch)]
+    assert lr[0] == pytest.approx(1 / 20) and lr[10] == pytest.approx(1 / 20 + (19 / 20) * 10 / 20)
+    assert lr[20] == pytest.approx(1.0) and lr[249] == pytest.approx(1.0)  # epoch 25 (index 24) still full
+    assert lr[250] == pytest.approx(0.1) and lr[469] == pytest.approx(0.1)
+    assert lr[470] == pytest.approx(0.01) and lr[-1] == pytest.approx(0.01)
+    assert lr_factor(0, per_epoch, 50, OptimizerConfig(warmup_epochs=0.0)) == 1.0
+    cfg = build(TrainConfig, PRESETS["paper"])
+    assert cfg.optimizer.name == "adamw" and cfg.optimizer.weight_decay == 0.0 and cfg.rotation_augmentation
+
+
+def test_run_folder_is_not_clobbered_and_resume_logs_no_step_twice(tiny_root, tmp_path):
+    run = tmp_path / "r"
+    cfg = tiny_config(tiny_root, validation_scenes=0)
+    train(cfg, run, stop_after_steps=3, progress=False)  # epoch 1 checkpointed, then killed in epoch 2
+    before = (run / "checkpoint.pt").read_bytes()
+    with pytest.raises(ValueError, match="holds a checkpoint; pass --resume"):
+        train(cfg, run, progress=False)
+    assert (run / "checkpoint.pt").read_bytes() == before
+    with pytest.raises(ValueError, match="root"):  # a bad --data fails before the folder is touched
+        train(dataclasses.replace(cfg, data=str(tmp_path / "nowhere")), run, resume=True, progress=False)
+    assert json.loads((run / "config.json").read_text())["data"] == str(tiny_root)
+    train(cfg, run, resume=True, progress=False)
+    steps = [json.loads(line)["step"] for line in (run / "metrics.jsonl").read_text().splitlines()
+             if "event" not in json.loads(line)]
+    assert steps == [1, 2, 3, 4]
+    train(cfg, run, overwrite=True, progress=False)
+    steps = [json.loads(line)["step"] for line in (run / "metrics.jsonl").read_text().splitlines()
+             if "event" not in json.loads(line)]
+    assert steps == [1, 2, 3, 4]
+
+
+def test_validation_every_epoch_and_learning_curve(tmp_path, tiny_root):
+    root = tmp_path / "data"
+    for number in ("00000", "00001"):
+        shutil.copytree(tiny_root / "bowling" / "train" / "scene_00000", root / "bowling" / "train" / f"scene_{number}")
+    cfg = tiny_config(root, validation_scenes=1, hard_example_mining=False)
+    train(cfg, tmp_path / "run", progress=False)
+    records = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    validation = [r for r in records if r.get("event") == "validation"]
+    assert [r["epoch"] for r in validation] == [0, 1]
+    assert {"CD", "delta_avg"} == set(validation[0]["scenarios"]["bowling"])
+    refs = next(r for r in records if r.get("event") == "reference_validation")["references"]["bowling"]
+    assert {"stay still", "constant velocity"} <= set(refs)
+    assert (tmp_path / "run" / "learning_curve.png").stat().st_size > 0
+    assert plot_learning_curve(tmp_path / "run") is not None
 
 
 @pytest.mark.gpu
@@ -101,7 +191,7 @@ def test_training_on_cuda_matches_cpu(tmp_path, fixture_scene):
     ds = SceneDataset(root, "bowling", "train", cfg.future)
     samples = [ds[i] for i in range(2)]
     torch.manual_seed(0)
-    model = wg.DynamicsModel(wg.ModelConfig(**cfg.model))
+    model = wg.DynamicsModel(cfg.model)
     import warp as wp
 
     if wp.is_cpu_available():  # a Warp build without its CPU compiler (bare GPU test machines) cannot compare

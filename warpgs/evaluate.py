@@ -1,11 +1,11 @@
 """python -m warpgs.eval --run DIR [--run DIR2 ...]: rollouts over every test scene and the paper's metrics.
 
-Each test scene is rolled out from its first three frames over its whole
-sequence. Metrics (ARCHITECTURE.md): PSNR / SSIM on every predicted frame and
+Each test scene is rolled out from its first three frames to its last gs/
+frame (scenes with fewer than 4 gs/ frames are skipped). Metrics (ARCHITECTURE.md): PSNR / SSIM on every predicted frame and
 view (prediction rendered on black against the masked rgb; LPIPS is reported as
 unavailable: its backbone weights cannot be fetched here), Chamfer distance [cm]
-on the last frame with gs/ Gaussians, delta_avg [%] on the last predicted frame
-pooled over all Gaussians. The trained model is compared with the reference
+on that last frame (against its own gs/ Gaussians), delta_avg [%] on it too,
+pooled over all Gaussians of the split. The trained model is compared with the reference
 predictors in one markdown table. For simulated scenes (gt/ present) it adds
 object-level physical metrics: per-object position and rotation error over
 time and the fraction of pins / cubes whose fallen-or-standing outcome is
@@ -34,14 +34,16 @@ from .metrics import chamfer_cm, delta_avg, delta_counts, psnr, ssim
 from .model import DynamicsModel, rollout
 from .render import render
 
-__all__ = ["evaluate_predictor", "evaluate_run", "markdown_table", "summarize_runs"]
+__all__ = ["evaluate_predictor", "evaluate_run", "markdown_table", "summarize_runs", "EVAL_MIN_GS_FRAMES"]
+
+EVAL_MIN_GS_FRAMES = 4  # three input frames and at least one predicted frame with gs/ Gaussians
 
 
 def _object_outcomes(scene, gt: dict, g, pred_x, x0) -> dict:
     """Object-level physical metrics from gt/: per-object position / rotation error over time and
     whether each pin or cube's fallen-or-standing outcome is predicted right."""
     ids = g.object_ids if g.object_ids.ndim == 1 else g.object_ids.argmax(1)
-    true_poses = torch.from_numpy(gt["poses"])  # (F, M, 4, 4)
+    true_poses = torch.from_numpy(gt["poses"][:3 + len(pred_x)])  # (3 + steps, M, 4, 4): inputs and predicted frames
     rel = true_poses[3:] @ torch.linalg.inv(true_poses[0])[None]  # true motion from frame 0
     true_x = torch.einsum("fnij,nj->fni", rel[:, ids, :3, :3].float(), x0) + rel[:, ids, :3, 3].float()
     pos_err, rot_err, correct, judged = [], [], 0, 0
@@ -87,25 +89,26 @@ def _video(path: Path, frames: list) -> None:
 
 
 def evaluate_predictor(predict, dataset: SceneDataset, progress: bool = False, video_dir: Path | None = None,
-                       device: str | torch.device = "cpu") -> dict:
+                       device: str | torch.device = "cpu", images: bool = True) -> dict:
     """Metrics of ``predict(positions, quats, ids, steps)`` over every scene of ``dataset``.
 
     Rollouts and rendering run on ``device``. Also per rollout frame: PSNR and, for simulated
     scenes, object-level errors; with ``video_dir`` an mp4 per scene of ground truth (top row)
-    above the prediction (bottom row), one column per view.
+    above the prediction (bottom row), one column per view. ``images=False`` renders nothing
+    (CD, delta_avg and the object metrics only; PSNR and SSIM are None).
     """
-    psnrs, ssims, chamfers, curves, objects = [], [], [], [], []
+    psnrs, ssims, chamfers, curves, objects, scene_deltas = [], [], [], [], [], []
     counts, total = torch.zeros(3, dtype=torch.int64), 0
     for scene in tqdm(dataset.scenes, desc="eval", disable=not progress):
         g = scene.gaussians(0, dataset.id_mode)
-        frames = range(scene.num_frames)
-        x, q = scene.moved(g, 0, frames)
-        steps = scene.num_frames - 3
+        last_gs = scene.num_gs_frames - 1  # the rollout ends on the scene's last gs/ frame
+        x, q = scene.moved(g, 0, range(last_gs + 1))
+        steps = last_gs - 2
         g_dev, cams = g.to(device), scene.cameras.to(device)
         with torch.no_grad():
             pred_x, pred_q = predict(x[:3].to(device), q[2].to(device), g_dev.object_ids, steps)
         video, per_frame = [], []
-        for k in range(steps):
+        for k in range(steps if images else 0):
             with torch.no_grad():
                 rgb = render(g_dev.replace(means=pred_x[k], quats=pred_q[k]), cams).rgb.cpu()
             target = scene.images(3 + k)
@@ -115,20 +118,24 @@ def evaluate_predictor(predict, dataset: SceneDataset, progress: bool = False, v
             ssims.append(ssim(rgb, target))
             video.append(torch.cat([torch.cat(list(target), 1), torch.cat(list(rgb), 1)], 0))
         curves.append(per_frame)
-        if video_dir is not None:
+        if video_dir is not None and images:
             _video(Path(video_dir) / f"{scene.name}.mp4", video)
-        last_gs = len(scene.gs_frames) - 1
-        last = Gaussians.load(scene.path / "gs" / str(last_gs) / "params_coarse.npz").means
-        chamfers.append(chamfer_cm(pred_x[last_gs - 3], last.to(pred_x.device)))
+        last = Gaussians.load(scene.gs_folder(last_gs) / "params_coarse.npz").means.float()
+        chamfers.append(chamfer_cm(pred_x[-1], last.to(pred_x.device)))
         pred_x = pred_x.cpu()
-        counts += delta_counts(pred_x[-1], x[-1])
+        scene_counts = delta_counts(pred_x[-1], x[-1])
+        scene_deltas.append(delta_avg(scene_counts, len(g)))
+        counts += scene_counts
         total += len(g)
         gt = scene.ground_truth()
         if gt is not None:
             objects.append(_object_outcomes(scene, gt, g, pred_x, x[0]))
-    result = {"PSNR": float(torch.cat(psnrs).mean()), "SSIM": float(torch.cat(ssims).mean()), "LPIPS": None,
+    result = {"PSNR": float(torch.cat(psnrs).mean()) if images else None,
+              "SSIM": float(torch.cat(ssims).mean()) if images else None, "LPIPS": None,
               "CD": float(torch.tensor(chamfers).mean()), "delta_avg": delta_avg(counts, total),
-              "psnr_per_frame": curves}
+              "psnr_per_frame": curves,
+              "per_scene": {"CD": [float(c) for c in chamfers], "delta_avg": scene_deltas,
+                            "PSNR": [sum(c) / len(c) for c in curves] if images else None}}
     if objects:
         steps = min(len(o["position_error_cm"]) for o in objects)
         result["position_error_cm_per_frame"] = torch.stack([o["position_error_cm"][:steps] for o in objects]).mean(0).tolist()
@@ -162,7 +169,8 @@ def _plot(path: Path, rows: dict, key: str, ylabel: str) -> None:
 
 
 def markdown_table(rows: dict[str, dict]) -> str:
-    """Rows of metrics (mean, or a list over seeds -> mean +- std) as a table shaped like the paper's."""
+    """Rows of metrics as a table shaped like the paper's: a list over seeds -> mean +- std over seeds; a
+    single value -> the value +- the std over test scenes (``per_scene``) where known."""
     cols = [("PSNR", "PSNR ↑", 2), ("SSIM", "SSIM ↑", 3), ("LPIPS", "LPIPS ↓", 3), ("CD", "CD [cm] ↓", 2),
             ("delta_avg", "δ_avg [%] ↑", 2)]
     lines = ["| Method | " + " | ".join(c[1] for c in cols) + " |", "|---" * (len(cols) + 1) + "|"]
@@ -177,9 +185,22 @@ def markdown_table(rows: dict[str, dict]) -> str:
                 std = float(t.std()) if len(t) > 1 else 0.0
                 cells.append(f"{float(t.mean()):.{digits}f} ± {std:.{digits}f}")
             else:
-                cells.append(f"{v:.{digits}f}")
+                spread = (m.get("per_scene") or {}).get(key)
+                std = f" ± {float(torch.tensor(spread, dtype=torch.float64).std()):.{digits}f}" \
+                    if spread and len(spread) > 1 else ""
+                cells.append(f"{v:.{digits}f}{std}")
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+def _model_description(run_dir: Path) -> str:
+    """Which model a run's table shows: its file and, where the run's log has them, its optimizer steps."""
+    text = f"{run_dir / 'model.pt'}"
+    log = run_dir / "metrics.jsonl"
+    if log.is_file():
+        steps = [json.loads(line).get("step", 0) for line in log.read_text().splitlines() if line.strip()]
+        text += f", trained for {max(steps, default=0)} optimizer steps"
+    return text
 
 
 def evaluate_run(run_dir: Path, data_root: Path | None = None, progress: bool = True,
@@ -192,7 +213,7 @@ def evaluate_run(run_dir: Path, data_root: Path | None = None, progress: bool = 
     model = DynamicsModel.load(run_dir / "model.pt").eval().to(device)
     results, text = {}, []
     for scenario in config["scenarios"]:
-        ds = SceneDataset(root, scenario, "test", future=1, id_mode=config["id_mode"])
+        ds = SceneDataset(root, scenario, "test", future=1, id_mode=config["id_mode"], min_gs_frames=EVAL_MIN_GS_FRAMES)
         video_dir = run_dir / "videos" / scenario if videos else None
         rows = {"warpgs (trained)": evaluate_predictor(lambda x, q, i, s: rollout(model, x, q, i, s), ds, progress,
                                                        video_dir=video_dir, device=device)}
@@ -207,7 +228,8 @@ def evaluate_run(run_dir: Path, data_root: Path | None = None, progress: bool = 
         if accuracy:
             text += ["Fallen-or-standing outcome of pins / cubes predicted right (from gt/): "
                      + ", ".join(f"{n} {100 * a:.0f}%" for n, a in accuracy.items()), ""]
-    text.append("LPIPS: n/a (its backbone weights are not available offline).")
+    text.append(f"warpgs (trained) is {_model_description(run_dir)}. LPIPS: n/a (its backbone weights are not "
+                f"available offline). ± is the std over test scenes.")
     report = "\n".join(text)
     with atomic_write(run_dir / "eval.md") as tmp:
         tmp.write_text(report + "\n")

@@ -28,6 +28,7 @@ from .atomic import atomic_write
 from .distributed import resolve_device
 from .evaluate import evaluate_run
 from .train import PRESETS, TrainConfig, train
+from .typed_config import build, merge
 
 __all__ = ["ABLATION_ROWS", "SCALES", "run_study", "study_report"]
 
@@ -37,8 +38,8 @@ ABLATION_ROWS: dict[str, dict] = {
     "not object-centric": {"model": {"object_centric": False}},
     "no pose fitting": {"model": {"pose_fitting": False}},
     "soft IDs": {"id_mode": "soft"},
-    "no position loss": {"lambda_pos": 0.0},
-    "no rendering loss": {"lambda_rend": 0.0},
+    "no position loss": {"loss": {"lambda_pos": 0.0}},
+    "no rendering loss": {"loss": {"lambda_rend": 0.0}},
     "warpgs (uniform sampling)": {},
     "warpgs (HEM)": {"hard_example_mining": True},
     "GS-Dynamics*": {"model": {"architecture": "gs_dynamics"},
@@ -55,19 +56,10 @@ SCALES = {
 METRICS = (("PSNR", True), ("SSIM", True), ("CD", False), ("delta_avg", True), ("outcome_accuracy", True))
 
 
-def _merge(base: dict, over: dict) -> dict:
-    out = dict(base)
-    for key, value in over.items():
-        out[key] = _merge(out.get(key, {}), value) if isinstance(value, dict) and key == "model" else value
-    return out
-
-
 def _row_config(base: dict, row: dict, scenario: str, seed: int, data: str | None) -> TrainConfig:
     over = {k: v for k, v in row.items() if k not in ("bowling", "cube_stacks")}
-    values = _merge(_merge(base, over), row.get(scenario, {}))
-    if "model" in values and "gs_dynamics" in values["model"]:
-        values["model"] = {**values["model"], "gs_dynamics": dict(values["model"]["gs_dynamics"])}
-    return TrainConfig(**{**values, "scenarios": (scenario,), "seed": seed, "data": data})
+    values = merge(merge(base, over), row.get(scenario, {}))
+    return build(TrainConfig, {**values, "scenarios": (scenario,), "seed": seed, "data": data})
 
 
 def run_study(rows: dict[str, dict], base: dict, scenarios: list[str], seeds: list[int], runs: Path,

@@ -22,6 +22,7 @@ import dataclasses
 import json
 import math
 import random
+import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -37,16 +38,70 @@ from .checkpoint import config_hash, digest, load_checkpoint, save_checkpoint
 from .data import Sample, SceneDataset, default_dataset_root
 from .distributed import World, init_world
 from .gaussians import Gaussians
-from .model import DynamicsModel, ModelConfig
+from .baselines import REFERENCE_PREDICTORS
+from .evaluate import EVAL_MIN_GS_FRAMES, evaluate_predictor, evaluate_run
+from .model import DynamicsModel, ModelConfig, rollout
 from .model.rotations import quat_multiply
+from .typed_config import build, merge, parse_override
 from .render import render
 
-__all__ = ["TrainConfig", "PRESETS", "train", "batch_loss"]
+__all__ = ["TrainConfig", "OptimizerConfig", "LossConfig", "PRESETS", "train", "batch_loss", "position_loss", "lr_factor",
+           "plot_learning_curve"]
+
+
+@dataclass(kw_only=True)
+class OptimizerConfig:
+    """Optimiser and learning-rate schedule (defaults: the released code's).
+
+    name: "adamw" (released, with ``weight_decay`` 0) or "adam" (warpgs's earlier choice).
+    warmup_epochs: the lr rises linearly over this many epochs' optimizer steps, from 1/steps to 1.
+    milestones: fractions of the epochs after which the lr is multiplied by 0.1 (released:
+        epochs 25 and 47 of 50 = 0.5, 0.94; warpgs's earlier 0.6, 0.85).
+    """
+
+    name: str = "adamw"
+    lr: float = 1e-3
+    weight_decay: float = 0.0
+    warmup_epochs: float = 2.0
+    milestones: tuple[float, ...] = (0.5, 0.94)
+
+    def __post_init__(self) -> None:
+        if self.name not in ("adamw", "adam"):
+            raise ValueError(f"optimizer.name: expected 'adamw' or 'adam', got {self.name!r}")
+        if not self.lr > 0 or self.weight_decay < 0 or self.warmup_epochs < 0:
+            raise ValueError("optimizer: expected lr > 0, weight_decay >= 0 and warmup_epochs >= 0")
+        if not all(0 < f <= 1 for f in self.milestones):
+            raise ValueError(f"optimizer.milestones: expected fractions in (0, 1], got {self.milestones}")
+
+
+@dataclass(kw_only=True)
+class LossConfig:
+    """The loss: lambda_rend L1(render, image) + lambda_pos Huber(pred, pseudo label) per predicted frame.
+
+    The Huber term (defaults: the released code's) is taken on positions times ``position_scale``
+    with ``huber_delta`` in those scaled units, summed over x, y, z (``position_sum_xyz``; False:
+    the mean) and averaged over each scene's Gaussians. Released: scale 10, delta 0.5, sum, 1 vs 3
+    for L1; in metres that is 300 times warpgs's earlier Huber (scale 1, delta 0.05 m, mean).
+    """
+
+    lambda_rend: float = 3.0
+    lambda_pos: float = 1.0
+    position_scale: float = 10.0
+    huber_delta: float = 0.5
+    position_sum_xyz: bool = True
+
+    def __post_init__(self) -> None:
+        if self.lambda_rend < 0 or self.lambda_pos < 0 or not self.position_scale > 0 or not self.huber_delta > 0:
+            raise ValueError("loss: expected lambda_rend, lambda_pos >= 0 and position_scale, huber_delta > 0")
 
 
 @dataclass(kw_only=True)
 class TrainConfig:
-    """Training configuration; ``data=None`` means the embedded default dataset."""
+    """Training configuration; ``data=None`` means the embedded default dataset.
+
+    validation_scenes: training scenes per scenario (the last ones) held back and evaluated
+        after every epoch (CD, delta_avg into metrics.jsonl and the learning-curve plot).
+    """
 
     data: str | None = None
     scenarios: tuple[str, ...] = ("bowling", "cube_stacks")
@@ -54,29 +109,41 @@ class TrainConfig:
     batch_size: int = 12
     epochs: int = 50
     samples_per_scene: int = 10
-    lr: float = 1e-3
-    milestones: tuple[float, float] = (0.6, 0.85)  # fractions of the epochs where lr is multiplied by 0.1
-    lambda_rend: float = 3.0
-    lambda_pos: float = 1.0
-    huber_delta: float = 0.05  # [m]
+    optimizer: OptimizerConfig = field(default_factory=OptimizerConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
     hard_example_mining: bool = True
-    rotation_augmentation: bool = False
+    rotation_augmentation: bool = True
     id_mode: str = "vote"
+    validation_scenes: int = 0
+    include_excluded: bool = False  # also train on the scene numbers the paper excluded from the release
     seed: int = 0
     evaluate: bool = True
     device: str = "auto"  # "auto" (CUDA if available), "cpu" or "cuda"; under torchrun each rank takes cuda:LOCAL_RANK
     max_bad_steps: int = 5  # stop after this many steps in a row with a non-finite loss or gradient
-    model: dict = field(default_factory=dict)  # ModelConfig fields
+    model: ModelConfig = field(default_factory=ModelConfig)
+
+    def __post_init__(self) -> None:
+        for name in ("future", "batch_size", "epochs", "samples_per_scene", "max_bad_steps"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}: expected an int >= 1, got {getattr(self, name)}")
+        if self.validation_scenes < 0:
+            raise ValueError(f"validation_scenes: expected >= 0, got {self.validation_scenes}")
+        if not self.scenarios:
+            raise ValueError("scenarios: expected at least one scenario")
+        if self.id_mode not in ("vote", "soft"):
+            raise ValueError(f"id_mode: expected 'vote' or 'soft', got {self.id_mode!r}")
 
 
+# Presets are TrainConfig overrides (nested mappings); TrainConfig's own defaults are the released code's.
 PRESETS = {
-    # quick: CPU-sized. With positions in metres the Huber term is ~1e-4 of the rendering term at
-    # lambda_pos=1; 100 makes the two comparable (measured: it then beats constant velocity on CD and delta_avg).
-    "quick": dict(batch_size=4, epochs=5, samples_per_scene=4, hard_example_mining=False,
-                  rotation_augmentation=True, lambda_pos=100.0),
-    "paper": dict(batch_size=12, epochs=50, samples_per_scene=10, hard_example_mining=True,
-                  rotation_augmentation=False),
+    # quick: CPU-sized, both scenarios in one run (reported per scenario).
+    "quick": dict(batch_size=4, epochs=5, samples_per_scene=4, hard_example_mining=False, validation_scenes=1,
+                  optimizer=dict(warmup_epochs=0.5, milestones=(0.6, 0.85))),
+    # paper: one scenario per run (--scenario), the released objective, schedule and augmentation.
+    "paper": dict(batch_size=12, epochs=50, samples_per_scene=10, hard_example_mining=True, validation_scenes=2,
+                  model=ModelConfig.paper().to_dict()),
 }
+PER_SCENARIO_PRESETS = ("paper",)  # presets that train one scenario per run, as the paper's tables are per scenario
 
 
 def _rotate_sample(s: Sample, angle: float) -> Sample:
@@ -91,29 +158,39 @@ def _rotate_sample(s: Sample, angle: float) -> Sample:
                                cameras=s.cameras.transformed(T))
 
 
+def position_loss(x: torch.Tensor, target: torch.Tensor, loss: LossConfig) -> torch.Tensor:
+    """(N,) Huber of each Gaussian's predicted position against its pseudo label (see LossConfig)."""
+    s = loss.position_scale
+    huber = torch.nn.functional.huber_loss(x * s, target * s, delta=loss.huber_delta, reduction="none")
+    return huber.sum(1) if loss.position_sum_xyz else huber.mean(1)
+
+
 def batch_loss(model: DynamicsModel, samples: list[Sample], cfg: TrainConfig) -> torch.Tensor:
     """Per-sample loss (B,): mean over the K steps of lambda_rend L1 + lambda_pos Huber."""
     g = Gaussians.pack([s.gaussians for s in samples])
     device = g.device
     positions = torch.cat([s.positions for s in samples], dim=1)
     quats = torch.cat([s.quats for s in samples], dim=1)
-    cams = Cameras.cat([s.cameras for s in samples])
     per_scene = len(samples[0].cameras)
-    camera_scenes = torch.arange(len(samples), device=device).repeat_interleave(per_scene)
-    images = torch.cat([s.images for s in samples], dim=1)  # (K, B*C, H, W, 3)
     scene = g.scene_ids()
     counts = g.scene_offsets.diff().float()
     history, q = list(positions[:3]), quats[2]
     total = torch.zeros(len(samples), device=device)
+    if cfg.loss.lambda_rend > 0:
+        cams = Cameras.cat([s.cameras for s in samples])
+        camera_scenes = torch.arange(len(samples), device=device).repeat_interleave(per_scene)
+        images = torch.cat([s.images for s in samples], dim=1)  # (K, B*C, H, W, 3)
     for k in range(cfg.future):
         x, q = model(torch.stack(history[-3:]), q, g.object_ids, g.offsets)
         history.append(x)
-        with trusted_values():  # the model's own outputs; a NaN shows in the loss, which the loop checks
-            out = render(g.replace(means=x, quats=q), cams, camera_scenes=camera_scenes)
-        l1 = (out.rgb - images[k]).abs().flatten(1).mean(1).reshape(len(samples), per_scene).mean(1)
-        huber = torch.nn.functional.huber_loss(x, positions[3 + k], delta=cfg.huber_delta, reduction="none").mean(1)
-        pos = torch.zeros(len(samples), device=device).index_add(0, scene, huber) / counts
-        total = total + cfg.lambda_rend * l1 + cfg.lambda_pos * pos
+        if cfg.loss.lambda_rend > 0:
+            with trusted_values():  # the model's own outputs; a NaN shows in the loss, which the loop checks
+                out = render(g.replace(means=x, quats=q), cams, camera_scenes=camera_scenes)
+            l1 = (out.rgb - images[k]).abs().flatten(1).mean(1).reshape(len(samples), per_scene).mean(1)
+            total = total + cfg.loss.lambda_rend * l1
+        if cfg.loss.lambda_pos > 0:
+            per_point = position_loss(x, positions[3 + k], cfg.loss)
+            total = total + cfg.loss.lambda_pos * torch.zeros(len(samples), device=device).index_add(0, scene, per_point) / counts
     return total / cfg.future
 
 
@@ -159,8 +236,7 @@ def _epoch_plan(ds: SceneDataset, weights: list[np.ndarray], cfg: TrainConfig, r
     """Window indices of one epoch: each scene ``samples_per_scene`` times, by uniform or HEM weights."""
     plan = []
     offset = 0
-    for i, scene in enumerate(ds.scenes):
-        n = len(scene.gs_frames) - cfg.future + 1
+    for i, n in enumerate(ds.window_counts):
         p = weights[i] / weights[i].sum()
         plan += list(offset + rng.choice(n, size=cfg.samples_per_scene, p=p))
         offset += n
@@ -178,12 +254,141 @@ def _resumable_config(resolved: dict) -> dict:
     return json.loads(json.dumps({k: v for k, v in resolved.items() if k not in ("epochs", "device")}))
 
 
+def lr_factor(step: int, steps_per_epoch: int, epochs: int, opt: OptimizerConfig) -> float:
+    """The lr multiplier of optimizer step ``step`` (0-based): a linear warm-up from 1/W to 1 over the
+    first W = warmup_epochs x steps_per_epoch steps, times 0.1 for every milestone epoch passed."""
+    warmup = round(opt.warmup_epochs * steps_per_epoch)
+    factor = 1.0 if warmup < 1 else 1 / warmup + (1 - 1 / warmup) * min(step, warmup) / warmup
+    epoch = step // steps_per_epoch
+    passed = sum(epoch >= m for m in sorted({max(1, round(f * epochs)) for f in opt.milestones}))
+    return factor * 0.1 ** passed
+
+
+def _steps_per_epoch(datasets: list[SceneDataset], cfg: TrainConfig) -> int:
+    return sum(math.ceil(len(ds.scenes) * cfg.samples_per_scene / cfg.batch_size) for ds in datasets)
+
+
+def _optimizer(model: torch.nn.Module, cfg: TrainConfig, steps_per_epoch: int):
+    o = cfg.optimizer
+    kind = torch.optim.AdamW if o.name == "adamw" else torch.optim.Adam
+    opt = kind(model.parameters(), lr=o.lr, weight_decay=o.weight_decay)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda step: lr_factor(step, steps_per_epoch, cfg.epochs, o))
+    return opt, sched
+
+
+def _datasets(root: Path, cfg: TrainConfig, verbose: bool) -> tuple[list[SceneDataset], list[SceneDataset | None]]:
+    """Per scenario the training windows and, with ``validation_scenes``, the held-back scenes."""
+    train_sets, val_sets = [], []
+    for scenario in cfg.scenarios:
+        ds = SceneDataset(root, scenario, "train", cfg.future, cfg.id_mode, include_excluded=cfg.include_excluded,
+                          verbose=verbose)
+        v = cfg.validation_scenes
+        if v and len(ds.scenes) <= v:
+            raise ValueError(f"validation_scenes: {root / scenario / 'train'} has {len(ds.scenes)} usable scenes; "
+                             f"holding back {v} would leave none to train on")
+        if v:
+            n = len(ds.scenes)
+            val = ds.subset(range(n - v, n), min_gs_frames=EVAL_MIN_GS_FRAMES)
+            ds = ds.subset(range(n - v))
+        train_sets.append(ds)
+        val_sets.append(val if v else None)
+    return train_sets, val_sets
+
+
+RUN_OUTPUTS = ("checkpoint.pt", "metrics.jsonl", "model.pt", "eval.md", "eval.json", "learning_curve.png")
+
+
+def _claim_run_folder(run_dir: Path, resume: bool, overwrite: bool) -> None:
+    """Refuse to start a new run over a run folder's checkpoint unless told to resume or overwrite."""
+    if (run_dir / "checkpoint.pt").exists() and not (resume or overwrite):
+        raise ValueError(f"--run: {run_dir} holds a checkpoint; pass --resume to continue it or --overwrite to "
+                         f"start again in this folder (its checkpoint, model, metrics and evaluation are replaced)")
+    if overwrite:
+        for name in RUN_OUTPUTS:
+            (run_dir / name).unlink(missing_ok=True)
+        shutil.rmtree(run_dir / "tensorboard", ignore_errors=True)
+
+
+def _metrics_up_to(log: Path, step: int) -> None:
+    """Keep only the records of steps <= ``step`` (what the checkpoint holds), so a resumed run repeats none."""
+    if not log.exists():
+        return
+    kept = [line for line in log.read_text().splitlines() if line.strip() and json.loads(line).get("step", 0) <= step]
+    with atomic_write(log) as tmp:
+        tmp.write_text("".join(line + "\n" for line in kept))
+
+
+def _validate(model: DynamicsModel, val_sets: list, cfg: TrainConfig, device) -> dict:
+    """CD and delta_avg of the model's rollouts on every held-back scene, per scenario."""
+    model.eval()
+    out = {}
+    for scenario, ds in zip(cfg.scenarios, val_sets):
+        if ds is not None:
+            m = evaluate_predictor(lambda x, q, i, k: rollout(model, x, q, i, k), ds, device=device, images=False)
+            out[scenario] = {"CD": m["CD"], "delta_avg": m["delta_avg"]}
+    model.train()
+    return out
+
+
+def _reference_validation(val_sets: list, cfg: TrainConfig, device) -> dict:
+    """The reference predictors' CD and delta_avg on the held-back scenes (horizontal lines of the plot)."""
+    out = {}
+    for scenario, ds in zip(cfg.scenarios, val_sets):
+        if ds is not None:
+            out[scenario] = {}
+            for name, fn in REFERENCE_PREDICTORS.items():
+                m = evaluate_predictor(fn, ds, device=device, images=False)
+                out[scenario][name] = {"CD": m["CD"], "delta_avg": m["delta_avg"]}
+    return out
+
+
+def plot_learning_curve(run_dir: Path) -> Path | None:
+    """learning_curve.png from metrics.jsonl: train loss per epoch, validation CD and delta_avg per epoch
+    per scenario, the reference predictors as horizontal lines."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    records = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines() if line.strip()]
+    losses: dict[int, list] = {}
+    for r in records:
+        if r.get("loss") is not None and "event" not in r:
+            losses.setdefault(r["epoch"], []).append(r["loss"])
+    validation = [r for r in records if r.get("event") == "validation"]
+    references = next((r["references"] for r in records if r.get("event") == "reference_validation"), {})
+    if not losses:
+        return None
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
+    epochs = sorted(losses)
+    axes[0].plot([e + 1 for e in epochs], [float(np.mean(losses[e])) for e in epochs], marker="o")
+    axes[0].set(xlabel="epoch", ylabel="train loss (epoch mean)", yscale="log")
+    for ax, key, label in ((axes[1], "CD", "validation CD [cm] ↓"), (axes[2], "delta_avg", "validation δ_avg [%] ↑")):
+        for i, scenario in enumerate(sorted({s for r in validation for s in r["scenarios"]})):
+            colour = f"C{i}"
+            xs = [r["epoch"] + 1 for r in validation if scenario in r["scenarios"]]
+            ax.plot(xs, [r["scenarios"][scenario][key] for r in validation if scenario in r["scenarios"]],
+                    marker="o", color=colour, label=f"{scenario}: warpgs")
+            for j, (name, m) in enumerate(references.get(scenario, {}).items()):
+                ax.axhline(m[key], color=colour, linestyle=("--", ":", "-.")[j % 3], linewidth=1,
+                           label=f"{scenario}: {name}")
+        ax.set(xlabel="epoch", ylabel=label)
+    axes[2].legend(fontsize=6, loc="best")
+    fig.tight_layout()
+    path = run_dir / "learning_curve.png"
+    with atomic_write(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=110)
+    plt.close(fig)
+    return path
+
+
 def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, stop_after_steps: int | None = None,
-          progress: bool = True) -> DynamicsModel:
+          progress: bool = True, overwrite: bool = False) -> DynamicsModel:
     """Train (or resume) into ``run_dir``; returns the model. ``stop_after_steps`` interrupts (for tests).
 
-    Under torchrun every rank trains on its share of each global batch of ``batch_size``
-    windows (gradients averaged by DDP), and only rank 0 writes into ``run_dir``.
+    Everything is checked (configuration, data, the run folder) before anything is written. Under
+    torchrun every rank trains on its share of each global batch of ``batch_size`` windows
+    (gradients averaged by DDP), and only rank 0 writes into ``run_dir``.
     """
     world = init_world(cfg.device)
     device = world.device
@@ -197,7 +402,6 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, stop_after_step
         world.barrier()  # rank 0 builds the default dataset (if missing) first
     root = Path(cfg.data) if cfg.data else default_dataset_root(progress=progress)
     if main_rank:
-        run_dir.mkdir(parents=True, exist_ok=True)
         world.barrier()
     resolved = {**dataclasses.asdict(cfg), "data": str(root)}
     resumable = _resumable_config(resolved)
@@ -208,23 +412,19 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, stop_after_step
         differing = sorted(k for k in set(saved) | set(resumable) if saved.get(k) != resumable.get(k))
         if differing:
             raise ValueError(f"--resume: {run_dir / 'config.json'} differs from this run's configuration in {differing}")
-    if main_rank:
-        with atomic_write(run_dir / "config.json") as tmp:
-            tmp.write_text(json.dumps(resolved, indent=1))
+    _claim_run_folder(run_dir, resume, overwrite and main_rank)
+    datasets, val_sets = _datasets(root, cfg, verbose=main_rank)
     torch.manual_seed(cfg.seed)
     random.seed(cfg.seed)
     np.random.seed(cfg.seed)
-    datasets = [SceneDataset(root, s, "train", cfg.future, cfg.id_mode) for s in cfg.scenarios]
-    model = DynamicsModel(ModelConfig(**cfg.model)).to(device)
+    model = DynamicsModel(cfg.model).to(device)
     loss_module = _SummedLoss(model, cfg)
     if world.distributed:
         from torch.nn.parallel import DistributedDataParallel
 
         loss_module = DistributedDataParallel(loss_module, device_ids=[device.index] if device.type == "cuda" else None)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-    milestones = sorted({max(1, round(f * cfg.epochs)) for f in cfg.milestones})
-    sched = torch.optim.lr_scheduler.MultiStepLR(opt, milestones=milestones, gamma=0.1)
-    weights = [[np.ones(len(sc.gs_frames) - cfg.future + 1) for sc in ds.scenes] for ds in datasets]
+    opt, sched = _optimizer(model, cfg, _steps_per_epoch(datasets, cfg))
+    weights = [[np.ones(n) for n in ds.window_counts] for ds in datasets]
     start_epoch, step, bad_in_a_row, skipped = 0, 0, 0, 0
     if resume and ckpt_path.exists():
         ckpt = load_checkpoint(ckpt_path, config_digest)
@@ -235,12 +435,19 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, stop_after_step
         start_epoch, step, skipped = ckpt["epoch"], ckpt["step"], ckpt.get("skipped_steps", 0)
         _set_rng_state(ckpt["rng"])
     log = run_dir / "metrics.jsonl"
+    if main_rank:  # everything checked: now the run folder is written
+        run_dir.mkdir(parents=True, exist_ok=True)
+        with atomic_write(run_dir / "config.json") as tmp:
+            tmp.write_text(json.dumps(resolved, indent=1))
+        _metrics_up_to(log, step)
 
     def write_log(record: dict) -> None:
         if main_rank:
             with open(log, "a") as f:
                 f.write(json.dumps(record) + "\n")
 
+    if main_rank and any(v is not None for v in val_sets) and step == 0:
+        write_log({"step": 0, "event": "reference_validation", "references": _reference_validation(val_sets, cfg, device)})
     board = None
     if main_rank:
         from torch.utils.tensorboard import SummaryWriter
@@ -282,19 +489,21 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, stop_after_step
                         "no checkpoint had been written yet"
                     raise RuntimeError(f"training stopped at step {step}: {bad_in_a_row} steps in a row had a "
                                        f"non-finite loss or gradient (max_bad_steps={cfg.max_bad_steps}); {kept}")
+                sched.step()
                 continue
             bad_in_a_row = 0
+            lr = opt.param_groups[0]["lr"]
             opt.step()
+            sched.step()
             bar.set_postfix(loss=f"{global_loss:.4f}")
             if board is not None:
                 board.add_scalar("train/loss", global_loss, step)
-                board.add_scalar("train/lr", opt.param_groups[0]["lr"], step)
-            write_log({"epoch": epoch, "step": step, "loss": global_loss, "time": time.time()})
+                board.add_scalar("train/lr", lr, step)
+            write_log({"epoch": epoch, "step": step, "loss": global_loss, "lr": lr, "time": time.time()})
             if stop_after_steps is not None and step >= stop_after_steps:
                 if board is not None:
                     board.close()
                 return model
-        sched.step()
         if cfg.hard_example_mining:
             weights = _score_windows(model, datasets, cfg, world)
         digests = world.gather(digest(model.state_dict()))
@@ -303,6 +512,16 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, stop_after_step
         write_log({"epoch": epoch, "step": step, "event": "epoch_end", "rank_parameter_digests": digests,
                    "skipped_steps": skipped})
         if main_rank:
+            if any(v is not None for v in val_sets):
+                scores = _validate(model, val_sets, cfg, device)
+                write_log({"epoch": epoch, "step": step, "event": "validation", "scenarios": scores})
+                if progress:
+                    print("validation: " + "; ".join(f"{s} CD {m['CD']:.2f} cm, δ_avg {m['delta_avg']:.1f} %"
+                                                     for s, m in scores.items()))
+                for s, m in scores.items():
+                    board.add_scalar(f"validation/{s}/CD", m["CD"], epoch + 1)
+                    board.add_scalar(f"validation/{s}/delta_avg", m["delta_avg"], epoch + 1)
+                plot_learning_curve(run_dir)
             save_checkpoint(ckpt_path, {"model": model.state_dict(), "optimizer": opt.state_dict(),
                                         "scheduler": sched.state_dict(),
                                         "weights": [[w.tolist() for w in per_ds] for per_ds in weights],
@@ -313,8 +532,6 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, stop_after_step
     if main_rank:
         model.save(run_dir / "model.pt")
         if cfg.evaluate:
-            from .evaluate import evaluate_run
-
             print(evaluate_run(run_dir, root, progress=progress, device=device))
     world.barrier()
     return model
@@ -326,11 +543,10 @@ def _score_windows(model: DynamicsModel, datasets, cfg: TrainConfig, world: Worl
     weights = []
     with torch.no_grad():
         for ds in datasets:
-            sizes = [len(scene.gs_frames) - cfg.future + 1 for scene in ds.scenes]
-            flat = torch.zeros(sum(sizes), dtype=torch.float64)
-            windows = [(i, s) for i, n in enumerate(sizes) for s in range(n)]
-            for j in world.shard(list(range(len(windows)))):
-                sample = _sample_to(ds.sample(*windows[j]), world.device)
+            sizes = ds.window_counts
+            flat = torch.zeros(len(ds.windows), dtype=torch.float64)
+            for j in world.shard(list(range(len(ds.windows)))):
+                sample = _sample_to(ds[j], world.device)
                 flat[j] = float(batch_loss(model, [sample], cfg)[0])
             flat = world.all_reduce_sum(flat).numpy()
             weights.append([np.maximum(part, 1e-8) for part in np.split(flat, np.cumsum(sizes)[:-1])])
@@ -338,50 +554,54 @@ def _score_windows(model: DynamicsModel, datasets, cfg: TrainConfig, world: Worl
     return weights
 
 
-def _parse_overrides(pairs: list[str]) -> dict:
-    out = {}
-    for pair in pairs:
-        if "=" not in pair:
-            raise ValueError(f"--set: expected key=value, got {pair!r}")
-        key, value = pair.split("=", 1)
-        try:
-            out[key] = json.loads(value)
-        except json.JSONDecodeError:
-            out[key] = value
-    return out
-
-
-def config_from_args(preset: str, config_file: Path | None, overrides: list[str], data: str | None) -> TrainConfig:
+def config_from_args(preset: str, config_file: Path | None, overrides: list[str], data: str | None,
+                     scenario: str | None = None) -> TrainConfig:
+    """The TrainConfig of a preset, then a JSON file of (nested) fields, then ``--set a.b=c`` overrides."""
     if preset not in PRESETS:
         raise ValueError(f"--preset: expected one of {sorted(PRESETS)}, got {preset!r}")
     values = dict(PRESETS[preset])
     if config_file is not None:
-        values.update(json.loads(Path(config_file).read_text()))
-    values.update(_parse_overrides(overrides))
+        try:
+            loaded = json.loads(Path(config_file).read_text())
+        except (OSError, json.JSONDecodeError) as e:
+            raise ValueError(f"--config: {config_file}: not a readable JSON file ({e})") from e
+        if not isinstance(loaded, dict):
+            raise ValueError(f"--config: {config_file}: expected a JSON object of TrainConfig fields")
+        values = merge(values, loaded)
+    for pair in overrides:
+        values = merge(values, parse_override(TrainConfig, pair))
     if data is not None:
         values["data"] = data
-    known = {f.name for f in dataclasses.fields(TrainConfig)}
-    unknown = set(values) - known
-    if unknown:
-        raise ValueError(f"config: unknown TrainConfig fields {sorted(unknown)}")
-    for key in ("scenarios", "milestones"):
-        if key in values:
-            values[key] = tuple(values[key])
-    return TrainConfig(**values)
+    if scenario is not None:
+        values["scenarios"] = (scenario,)
+    elif preset in PER_SCENARIO_PRESETS and len(values.get("scenarios", ())) != 1:
+        raise ValueError(f"--scenario: the {preset} preset trains one scenario per run, as the paper does; "
+                         f"pass --scenario bowling or --scenario cube_stacks")
+    return build(TrainConfig, values)
 
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--preset", default="quick", help="quick (CPU-sized, default) or paper")
-    p.add_argument("--config", type=Path, default=None, help="JSON file of TrainConfig fields")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a TrainConfig field")
+    p.add_argument("--preset", default="quick", help="quick (CPU-sized, default) or paper (one scenario per run)")
+    p.add_argument("--scenario", default=None, help="train on this scenario only (bowling, cube_stacks)")
+    p.add_argument("--config", type=Path, default=None, help="JSON file of TrainConfig fields (nested mappings)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a TrainConfig field, nested with dots: --set optimizer.lr=3e-4 --set model.k=8")
     p.add_argument("--data", default=None, help="dataset root in the scene layout (default: embedded data)")
     p.add_argument("--run-dir", "--run", dest="run", type=Path, default=Path("runs") / "quick",
                    help="run folder (under torchrun spell it --run-dir: torchrun takes --run for its --run-path)")
-    p.add_argument("--resume", action="store_true", help="continue the run folder's checkpoint")
+    group = p.add_mutually_exclusive_group()
+    group.add_argument("--resume", action="store_true", help="continue the run folder's checkpoint")
+    group.add_argument("--overwrite", action="store_true", help="start again in a run folder that holds a checkpoint")
+    p.add_argument("--debug", action="store_true", help="show the traceback of a configuration or data error")
     a = p.parse_args(argv)
-    cfg = config_from_args(a.preset, a.config, a.set, a.data)
-    train(cfg, a.run, resume=a.resume)
+    try:
+        cfg = config_from_args(a.preset, a.config, a.set, a.data, a.scenario)
+        train(cfg, a.run, resume=a.resume, overwrite=a.overwrite)
+    except ValueError as e:
+        if a.debug:
+            raise
+        p.exit(2, f"{p.prog}: error: {e}\n")
 
 
 if __name__ == "__main__":

@@ -10,7 +10,7 @@ from .generate import generate_dataset
 __all__ = ["DEFAULT_SPEC", "default_dataset_root"]
 
 # Version the folder name whenever the spec or the generator's output changes.
-DEFAULT_SPEC = {"name": "default-v2", "seed": 0, "width": 160, "height": 120, "num_frames": 20,
+DEFAULT_SPEC = {"name": "default-v3", "seed": 0, "width": 160, "height": 120, "num_frames": 20,
                 "gaussians_per_object": 300, "scenes": {"train": 4, "test": 2},
                 "scenarios": ("bowling", "cube_stacks")}
 

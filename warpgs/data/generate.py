@@ -32,15 +32,28 @@ from ..cameras import Cameras
 from ..gaussians import SH_C0, Gaussians
 from ..model.rotations import matrix_to_quat
 from ..render import rendering_contributions
-from .scene import colour_key
+from .scene import RELEASE_EXCLUDED_SCENES, colour_key
 from .simulate import FPS, SUBSTEPS, SimScene, body_poses, sample_scene, simulate
 
-__all__ = ["generate_scene", "generate_dataset", "object_mesh", "surface_gaussians", "SEG_PALETTE"]
+__all__ = ["generate_scene", "generate_dataset", "object_mesh", "surface_gaussians", "first_video_frame",
+           "scene_numbers", "SEG_PALETTE"]
 
 # Seg colours of objects 1..M (distinct, as the paper's colour-coded masks).
 SEG_PALETTE = np.array([[255, 0, 255], [0, 255, 255], [255, 0, 128], [0, 255, 0], [0, 0, 255], [255, 255, 0],
                         [255, 128, 0], [128, 0, 255], [0, 128, 255], [255, 0, 0], [128, 255, 0]], dtype=np.uint8)
 MIN_MASK_FRACTION = 30 / (640 * 480)  # a pose is estimated only where the mask has >= 30 px at 640x480
+FIRST_FRAME_RANGE = (10, 61)  # a scene's first video frame is drawn from [10, 61), as the release's start mid-video
+
+
+def scene_numbers(scenario: str, count: int) -> list[int]:
+    """The first ``count`` scene numbers not excluded for ``scenario``."""
+    excluded = RELEASE_EXCLUDED_SCENES.get(scenario, frozenset())
+    numbers, n = [], 0
+    while len(numbers) < count:
+        if n not in excluded:
+            numbers.append(n)
+        n += 1
+    return numbers
 
 
 def object_mesh(o):
@@ -111,13 +124,20 @@ def _noisy_pose(pose: np.ndarray, sigma_t: float, sigma_r_deg: float, rng) -> np
     return out
 
 
+def first_video_frame(seed: int) -> int:
+    """The video frame index a simulated scene starts at (files are numbered from it, as in the release)."""
+    return int(np.random.default_rng([seed, 35]).integers(*FIRST_FRAME_RANGE))
+
+
 def generate_scene(out_dir: Path, scenario: str, seed: int, cams: Cameras, num_frames: int = 20,
                    gaussians_per_object: int = 400, clean: bool = False) -> dict:
-    """Simulate, render and write one scene folder (``num_frames`` gs/ frames, 3 more rgb frames)."""
+    """Simulate, render and write one scene folder (``num_frames`` gs/ frames, 3 more rgb frames),
+    its files numbered by video frame from ``first_video_frame(seed)``."""
     from newton.sensors import SensorCamera
 
     scene: SimScene = sample_scene(scenario, seed)
     rng = np.random.default_rng(seed + 1)
+    first = first_video_frame(seed)
     m = len(scene.objects)
     w, h, c = cams.width, cams.height, len(cams)
     total = num_frames + 3
@@ -155,20 +175,22 @@ def generate_scene(out_dir: Path, scenario: str, seed: int, cams: Cameras, num_f
             observed = [px.mean(0) / 255.0 if len(px) else np.asarray(o.colour) for px, o in zip(seen, scene.objects)]
         z_mm = np.clip(np.round(depth.numpy() * 1000.0), 0, 65535).astype(np.uint16) * (label > 0)
         for v, name in enumerate(cams.names):
-            _write_png(tmp / "rgb" / name / f"{frame:05d}.png", cv2.cvtColor(rgb[v].astype(np.uint8), cv2.COLOR_RGB2BGR))
+            file = f"{first + frame:05d}.png"
+            _write_png(tmp / "rgb" / name / file, cv2.cvtColor(rgb[v].astype(np.uint8), cv2.COLOR_RGB2BGR))
             seg = np.zeros((h, w, 3), np.uint8)
             seg[label[v] > 0] = seg_colours[label[v][label[v] > 0] - 1]
-            _write_png(tmp / "seg" / name / f"{frame:05d}.png", cv2.cvtColor(seg, cv2.COLOR_RGB2BGR))
-            _write_png(tmp / "depth" / name / f"{frame:05d}.png", z_mm[v].astype(np.uint16))
+            _write_png(tmp / "seg" / name / file, cv2.cvtColor(seg, cv2.COLOR_RGB2BGR))
+            _write_png(tmp / "depth" / name / file, z_mm[v].astype(np.uint16))
     cams.to_json(tmp / "camera_meta.json")
     # Per-frame independent Gaussians, with Gamma from their rendering contributions to the masks.
     id_table = {name: [(i + 1, [int(x) for x in seg_colours[i]]) for i in range(m)] for name in cams.names}
     for frame in range(num_frames):
         g = surface_gaussians(meshes, observed, poses[frame], gaussians_per_object, rng)
         gamma = rendering_contributions(g, cams, torch.from_numpy(labels_all[frame]), m)
-        (tmp / "gs" / str(frame)).mkdir(parents=True, exist_ok=True)
-        g.replace(object_ids=None).save(tmp / "gs" / str(frame) / "params_coarse.npz")
-        np.savez(tmp / "gs" / str(frame) / "gs_soft_ids_coarse.npz", gaussian_ids_to_object_ids=gamma.numpy(),
+        folder = tmp / "gs" / str(first + frame)
+        folder.mkdir(parents=True, exist_ok=True)
+        g.replace(object_ids=None).save(folder / "params_coarse.npz")
+        np.savez(folder / "gs_soft_ids_coarse.npz", gaussian_ids_to_object_ids=gamma.numpy(),
                  obj_id_to_color=np.array(id_table, dtype=object))
     # Per-camera pose estimates: a few mm and a degree or two of error, differing per camera.
     noise = {}
@@ -182,8 +204,8 @@ def generate_scene(out_dir: Path, scenario: str, seed: int, cams: Cameras, num_f
             for f in range(total):
                 if (labels_all[f, v] == i + 1).mean() >= MIN_MASK_FRACTION:
                     noisy = _noisy_pose(poses[f, i], sigma_t, sigma_r, rng)
-                    table[key][f] = noisy
-                    errors[key][f] = float(np.linalg.norm(noisy[:3, 3] - poses[f, i, :3, 3]))
+                    table[key][first + f] = noisy
+                    errors[key][first + f] = float(np.linalg.norm(noisy[:3, 3] - poses[f, i, :3, 3]))
         (tmp / "obj_poses" / name).mkdir(parents=True, exist_ok=True)
         np.savez(tmp / "obj_poses" / name / "obj_poses.npz", obj_poses=np.array(table, dtype=object),
                  obj_poses_error=np.array(errors, dtype=object))
@@ -195,13 +217,14 @@ def generate_scene(out_dir: Path, scenario: str, seed: int, cams: Cameras, num_f
              kinds=np.array([o.kind for o in scene.objects]), extents=np.array([o.extents for o in scene.objects]),
              masses=np.array([o.mass for o in scene.objects]), frictions=np.array([o.friction for o in scene.objects]),
              seg_colors=seg_colours, times=np.arange(total) / FPS)
-    params = {"scenario": scenario, "seed": seed, "simulator": "newton SolverXPBD", "fps": FPS,
+    params = {"scenario": scenario, "seed": seed, "first_video_frame": first, "simulator": "newton SolverXPBD", "fps": FPS,
               "substeps_per_frame": SUBSTEPS, "n_frames_gs": num_frames, "n_frames_rgb": total,
               "table_friction": scene.table_friction, "obj_pose_noise": noise, "clean": clean,
               "objects": [{"kind": o.kind, "size": list(o.size), "mass": o.mass, "friction": o.friction,
                            "colour": list(o.colour), "velocity": list(o.velocity)} for o in scene.objects],
               "conventions": {"pose": "4x4 world-from-object", "depth_png": "uint16 z-depth in mm, 0 = background",
-                              "frames": "frame 0 = the push; gs/ has 3 frames fewer than rgb/"}}
+                              "frames": "files are numbered by video frame from first_video_frame (the push); "
+                                        "gt/ rows are offsets 0.. from it; gs/ has 3 frames fewer than rgb/"}}
     (tmp / "gt" / "sim_params.json").write_text(json.dumps(params, indent=1))
     shutil.rmtree(out_dir, ignore_errors=True)
     os.replace(tmp, out_dir)
@@ -211,14 +234,18 @@ def generate_scene(out_dir: Path, scenario: str, seed: int, cams: Cameras, num_f
 def generate_dataset(root: Path, scenario: str, split: str, scenes: int, seed: int = 0, width: int = 160,
                      height: int = 120, num_frames: int = 20, gaussians_per_object: int = 400, clean: bool = False,
                      rig: str = "table4", progress: bool = True) -> list[Path]:
-    """Write ``scenes`` scenes to ``root/scenario/split/scene_XXXXX`` (finished scenes are kept)."""
+    """Write ``scenes`` scenes to ``root/scenario/split/scene_XXXXX`` (finished scenes are kept).
+
+    Scenes are numbered as the release numbers them, skipping the numbers the paper excluded
+    (``RELEASE_EXCLUDED_SCENES``), so the reader's default skip list keeps every simulated scene.
+    """
     if scenes < 1:
         raise ValueError(f"scenes: expected >= 1, got {scenes}")
     cams = Cameras.from_rig(rig, width=width, height=height)
     split_offset = {"train": 0, "test": 1_000_000}.get(split, 2_000_000)
     out = []
-    for i in tqdm(range(scenes), desc=f"{scenario}/{split}", disable=not progress):
-        path = Path(root) / scenario / split / f"scene_{i:05d}"
+    for i, number in enumerate(tqdm(scene_numbers(scenario, scenes), desc=f"{scenario}/{split}", disable=not progress)):
+        path = Path(root) / scenario / split / f"scene_{number:05d}"
         if not (path / "gt" / "sim_params.json").exists():
             generate_scene(path, scenario, seed * 10_000_000 + split_offset + i, cams, num_frames,
                            gaussians_per_object, clean)

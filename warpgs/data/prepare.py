@@ -426,7 +426,7 @@ def prepare_scene(raw_dir: str | os.PathLike, out_dir: str | os.PathLike, config
                 depth = frames.depth[f][v] if frames.depth[f][v] is not None else np.zeros(lab.shape, np.float32)
                 seg = np.zeros((*lab.shape, 3), np.uint8)
                 seg[lab > 0] = SEG_PALETTE[lab[lab > 0] - 1]
-                name = f"{f:05d}.png"
+                name = f"{raw.first_frame + f:05d}.png"
                 _write_png(tmp / "rgb" / cam / name, cv2.cvtColor(rgb * (lab > 0)[..., None].astype(np.uint8),
                                                                   cv2.COLOR_RGB2BGR))
                 _write_png(tmp / "seg" / cam / name, cv2.cvtColor(seg, cv2.COLOR_RGB2BGR))
@@ -438,7 +438,7 @@ def prepare_scene(raw_dir: str | os.PathLike, out_dir: str | os.PathLike, config
         id_table = {name: [(i + 1, [int(x) for x in SEG_PALETTE[i]]) for i in range(m)] for name in cams.names}
         previous = None
         for f in tqdm(range(total - 3), desc="Gaussian Splatting per frame", disable=not progress):
-            folder = tmp / "gs" / str(f)
+            folder = tmp / "gs" / str(raw.first_frame + f)
             folder.mkdir(parents=True)
             views = [v for v in range(c) if frames.available[f, v] and (labels[f][v] > 0).any()]
             if not views:
@@ -479,8 +479,10 @@ def prepare_scene(raw_dir: str | os.PathLike, out_dir: str | os.PathLike, config
         tables, errors = _estimate_poses(raw, frames, labels, m, cfg, min_pixels, report, progress)
         for v, cam in enumerate(cams.names):
             (tmp / "obj_poses" / cam).mkdir(parents=True)
-            np.savez(tmp / "obj_poses" / cam / "obj_poses.npz", obj_poses=np.array(tables[v], dtype=object),
-                     obj_poses_error=np.array(errors[v], dtype=object))
+            by_video_frame = [{key: {raw.first_frame + f: value for f, value in per_frame.items()}
+                               for key, per_frame in table[v].items()} for table in (tables, errors)]
+            np.savez(tmp / "obj_poses" / cam / "obj_poses.npz", obj_poses=np.array(by_video_frame[0], dtype=object),
+                     obj_poses_error=np.array(by_video_frame[1], dtype=object))
         lap("object poses")
 
         result = {"raw_scene": str(raw_dir), "objects": m, "frames": total, "cameras": cams.names,

@@ -5,7 +5,8 @@ tracks, stereo depth) run elsewhere; a raw scene holds their outputs::
 
     RAW_SCENE/
       camera_meta.json          calibration, as in the scene layout: {"h", "w", "cam_id", "k", "w2c"}
-      rgb/<cam>/<frame>.png     RGB frames (frame = integer file stem, e.g. 00000.png)
+      rgb/<cam>/<frame>.png     RGB frames (frame = integer file stem, the video frame index, e.g. 00035.png;
+                                the scene starts at the smallest, and column t of the tracks is frame start + t)
       depth/<cam>/<frame>.png   uint16 z-depth [mm] (0 = unknown), or <frame>.npy float [m] (stereo output)
       masks/<cam>/<frame>.png   object masks: single-channel labels (0 = background) or colour
                                 PNGs (black = background); ids consistent in time within a
@@ -54,7 +55,9 @@ class RawScene:
             frames |= {int(p.stem) for p in (self.path / "rgb" / cam).glob("*.png") if p.stem.isdigit()}
         if not frames:
             raise ValueError(f"{self.path / 'rgb'}: no frames (expected rgb/<cam>/<frame>.png)")
-        self.num_frames = max(frames) + 1
+        # Frames are numbered by video frame (as in the release): offset t is file stem first_frame + t.
+        self.first_frame = min(frames)
+        self.num_frames = max(frames) - self.first_frame + 1
         self.tracks = [self._tracks(cam) for cam in self.cameras.names]
 
     def _tracks(self, cam: str) -> tuple[np.ndarray, np.ndarray] | None:
@@ -73,7 +76,9 @@ class RawScene:
         return xy, visible
 
     def _file(self, kind: str, cam: str, frame: int, suffix: str = ".png") -> Path | None:
-        for name in (f"{frame:05d}{suffix}", f"{frame}{suffix}"):
+        """The file of frame offset ``frame``, or None where it is missing."""
+        video = self.first_frame + frame
+        for name in (f"{video:05d}{suffix}", f"{video}{suffix}"):
             path = self.path / kind / cam / name
             if path.exists():
                 return path

@@ -3,24 +3,35 @@
 ```
 <root>/<scenario>/<split>/scene_XXXXX/
   camera_meta.json                 calibration (warpgs.Cameras.from_json)
-  rgb/<cam_id>/00000.png ...       foreground-masked RGB, 3 frames more than gs/
-  seg/<cam_id>/00000.png ...       object masks, colour coded (obj_id_to_color) or single-channel labels
+  rgb/<cam_id>/{v:05d}.png         foreground-masked RGB, video frames v = first .. last + 3
+  seg/<cam_id>/{v:05d}.png         object masks, colour coded (obj_id_to_color) or single-channel labels
   obj_poses/<cam_id>/obj_poses.npz per-camera object pose estimates and their errors (pickled dicts)
-  gs/<frame>/params_coarse.npz     Gaussians of that frame (warpgs.Gaussians.load)
-  gs/<frame>/gs_soft_ids_coarse.npz  rendering-contribution scores Gamma (N, C, M), obj_id_to_color
-  depth/<cam_id>/*.png, gt/        optional (uint16 mm depth; simulation ground truth)
+  gs/<v>/params_coarse.npz         Gaussians of video frame v = first .. last (warpgs.Gaussians.load)
+  gs/<v>/gs_soft_ids_coarse.npz    rendering-contribution scores Gamma (N, C, M), obj_id_to_color
+  depth/<cam_id>/{v:05d}.png, gt/  optional (uint16 mm depth; simulation ground truth)
 ```
-Known details of the paper's loader, followed here: arrays in params_coarse.npz
-carry a leading time axis of 1; Gaussians whose Gamma is all zero are
-background and dropped; obj_poses keys are the object's colour as floats in
-[0, 1] joined by '_'; per frame the pose comes from the camera with the lowest
-error; inputs and pseudo labels are the reference frame's Gaussians moved by
-those poses. Pickles are read with the restricted unpickler only.
+The layout facts this reader relies on, as the authors' loader reads the release:
+files are named by **video frame index**; a scene's first frame is its smallest
+gs/ folder name, its gs/ frames are consecutive, and rgb/ and seg/ hold the same
+frames plus three appended at the end. Arrays in params_coarse.npz carry a
+leading time axis of 1; Gaussians whose Gamma is all zero are background and
+dropped; the colour map is the union of obj_id_to_color over all cameras (one id
+per colour); obj_poses keys are the object's colour as floats in [0, 1] joined by
+'_' (read as int(float * 255)), each a dict video frame -> pose; per frame the
+pose comes from the camera with the lowest obj_poses_error; inputs and pseudo
+labels are the reference frame's Gaussians moved by those poses. The scene
+numbers the paper excluded are skipped by default. Pickles are read with the
+restricted unpickler only.
+
+In code, frames are addressed by their offset from the scene's first frame
+(``Scene.first_frame`` gives its video index): offset t is video frame first + t.
 """
 
 from __future__ import annotations
 
+import copy
 import json
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -34,12 +45,18 @@ from ..model.rotations import matrix_to_quat, quat_multiply
 from ..render import assign_object_ids
 from ..npzfile import load_npz
 
-__all__ = ["Scene", "Sample", "SceneDataset", "colour_key"]
+__all__ = ["Scene", "Sample", "SceneDataset", "colour_key", "scene_number", "RELEASE_EXCLUDED_SCENES"]
 
 
 def colour_key(rgb) -> str:
     """The obj_poses key of a seg colour: each channel as str(c / 255), joined by '_'."""
     return "_".join(str(int(c) / 255) for c in rgb)
+
+
+def _is_rigid(pose: np.ndarray, tol: float = 1e-3) -> bool:
+    R = pose[:3, :3]
+    return (np.abs(R @ R.T - np.eye(3)).max() < tol and abs(np.linalg.det(R) - 1) < tol
+            and np.allclose(pose[3], [0, 0, 0, 1], atol=tol))
 
 
 def _read_png(path: Path, size: tuple[int, int], flags=cv2.IMREAD_UNCHANGED, dtype=None) -> np.ndarray:
@@ -68,7 +85,7 @@ class Sample:
     """
 
     scene: str
-    start: int
+    start: int  # gs/ frame offset of the first input frame
     gaussians: Gaussians
     positions: torch.Tensor
     quats: torch.Tensor
@@ -82,7 +99,13 @@ _GT_ALIASES = {"kinds": "object_kinds", "extents": "sizes", "velocities": "lin_v
 
 
 class Scene:
-    """One scene folder; files are read when asked for."""
+    """One scene folder; files are read when asked for.
+
+    Frames are addressed by their **offset** t = 0 .. num_frames - 1 from the scene's first
+    frame; ``first_frame`` is that frame's video index, the number its files carry on disk
+    (``gs/<first_frame + t>/``, ``rgb/<cam>/<first_frame + t:05d>.png``, ``obj_poses[key][first_frame + t]``).
+    gs/ holds frames 0 .. num_gs_frames - 1, rgb/ and seg/ three more.
+    """
 
     def __init__(self, path: str | Path):
         self.path = Path(path)
@@ -91,50 +114,88 @@ class Scene:
         self.name = self.path.name
         self.cameras = Cameras.from_json(self.path / "camera_meta.json")
         self._size = (self.cameras.width, self.cameras.height)
-        gs_dirs = [p for p in (self.path / "gs").glob("*") if p.is_dir() and p.name.isdigit()]
-        self.gs_frames = sorted(int(p.name) for p in gs_dirs)
-        if not self.gs_frames or self.gs_frames != list(range(len(self.gs_frames))):
-            raise ValueError(f"{self.path / 'gs'}: expected frame folders 0..F-1, got {self.gs_frames[:5]}...")
+        gs = sorted(int(p.name) for p in (self.path / "gs").glob("*") if p.is_dir() and p.name.isdigit())
+        if not gs:
+            raise ValueError(f"{self.path / 'gs'}: no frame folders (expected gs/<video frame index>/)")
+        missing = sorted(set(range(gs[0], gs[-1] + 1)) - set(gs))
+        if missing:
+            raise ValueError(f"{self.path}: gs/ frames {gs[0]}..{gs[-1]} miss frame {missing[0]} "
+                             f"({len(missing)} missing in all); a scene's frames must be consecutive")
+        self.first_frame = gs[0]
+        self.num_gs_frames = len(gs)
+        self.num_frames = self.num_gs_frames + 3
         self.rgb_files = self._frame_files("rgb")
         self.seg_files = self._frame_files("seg")
-        n_rgb = len(self.rgb_files[0])
-        if any(len(f) != n_rgb for f in self.rgb_files + self.seg_files):
-            raise ValueError(f"{self.path}: cameras or rgb/seg disagree on the number of frames")
-        if n_rgb != len(self.gs_frames) + 3:
-            raise ValueError(f"{self.path}: rgb/ has {n_rgb} frames, expected gs/ frames + 3 = {len(self.gs_frames) + 3}")
-        self.num_frames = n_rgb
-        ids = load_npz(self.path / "gs" / "0" / "gs_soft_ids_coarse.npz")
-        self.object_colours = self._colours(ids)
+        self.object_colours = self._colours()
         self.poses, self.pose_found = self._poses()
+
+    def video_frame(self, t: int) -> int:
+        """The video frame index of offset ``t``."""
+        return self.first_frame + t
+
+    def gs_folder(self, t: int) -> Path:
+        if not 0 <= t < self.num_gs_frames:
+            raise ValueError(f"t: {self.path} has gs/ frames at offsets 0..{self.num_gs_frames - 1}, got {t}")
+        return self.path / "gs" / str(self.video_frame(t))
 
     # -- structure ----------------------------------------------------------------------
     def _frame_files(self, kind: str) -> list[list[Path]]:
-        files = []
+        """Per camera, the files of video frames first_frame .. first_frame + num_frames - 1: exactly those."""
+        files, expected = [], range(self.first_frame, self.first_frame + self.num_frames)
         for cam in self.cameras.names:
             folder = self.path / kind / cam
-            found = sorted(folder.glob("*.png"))
-            if not found:
-                raise ValueError(f"{folder}: no frames")
-            files.append(found)
+            found = {int(p.stem) for p in folder.glob("*.png") if p.stem.isdigit()}
+            missing, extra = sorted(set(expected) - found), sorted(found - set(expected))
+            if missing or extra:
+                what = f"misses video frame {missing[0]} ({len(missing)} missing)" if missing else \
+                    f"holds video frame {extra[0]} ({len(extra)} beyond the range)"
+                raise ValueError(f"{self.path}: {kind}/{cam} {what}; expected frames {expected[0]}..{expected[-1]}: "
+                                 f"the gs/ frames {expected[0]}..{expected[-1] - 3} and three more")
+            files.append([folder / f"{v:05d}.png" for v in expected])
         return files
 
-    def _colours(self, ids: dict) -> np.ndarray:
-        """(M, 3) uint8 seg colour of object index m (the object with id m + 1)."""
-        table = ids.get("obj_id_to_color")
+    def _colours(self) -> np.ndarray:
+        """(M, 3) uint8 seg colour of object index m (the object with id m + 1): the union of
+        ``obj_id_to_color`` over every camera of the first gs/ frame."""
+        path = self.gs_folder(0) / "gs_soft_ids_coarse.npz"
+        table = load_npz(path).get("obj_id_to_color")
         if not isinstance(table, dict) or not table:
-            raise ValueError(f"{self.path}: gs_soft_ids_coarse.npz has no obj_id_to_color dict")
-        entries = next(iter(table.values()))
-        try:
-            pairs = sorted((int(i), tuple(int(c) for c in rgb)) for i, rgb in entries)
-        except (TypeError, ValueError) as e:
-            raise ValueError(f"{self.path}: obj_id_to_color entries must be (id, [r, g, b]) ({e})") from e
-        if [i for i, _ in pairs] != list(range(1, len(pairs) + 1)):
-            raise ValueError(f"{self.path}: obj_id_to_color ids must be 1..M, got {[i for i, _ in pairs]}")
-        return np.array([rgb for _, rgb in pairs], dtype=np.uint8)
+            raise ValueError(f"{path}: no obj_id_to_color dict (camera -> [(object id, [r, g, b]), ...])")
+        by_colour: dict[tuple, int] = {}
+        for cam, entries in table.items():
+            try:
+                pairs = [(int(i), tuple(int(c) for c in rgb)) for i, rgb in entries]
+            except (TypeError, ValueError) as e:
+                raise ValueError(f"{path}: obj_id_to_color[{cam!r}] entries must be (id, [r, g, b]) ({e})") from e
+            for i, rgb in pairs:
+                if len(rgb) != 3 or not all(0 <= c <= 255 for c in rgb):
+                    raise ValueError(f"{path}: obj_id_to_color[{cam!r}]: colour {list(rgb)} is not an RGB triple 0..255")
+                if by_colour.setdefault(rgb, i) != i:
+                    raise ValueError(f"{path}: obj_id_to_color gives colour {list(rgb)} two ids, "
+                                     f"{by_colour[rgb]} and {i} (camera {cam!r})")
+        by_id: dict[int, tuple] = {}
+        for rgb, i in by_colour.items():
+            if by_id.setdefault(i, rgb) != rgb:
+                raise ValueError(f"{path}: obj_id_to_color gives object {i} two colours, {list(by_id[i])} and {list(rgb)}")
+        if sorted(by_id) != list(range(1, len(by_id) + 1)):
+            raise ValueError(f"{path}: obj_id_to_color ids must be 1..M, got {sorted(by_id)}")
+        return np.array([by_id[i] for i in sorted(by_id)], dtype=np.uint8)
 
     @property
     def num_objects(self) -> int:
         return len(self.object_colours)
+
+    def _object_of_key(self, key, path: Path) -> int:
+        """Object index of an obj_poses colour key (channels as floats in [0, 1], read as int(float * 255))."""
+        try:
+            rgb = tuple(int(float(c) * 255) for c in str(key).split("_"))
+        except ValueError:
+            rgb = ()
+        match = np.flatnonzero((self.object_colours == rgb).all(1)) if len(rgb) == 3 else []
+        if len(match) != 1:
+            known = ", ".join(colour_key(c) for c in self.object_colours)
+            raise ValueError(f"{path}: obj_poses key {key!r} matches no object colour of obj_id_to_color ({known})")
+        return int(match[0])
 
     def _poses(self) -> tuple[np.ndarray, np.ndarray]:
         """(F, M, 4, 4) world-from-object poses, each frame from the camera with the lowest error,
@@ -147,54 +208,80 @@ class Scene:
             if not path.exists():
                 continue
             data = load_npz(path)
-            table, errors = data.get("obj_poses"), data.get("obj_poses_error", {})
-            if not isinstance(table, dict):
-                raise ValueError(f"{path}: obj_poses must be a dict keyed by colour")
-            for obj, rgb in enumerate(self.object_colours):
-                per_frame = table.get(colour_key(rgb), {})
-                err = errors.get(colour_key(rgb), {}) if isinstance(errors, dict) else {}
+            table, errors = data.get("obj_poses"), data.get("obj_poses_error")
+            if not isinstance(table, dict) or not isinstance(errors, dict):
+                raise ValueError(f"{path}: obj_poses and obj_poses_error must be dicts keyed by colour")
+            for key, per_frame in table.items():
+                obj = self._object_of_key(key, path)
+                err = errors.get(key)
+                if not isinstance(per_frame, dict) or not isinstance(err, dict):
+                    raise ValueError(f"{path}: obj_poses[{key!r}] and obj_poses_error[{key!r}] must be dicts "
+                                     f"video frame -> 4x4 pose / error")
                 for frame, pose in per_frame.items():
-                    frame = int(frame)
+                    t = int(frame) - self.first_frame
+                    if not 0 <= t < f:
+                        continue  # outside the scene's frame range: not used
                     pose = np.asarray(pose, dtype=np.float64)
-                    if not 0 <= frame < f or pose.shape != (4, 4) or not np.isfinite(pose).all():
-                        raise ValueError(f"{path}: bad pose for object {obj} at frame {frame}")
-                    e = float(err.get(frame, 0.0))
-                    if e < best[frame, obj]:
-                        best[frame, obj], poses[frame, obj] = e, pose
+                    if pose.shape != (4, 4) or not np.isfinite(pose).all() or not _is_rigid(pose):
+                        raise ValueError(f"{path}: obj_poses[{key!r}][{frame}] is not a finite rigid 4x4 pose "
+                                         f"(rotation orthonormal with det +1, last row 0 0 0 1)")
+                    if frame not in err:
+                        raise ValueError(f"{path}: obj_poses_error[{key!r}] has no error for frame {frame}")
+                    e = float(err[frame])
+                    if e < best[t, obj]:
+                        best[t, obj], poses[t, obj] = e, pose
         found = np.isfinite(best)
         for obj in range(m):
             have = np.flatnonzero(found[:, obj])
             if len(have):
                 nearest = have[np.abs(np.arange(f)[:, None] - have[None]).argmin(1)]
                 poses[:, obj] = poses[nearest, obj]
+            else:
+                warnings.warn(f"{self.path}: no camera has a pose of object {obj + 1} "
+                              f"(colour {colour_key(self.object_colours[obj])}); it stays where it is", stacklevel=3)
         return poses, found
 
     # -- per-frame data -----------------------------------------------------------------
-    def gaussians(self, frame: int, id_mode: str = "vote") -> Gaussians:
-        """Frame ``frame``'s Gaussians with object ids (vote: (N,) hard; soft: (N, M)), background dropped."""
-        folder = self.path / "gs" / str(frame)
-        g = Gaussians.load(folder / "params_coarse.npz")
-        gamma = load_npz(folder / "gs_soft_ids_coarse.npz").get("gaussian_ids_to_object_ids")
+    def gaussians(self, t: int, id_mode: str = "vote") -> Gaussians:
+        """Frame ``t``'s Gaussians (float32) with object ids (vote: (N,) hard; soft: (N, M)), background dropped.
+
+        Gamma may have more object columns than obj_id_to_color has objects (zero padded, as the
+        release pads to its largest object count), never fewer.
+        """
+        folder = self.gs_folder(t)
+        g = Gaussians.load(folder / "params_coarse.npz").to(dtype=torch.float32)
+        path = folder / "gs_soft_ids_coarse.npz"
+        gamma = load_npz(path).get("gaussian_ids_to_object_ids")
         if not isinstance(gamma, np.ndarray) or gamma.ndim != 3 or gamma.shape[0] != len(g):
-            raise ValueError(f"{folder / 'gs_soft_ids_coarse.npz'}: gaussian_ids_to_object_ids must be (N={len(g)}, C, M)")
+            raise ValueError(f"{path}: gaussian_ids_to_object_ids must be (N={len(g)}, C, M)")
+        m = self.num_objects
+        if gamma.shape[2] < m:
+            raise ValueError(f"{path}: gaussian_ids_to_object_ids has {gamma.shape[2]} object columns, "
+                             f"obj_id_to_color has {m} objects")
         gamma = torch.from_numpy(np.ascontiguousarray(gamma, dtype=np.float32))
+        if gamma[:, :, m:].any():
+            raise ValueError(f"{path}: gaussian_ids_to_object_ids scores objects {m + 1}..{gamma.shape[2]}, "
+                             f"which obj_id_to_color does not have (it has {m})")
+        gamma = gamma[:, :, :m]
         keep = gamma.flatten(1).amax(1) > 0
+        if not bool(keep.any()):
+            raise ValueError(f"{path}: every Gaussian has zero scores (all background): the frame has no objects")
         g = g.subset(keep)
         ids = assign_object_ids(gamma[keep], mode=id_mode)
         return g.replace(object_ids=ids.clamp_min(0) if id_mode == "vote" else ids)
 
-    def images(self, frame: int) -> torch.Tensor:
-        """(C, H, W, 3) float RGB in [0, 1]."""
-        ims = [cv2.cvtColor(_read_png(f[frame], self._size, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB) for f in self.rgb_files]
+    def images(self, t: int) -> torch.Tensor:
+        """(C, H, W, 3) float RGB in [0, 1] of frame ``t``."""
+        ims = [cv2.cvtColor(_read_png(f[t], self._size, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB) for f in self.rgb_files]
         return torch.from_numpy(np.stack(ims)).float() / 255.0
 
-    def labels(self, frame: int) -> torch.Tensor:
-        """(C, H, W) int64 labels 0..M from colour-coded (or single-channel label) seg PNGs."""
+    def labels(self, t: int) -> torch.Tensor:
+        """(C, H, W) int64 labels 0..M of frame ``t`` from colour-coded (or single-channel label) seg PNGs."""
         out = []
         for files in self.seg_files:
-            seg = _read_png(files[frame], self._size)
+            seg = _read_png(files[t], self._size)
             if seg.dtype != np.uint8 and seg.ndim == 3:
-                raise ValueError(f"{files[frame]}: colour seg image has dtype {seg.dtype}, expected uint8")
+                raise ValueError(f"{files[t]}: colour seg image has dtype {seg.dtype}, expected uint8")
             if seg.ndim == 2:
                 lab = seg.astype(np.int64)
             else:
@@ -203,17 +290,17 @@ class Scene:
                 for m, colour in enumerate(self.object_colours):
                     lab[(rgb == colour).all(-1)] = m + 1
             if lab.max() > self.num_objects:
-                raise ValueError(f"{files[frame]}: label {lab.max()} > {self.num_objects} objects")
+                raise ValueError(f"{files[t]}: label {lab.max()} > {self.num_objects} objects")
             out.append(lab)
         return torch.from_numpy(np.stack(out))
 
-    def depth(self, frame: int) -> torch.Tensor | None:
-        """(C, H, W) camera depth [m] (0 = none) when depth/ exists, else None."""
+    def depth(self, t: int) -> torch.Tensor | None:
+        """(C, H, W) camera depth [m] (0 = none) of frame ``t`` when depth/ exists, else None."""
         if not (self.path / "depth").is_dir():
             return None
         ims = []
         for cam in self.cameras.names:
-            path = self.path / "depth" / cam / self.rgb_files[0][frame].name
+            path = self.path / "depth" / cam / self.rgb_files[0][t].name
             im = _read_png(path, self._size, dtype=np.uint16)
             if im.ndim != 2:
                 raise ValueError(f"{path}: depth PNGs must be single-channel uint16 [mm], got {im.shape[2]} channels")
@@ -255,8 +342,26 @@ class Scene:
         return x, q
 
 
+# Scene numbers the paper excluded from the release's scenes (the authors' loader's skip list):
+# 297 bowling and 232 cube-stack scenes were released, the paper used 292 and 210.
+RELEASE_EXCLUDED_SCENES = {
+    "bowling": frozenset({13, 48, 50, 127, 128, 130, 141}),
+    "cube_stacks": frozenset({36, 72, 74, 75, 78, 81, 82, 83, 105, 106, 124, 130, 131, 133, 161, 162, 163, 174, 191,
+                              193, 208, 234}),
+}
+
+
+def scene_number(path: Path) -> int | None:
+    """The number of a ``scene_XXXXX`` folder, None for other names."""
+    head, _, number = path.name.partition("_")
+    return int(number) if head == "scene" and number.isdigit() else None
+
+
 class SceneDataset(torch.utils.data.Dataset):
     """Training / evaluation windows over every scene of ``root/scenario/split``.
+
+    A window starts at a gs/ frame offset s and spans frames s .. s + 2 + K (inputs s, s+1, s+2;
+    K predicted frames, whose images and labels it carries).
 
     Args:
         root: dataset root (the layout above).
@@ -264,9 +369,15 @@ class SceneDataset(torch.utils.data.Dataset):
         split: "train" or "test".
         future: K, the frames predicted per window.
         id_mode: "vote" (hard ids) or "soft".
+        min_gs_frames: scenes with fewer gs/ frames are skipped with a message (at least ``future``,
+            the shortest scene that has one window).
+        include_excluded: also read the scene numbers the paper excluded from the release
+            (``RELEASE_EXCLUDED_SCENES``); by default they are skipped and their count reported.
+        verbose: print what was skipped.
     """
 
-    def __init__(self, root: str | Path, scenario: str, split: str, future: int = 3, id_mode: str = "vote"):
+    def __init__(self, root: str | Path, scenario: str, split: str, future: int = 3, id_mode: str = "vote",
+                 min_gs_frames: int | None = None, include_excluded: bool = False, verbose: bool = True):
         folder = Path(root) / scenario / split
         if not folder.is_dir():
             raise ValueError(f"root: {folder} does not exist (expected <root>/<scenario>/<split>/scene_*)")
@@ -274,16 +385,51 @@ class SceneDataset(torch.utils.data.Dataset):
             raise ValueError(f"id_mode: expected 'vote' or 'soft', got {id_mode!r}")
         if isinstance(future, bool) or not isinstance(future, int) or future < 1:
             raise ValueError(f"future: expected an int >= 1, got {future!r}")
-        self.scenes = [Scene(p) for p in sorted(folder.glob("scene_*")) if p.is_dir()]
-        if not self.scenes:
+        min_gs_frames = future if min_gs_frames is None else min_gs_frames
+        if isinstance(min_gs_frames, bool) or not isinstance(min_gs_frames, int) or min_gs_frames < future:
+            raise ValueError(f"min_gs_frames: expected an int >= future ({future}), got {min_gs_frames!r}")
+        paths = sorted(p for p in folder.glob("scene_*") if p.is_dir())
+        if not paths:
             raise ValueError(f"root: no scene_* folders in {folder}")
+        excluded = set() if include_excluded else RELEASE_EXCLUDED_SCENES.get(scenario, frozenset())
+        kept = [p for p in paths if scene_number(p) not in excluded]
+        self.skipped: dict[str, str] = {p.name: "excluded by the paper" for p in paths if p not in kept}
+        self.scenes = []
+        for path in kept:
+            scene = Scene(path)
+            if scene.num_gs_frames < min_gs_frames:
+                self.skipped[path.name] = f"{scene.num_gs_frames} gs/ frames, fewer than the {min_gs_frames} needed"
+                if verbose:
+                    print(f"{folder}: skipping {path.name}: {self.skipped[path.name]}")
+                continue
+            self.scenes.append(scene)
+        n_excluded = len(paths) - len(kept)
+        if verbose and n_excluded:
+            print(f"{folder}: skipped {n_excluded} scene(s) the paper excluded from the release "
+                  f"(include_excluded=True reads them)")
+        if not self.scenes:
+            raise ValueError(f"root: no usable scene in {folder} ({len(paths)} found; skipped: {self.skipped})")
         self.future, self.id_mode = future, id_mode
-        self.windows = [(i, s) for i, sc in enumerate(self.scenes) for s in range(len(sc.gs_frames) - future + 1)]
+        self.window_counts = [scene.num_gs_frames - future + 1 for scene in self.scenes]
+        self.windows = [(i, s) for i, n in enumerate(self.window_counts) for s in range(n)]  # (scene, start offset)
+
+    def subset(self, scene_indices, min_gs_frames: int | None = None) -> "SceneDataset":
+        """The same dataset over some of its scenes (e.g. scenes held back for validation); scenes with
+        fewer than ``min_gs_frames`` gs/ frames are left out."""
+        out = copy.copy(self)
+        out.scenes = [self.scenes[i] for i in scene_indices
+                      if min_gs_frames is None or self.scenes[i].num_gs_frames >= min_gs_frames]
+        if not out.scenes:
+            raise ValueError(f"scene_indices: no scene of {[self.scenes[i].name for i in scene_indices]} is usable")
+        out.window_counts = [scene.num_gs_frames - self.future + 1 for scene in out.scenes]
+        out.windows = [(i, s) for i, n in enumerate(out.window_counts) for s in range(n)]
+        return out
 
     def __len__(self) -> int:
         return len(self.windows)
 
     def sample(self, scene_index: int, start: int) -> Sample:
+        """The window of scene ``scene_index`` starting at gs/ frame offset ``start``."""
         scene = self.scenes[scene_index]
         g = scene.gaussians(start, self.id_mode)
         frames = range(start, start + 3 + self.future)
