@@ -17,7 +17,8 @@ RIGID_FIT_IDS = ("membership", "argmax")
 
 
 def _int_tuple(name: str, value, length: int | None) -> tuple[int, ...]:
-    """``value`` as a tuple of ints >= 1 (of ``length`` where given); an int is repeated ``length`` times."""
+    """``value`` as a tuple of ints >= 1 (of ``length`` where given); an int is repeated ``length``
+    times (once without a length)."""
     if isinstance(value, int) and not isinstance(value, bool):
         value = (value,) * (length or 1)
     try:
@@ -26,7 +27,7 @@ def _int_tuple(name: str, value, length: int | None) -> tuple[int, ...]:
         raise ValueError(f"{name}: expected an int or a sequence of ints, got {value!r}") from None
     if (not values or any(isinstance(v, bool) or not isinstance(v, int) or v < 1 for v in values)
             or (length is not None and len(values) != length)):
-        count = "some" if length is None else str(length)
+        count = "one or more" if length is None else str(length)
         raise ValueError(f"{name}: expected {count} ints >= 1, got {value!r}")
     return values
 
