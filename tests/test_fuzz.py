@@ -11,9 +11,11 @@ import math
 import os
 import pickle
 import shutil
+import struct
 import tempfile
 import tracemalloc
 import zipfile
+import zlib
 from pathlib import Path
 
 import cv2
@@ -28,6 +30,7 @@ from numpy._core.multiarray import _reconstruct
 import warpgs as wg
 from warpgs import npzfile
 from warpgs.data import Scene, load_npz
+from warpgs.imagefile import png_size, read_png
 
 # WARPGS_FUZZ_EXAMPLES=2000 for a long local fuzzing session (fresh random examples each run);
 # the default 40 per property keeps CI quick and, derandomised, the same on every run.
@@ -460,3 +463,50 @@ def test_npz_limits_per_array_and_per_file(tmp_path, monkeypatch):
     with pytest.raises(ValueError, match=r"pickled.npz: key 'd': a pickled array of shape \(1000,\) object "
                                          r"\(8000 bytes\) is over the limit"):
         load_npz(pickled, max_bytes=5000)
+
+
+# -- PNG dimensions: checked from the header before anything is decoded ---------------------------
+def _png_with_header(width: int, height: int, body: bytes = b"") -> bytes:
+    """A PNG signature, an IHDR chunk claiming ``width`` x ``height`` (8-bit RGB) and ``body``."""
+    chunk = b"IHDR" + struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
+    return b"\x89PNG\r\n\x1a\n" + struct.pack(">I", 13) + chunk + struct.pack(">I", zlib.crc32(chunk)) + body
+
+
+@pytest.fixture
+def no_decoding(monkeypatch):
+    def refuse(*args):
+        raise AssertionError("cv2.imdecode ran on an image whose size had to be refused first")
+    monkeypatch.setattr(cv2, "imdecode", refuse)
+
+
+def test_huge_png_is_refused_before_decoding(tmp_path, no_decoding):
+    """The issue's 30000 x 30000 PNG (875 KB, 5.9 GB decoded): refused from its 33-byte header."""
+    path = tmp_path / "00004.png"
+    path.write_bytes(_png_with_header(30000, 30000, b"\x00" * 1000))
+    assert png_size(path) == (30000, 30000)
+    with pytest.raises(ValueError, match=r"00004.png: image is 30000x30000, over MAX_IMAGE_PIXELS"):
+        read_png(path, (30000, 30000))
+    with pytest.raises(ValueError, match=r"00004.png: image is 30000x30000, the cameras are 64x48"):
+        read_png(path, (64, 48))
+
+
+@FUZZ
+@given(width=st.one_of(st.integers(0, 80), st.integers(2**31 - 2, 2**32 - 1)),
+       height=st.one_of(st.integers(0, 80), st.integers(2**31 - 2, 2**32 - 1)), how=byte_damage,
+       damaged=st.booleans())
+def test_png_header_sizes(work, width, height, how, damaged):
+    """Any IHDR size over a valid 64 x 48 image, with or without byte damage: the image when its header
+    says 64 x 48 and it decodes to that, else a ValueError naming the file."""
+    image = np.random.default_rng(0).integers(0, 256, (48, 64, 3), dtype=np.uint8)
+    png = cv2.imencode(".png", image)[1].tobytes()
+    data = _png_with_header(width, height, png[33:]) if 0 < width < 2**31 and 0 < height < 2**31 \
+        else png[:16] + struct.pack(">II", width, height) + png[24:]  # sizes struct.pack refuses, CRC left wrong
+    path = work / "header.png"
+    path.write_bytes(_damage(data, how) if damaged else data)
+    out = _clean(lambda p: read_png(p, (64, 48), cv2.IMREAD_COLOR), path)
+    if out is not None:
+        assert out.shape == (48, 64, 3) and png_size(path) == (64, 48)
+    if not damaged:
+        assert (out is not None) == ((width, height) == (64, 48))
+        if out is not None:
+            assert np.array_equal(out, image)
