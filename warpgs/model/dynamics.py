@@ -21,6 +21,7 @@ from torch import nn
 
 from .. import ops
 from ..atomic import atomic_write
+from ..checkpoint import check_model_checkpoint
 from ..checks import check_offsets, check_tensor, checked_range, trusted_values, value_range
 from ..gaussians import scene_index
 from ..kernels.voxel import CELL_BITS
@@ -294,7 +295,9 @@ class DynamicsModel(nn.Module):
             raise ValueError(f"{path}: not a readable warpgs checkpoint ({e})") from e
         if not isinstance(ckpt, dict) or "config" not in ckpt or "state_dict" not in ckpt:
             raise ValueError(f"{path}: expected a dict with 'config' and 'state_dict'")
-        model = cls(ModelConfig.from_dict(ckpt["config"]))
+        config = ModelConfig.from_dict(ckpt["config"])
+        check_model_checkpoint(path, config, ckpt["state_dict"], lambda: cls(config))  # before allocating
+        model = cls(config)
         model.load_state_dict(ckpt["state_dict"])
         return model
 
