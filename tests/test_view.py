@@ -1,10 +1,13 @@
 """The browser viewer: binary frame format, the 127.0.0.1 server and its API, the bundled front end."""
 
 import contextlib
+import http.client
 import json
 import shutil
+import socket
 import subprocess
 import threading
+import time
 import urllib.error
 import urllib.request
 from pathlib import Path
@@ -131,3 +134,82 @@ def test_front_end_decoder_reads_what_python_writes(tmp_path):
                           env={"PATH": "/usr/bin:/bin:/usr/local/bin", "WARPGS_ROLLOUT_BIN": str(tmp_path / "r.bin")})
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
     assert "# pass 3" in done.stdout
+
+
+class _FailingData:
+    """Stands in for RunData: each API call fails the way a damaged run or scene would."""
+
+    def listing(self):
+        return [{"name": "scene_00000"}]
+
+    def meta(self, scenario, name):
+        raise ValueError(f"{scenario}/{name}/camera_meta.json: 'k' is not a 3x3 matrix")
+
+    def rollout(self, scenario, name, kind):
+        raise RuntimeError("the model's step failed")
+
+    def image(self, scenario, name, camera, frame):
+        raise KeyError(f"frame: {frame} outside 0..22")
+
+
+@contextlib.contextmanager
+def _serving_data(data, **options):
+    server = make_server(data, port=0, **options)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    try:
+        yield server
+    finally:
+        server.shutdown()
+        server.server_close()
+
+
+def _request(server, path, method="GET", host=None):
+    """(status, JSON body) of a request, with ``host`` as its Host header (default: the server's address)."""
+    port = server.server_address[1]
+    conn = http.client.HTTPConnection("127.0.0.1", port, timeout=30)
+    try:
+        conn.putrequest(method, path, skip_host=True)
+        conn.putheader("Host", host or f"127.0.0.1:{port}")
+        conn.endheaders()
+        response = conn.getresponse()
+        assert response.getheader("Content-Type") == "application/json" or response.status == 200
+        body = response.read()
+        return response.status, json.loads(body) if response.getheader("Content-Type") == "application/json" else body
+    finally:
+        conn.close()
+
+
+@pytest.mark.parametrize("path, method, status, message", [
+    ("/api/scene/bowling/scene_00000/meta", "GET", 500, "ValueError: bowling/scene_00000/camera_meta.json"),
+    ("/api/scene/bowling/scene_00000/pred.bin", "GET", 500, "RuntimeError: the model's step failed"),
+    ("/api/scene/bowling/scene_00000/image/cam0/7.png", "GET", 404, "frame: 7 outside 0..22"),
+    ("/api/scene/bowling/scene_00000/image/cam0/%C2%B2.png", "GET", 404, "no route"),  # "²": isdigit(), not int()
+    ("/api/scenes", "POST", 501, "Unsupported method ('POST')"),
+])
+def test_every_error_is_a_json_response(path, method, status, message):
+    """A failing handler (or http.server itself) answers with a JSON error, never a dropped connection."""
+    with _serving_data(_FailingData()) as server:
+        code, body = _request(server, path, method)
+    assert code == status and message in body["error"]
+
+
+@pytest.mark.parametrize("host, status", [("127.0.0.1:{port}", 200), ("localhost:{port}", 200),
+                                          ("LOCALHOST:{port}", 200), ("evil.example:{port}", 403),
+                                          ("127.0.0.1:1", 403), ("127.0.0.1", 403), ("", 403)])
+def test_host_header_must_name_this_server(host, status):
+    """A DNS-rebinding page reaches 127.0.0.1 under its own name: its Host header gives it away."""
+    with _serving_data(_FailingData()) as server:
+        port = server.server_address[1]
+        code, body = _request(server, "/api/scenes", host=host.format(port=port) or " ")
+    assert code == status
+    if status == 403:
+        assert "is not this server's address" in body["error"]
+
+
+def test_idle_connections_are_closed():
+    """A client that connects and sends nothing holds its thread only until the timeout."""
+    with _serving_data(_FailingData(), timeout=0.3) as server:
+        with socket.create_connection(("127.0.0.1", server.server_address[1]), timeout=10) as idle:
+            start = time.monotonic()
+            assert idle.recv(1) == b""  # closed by the server
+            assert time.monotonic() - start < 5

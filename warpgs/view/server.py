@@ -6,13 +6,22 @@
     GET /api/scene/<scenario>/<name>/meta   cameras, object colours, per-frame metric curves (from eval.json)
     GET /api/scene/<scenario>/<name>/<kind>.bin   kind = pred | gt: the rollout in frames.py's format
     GET /api/scene/<scenario>/<name>/image/<camera>/<frame>.png   the input camera image of a frame
+
+Errors are JSON ``{"error": message}``: 404 for what does not exist, 500 for a failure
+while answering, 403 for a request whose ``Host`` header names another host than the
+server's own address (a DNS-rebinding page in the browser would send its own name), and
+http.server's own 4xx / 5xx (bad request lines, other methods) too. A connection idle for
+``REQUEST_TIMEOUT_S`` is closed, so idle clients do not hold the server's threads.
 """
 
 from __future__ import annotations
 
 import functools
 import json
+import re
+import sys
 import threading
+import traceback
 from http import HTTPStatus
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from importlib import resources
@@ -26,7 +35,10 @@ from ..export import Rollout
 from ..model import DynamicsModel
 from .frames import encode_rollout
 
-__all__ = ["RunData", "make_server"]
+__all__ = ["RunData", "make_server", "REQUEST_TIMEOUT_S"]
+
+REQUEST_TIMEOUT_S = 30.0  # [s] a connection's socket reads and writes; an idle one is closed after this
+_HOST = "127.0.0.1"
 
 _TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; charset=utf-8", ".css": "text/css",
           ".png": "image/png", ".json": "application/json", ".bin": "application/octet-stream"}
@@ -114,8 +126,11 @@ def _static_file(name: str) -> bytes | None:
     return item.read_bytes() if item.is_file() else None
 
 
-def make_server(data: RunData, port: int = 8765) -> ThreadingHTTPServer:
-    """The viewer's server on 127.0.0.1:``port`` (0: any free port); call ``serve_forever()``."""
+def make_server(data: RunData, port: int = 8765, timeout: float = REQUEST_TIMEOUT_S) -> ThreadingHTTPServer:
+    """The viewer's server on 127.0.0.1:``port`` (0: any free port); call ``serve_forever()``.
+
+    ``timeout`` [s]: how long a connection may wait on its client, for each read or write.
+    """
 
     class Handler(BaseHTTPRequestHandler):
         def log_message(self, fmt, *args):  # quiet: one line per request is noise in a terminal
@@ -132,29 +147,48 @@ def make_server(data: RunData, port: int = 8765) -> ThreadingHTTPServer:
         def _error(self, status: HTTPStatus, message: str) -> None:
             self._send(json.dumps({"error": message}).encode(), _TYPES[".json"], status)
 
-        def do_GET(self):  # noqa: N802  (http.server's name)
-            parts = [unquote(p) for p in urlparse(self.path).path.split("/") if p]
-            try:
-                if not parts:
-                    body = _static_file("index.html")
-                    return self._send(body, _TYPES[".html"]) if body else self._error(HTTPStatus.NOT_FOUND, "no page")
-                if parts[0] == "static" and len(parts) == 2:
-                    body = _static_file(parts[1])
-                    if body is None:
-                        return self._error(HTTPStatus.NOT_FOUND, f"no static file {parts[1]!r}")
-                    return self._send(body, _TYPES.get(Path(parts[1]).suffix, "application/octet-stream"))
-                if parts == ["api", "scenes"]:
-                    return self._send(json.dumps(data.listing()).encode(), _TYPES[".json"])
-                if len(parts) == 5 and parts[:2] == ["api", "scene"] and parts[4] == "meta":
-                    return self._send(json.dumps(data.meta(parts[2], parts[3])).encode(), _TYPES[".json"])
-                if len(parts) == 5 and parts[:2] == ["api", "scene"] and parts[4].endswith(".bin"):
-                    return self._send(data.rollout(parts[2], parts[3], parts[4][:-4]), _TYPES[".bin"])
-                if len(parts) == 7 and parts[:2] == ["api", "scene"] and parts[4] == "image" \
-                        and parts[6].endswith(".png") and parts[6][:-4].isdigit():
-                    path = data.image(parts[2], parts[3], parts[5], int(parts[6][:-4]))
-                    return self._send(path.read_bytes(), _TYPES[".png"])
-                return self._error(HTTPStatus.NOT_FOUND, f"no route {self.path!r}")
-            except KeyError as e:
-                return self._error(HTTPStatus.NOT_FOUND, str(e.args[0]) if e.args else "not found")
+        def send_error(self, code, message=None, explain=None):  # http.server's own errors, as JSON too
+            self.close_connection = True
+            self._error(HTTPStatus(code), message or HTTPStatus(code).phrase)
 
-    return ThreadingHTTPServer(("127.0.0.1", port), Handler)
+        def _host_allowed(self) -> bool:
+            port = self.server.server_address[1]
+            return self.headers.get("Host", "").lower() in {f"{_HOST}:{port}", f"localhost:{port}"}
+
+        def do_GET(self):  # noqa: N802  (http.server's name)
+            if not self._host_allowed():
+                return self._error(HTTPStatus.FORBIDDEN, f"Host {self.headers.get('Host')!r} is not this server's "
+                                                         f"address {_HOST}:{self.server.server_address[1]}")
+            try:
+                self._route([unquote(p) for p in urlparse(self.path).path.split("/") if p])
+            except KeyError as e:
+                self._error(HTTPStatus.NOT_FOUND, str(e.args[0]) if e.args else "not found")
+            except (BrokenPipeError, ConnectionResetError, TimeoutError):
+                self.close_connection = True  # the client went away: nobody to answer
+            except Exception as e:  # noqa: BLE001  (any failure answers 500 rather than dropping the connection)
+                traceback.print_exc(file=sys.stderr)
+                self._error(HTTPStatus.INTERNAL_SERVER_ERROR, f"{type(e).__name__}: {e}")
+
+        def _route(self, parts: list[str]) -> None:
+            if not parts:
+                body = _static_file("index.html")
+                return self._send(body, _TYPES[".html"]) if body else self._error(HTTPStatus.NOT_FOUND, "no page")
+            if parts[0] == "static" and len(parts) == 2:
+                body = _static_file(parts[1])
+                if body is None:
+                    return self._error(HTTPStatus.NOT_FOUND, f"no static file {parts[1]!r}")
+                return self._send(body, _TYPES.get(Path(parts[1]).suffix, "application/octet-stream"))
+            if parts == ["api", "scenes"]:
+                return self._send(json.dumps(data.listing()).encode(), _TYPES[".json"])
+            if len(parts) == 5 and parts[:2] == ["api", "scene"] and parts[4] == "meta":
+                return self._send(json.dumps(data.meta(parts[2], parts[3])).encode(), _TYPES[".json"])
+            if len(parts) == 5 and parts[:2] == ["api", "scene"] and parts[4].endswith(".bin"):
+                return self._send(data.rollout(parts[2], parts[3], parts[4][:-4]), _TYPES[".bin"])
+            if len(parts) == 7 and parts[:2] == ["api", "scene"] and parts[4] == "image" \
+                    and re.fullmatch(r"[0-9]{1,9}\.png", parts[6]):
+                path = data.image(parts[2], parts[3], parts[5], int(parts[6][:-4]))
+                return self._send(path.read_bytes(), _TYPES[".png"])
+            return self._error(HTTPStatus.NOT_FOUND, f"no route {self.path!r}")
+
+    Handler.timeout = timeout  # socketserver sets it on each connection's socket
+    return ThreadingHTTPServer((_HOST, port), Handler)
