@@ -115,6 +115,7 @@ class TrainConfig:
     rotation_augmentation: bool = True
     id_mode: str = "vote"
     validation_scenes: int = 0
+    views_per_step: int | None = None  # cameras rendered per training window, drawn at random (None: all)
     include_excluded: bool = False  # also train on the scene numbers the paper excluded from the release
     seed: int = 0
     evaluate: bool = True
@@ -126,6 +127,8 @@ class TrainConfig:
         for name in ("future", "batch_size", "epochs", "samples_per_scene", "max_bad_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}: expected an int >= 1, got {getattr(self, name)}")
+        if self.views_per_step is not None and self.views_per_step < 1:
+            raise ValueError(f"views_per_step: expected None (all cameras) or an int >= 1, got {self.views_per_step}")
         if self.validation_scenes < 0:
             raise ValueError(f"validation_scenes: expected >= 0, got {self.validation_scenes}")
         if not self.scenarios:
@@ -144,6 +147,11 @@ PRESETS = {
                   model=ModelConfig.paper().to_dict()),
 }
 PER_SCENARIO_PRESETS = ("paper",)  # presets that train one scenario per run, as the paper's tables are per scenario
+
+
+def _some_views(s: Sample, views: list[int]) -> Sample:
+    """A sample seen by some of its cameras only (the released code's ``view_num``)."""
+    return dataclasses.replace(s, cameras=s.cameras[views], images=s.images[:, views], labels=s.labels[:, views])
 
 
 def _rotate_sample(s: Sample, angle: float) -> Sample:
@@ -414,6 +422,9 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, stop_after_step
             raise ValueError(f"--resume: {run_dir / 'config.json'} differs from this run's configuration in {differing}")
     _claim_run_folder(run_dir, resume, overwrite and main_rank)
     datasets, val_sets = _datasets(root, cfg, verbose=main_rank)
+    max_cameras = [max(len(scene.cameras) for scene in ds.scenes) for ds in datasets]
+    if cfg.views_per_step is not None and cfg.views_per_step > min(min(len(sc.cameras) for sc in ds.scenes) for ds in datasets):
+        raise ValueError(f"views_per_step: {cfg.views_per_step} is more than a training scene's cameras")
     torch.manual_seed(cfg.seed)
     random.seed(cfg.seed)
     np.random.seed(cfg.seed)
@@ -469,6 +480,10 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, stop_after_step
             samples = [datasets[d][int(windows[i])] for i in mine]
             if angles is not None:
                 samples = [_rotate_sample(s, float(angles[i])) for s, i in zip(samples, mine)]
+            if cfg.views_per_step is not None:  # drawn for every window, so that all ranks draw alike
+                keys = epoch_rng.random((len(windows), max_cameras[d]))
+                samples = [_some_views(s, sorted(np.argsort(keys[i][:len(s.cameras)])[:cfg.views_per_step].tolist()))
+                           for s, i in zip(samples, mine)]
             samples = [_sample_to(s, device) for s in samples]
             # Each rank's sum over its windows, scaled so DDP's average over ranks is the global mean.
             loss = loss_module(samples) * (world.size / len(windows))
