@@ -17,7 +17,7 @@ import warp as wp
 __all__ = ["SimObject", "SimScene", "sample_scene", "build_model", "simulate", "body_poses", "FPS", "SUBSTEPS"]
 
 FPS = 30  # video frame rate [1/s]
-SUBSTEPS = 20  # XPBD substeps per frame
+SUBSTEPS = 20  # XPBD substeps per frame; even, so a frame's substeps end in the state buffer they start from
 GRAVITY = 9.81  # [m / s^2]
 
 
@@ -134,27 +134,43 @@ def build_model(scene: SimScene, device: str = "cpu"):
 def simulate(scene: SimScene, num_frames: int, device: str = "cpu"):
     """Run the scene, yielding ``(frame, model, state)`` once per video frame (frame 0 = the push).
 
-    Body i of ``state.body_q`` is ``scene.objects[i]``; read it before the next iteration.
+    Body i of ``state.body_q`` is ``scene.objects[i]``; read it before the next iteration. A frame's
+    substeps are captured once as a Warp graph and replayed (on CPU as on CUDA): the same kernels with
+    the same arguments, without the per-launch Python cost. On CUDA the contacts are sorted and the
+    solver's atomics ordered (``GPU_TO_GPU``), so a scene is the same on every GPU; CPU is deterministic
+    as it is (one thread) and keeps its default kernels, so CPU results stay as they were.
     """
     import newton
 
     model = build_model(scene, device)
-    solver = newton.solvers.SolverXPBD(model, iterations=6)
+    cuda = model.device.is_cuda
+    solver = newton.solvers.SolverXPBD(model, iterations=6,
+                                       deterministic=wp.DeterministicMode.GPU_TO_GPU if cuda else None)
     s0, s1 = model.state(), model.state()
     control = model.control()
-    pipeline = newton.CollisionPipeline(model)
+    pipeline = newton.CollisionPipeline(model, deterministic=cuda)
     contacts = pipeline.contacts()
     qd = s0.body_qd.numpy()
     qd[:, :3] = np.array([o.velocity for o in scene.objects])  # newton: linear velocity first
     s0.body_qd.assign(qd)
     dt = 1.0 / FPS / SUBSTEPS
+
+    def substeps():
+        nonlocal s0, s1
+        for _ in range(SUBSTEPS):
+            s0.clear_forces()
+            pipeline.collide(s0, contacts)
+            solver.step(s0, s1, control, contacts, dt)
+            s0, s1 = s1, s0
+
+    frame_graph = None
     for frame in range(num_frames):
         if frame:
-            for _ in range(SUBSTEPS):
-                s0.clear_forces()
-                pipeline.collide(s0, contacts)
-                solver.step(s0, s1, control, contacts, dt)
-                s0, s1 = s1, s0
+            if frame_graph is None:
+                with wp.ScopedCapture(device=model.device) as capture:  # records, runs nothing
+                    substeps()
+                frame_graph = capture.graph
+            wp.capture_launch(frame_graph)
         yield frame, model, s0
 
 
