@@ -1,11 +1,15 @@
 """The simulated dataset: physically plausible, deterministic, consistent with its own images, readable."""
 
+import json
+import shutil
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
 
 import warpgs as wg
-from warpgs.data import SceneDataset
+from warpgs.data import SceneDataset, load_npz
 from warpgs.data.generate import generate_dataset
 
 
@@ -241,3 +245,63 @@ def test_release_layout_variant_loads_to_the_same_tensors(sim_root, tmp_path):
         for field in ("means", "quats", "log_scales", "logit_opacities", "sh", "object_ids"):
             assert torch.equal(getattr(sa.gaussians, field), getattr(sb.gaussians, field)), field
         assert torch.equal(sa.cameras.K, sb.cameras.K) and torch.equal(sa.cameras.w2c, sb.cameras.w2c)
+
+
+def test_benchmark_specs_are_the_papers_splits():
+    from warpgs.data.generate import BENCHMARKS
+
+    for name, (width, height) in {"paper": (640, 480), "paper-320": (320, 240)}.items():
+        spec = BENCHMARKS[name]
+        assert spec["scenes"] == {"bowling": {"train": 262, "test": 30}, "cube_stacks": {"train": 190, "test": 20}}
+        assert (spec["width"], spec["height"]) == (width, height) and spec["name"].startswith(name + "-v")
+        assert len(wg.Cameras.from_rig(spec["rig"])) == 4 and not spec["clean"]  # the noise is on
+    assert len({spec["name"] for spec in BENCHMARKS.values()}) == len(BENCHMARKS)
+
+
+def _files(root):
+    return {p.relative_to(root): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def test_benchmark_workers_resume_and_spec_check(tmp_path, monkeypatch):
+    """Two worker processes write the same bytes as one; a rerun skips finished scenes; a folder of
+    another spec is refused."""
+    from warpgs.data import generate
+
+    tiny = {"name": "tiny-v1", "seed": 7, "rig": "table4", "width": 32, "height": 24, "num_frames": 2,
+            "gaussians_per_object": 20, "clean": False, "compress": True,
+            "scenes": {"bowling": {"train": 1}, "cube_stacks": {"test": 1}}}
+    monkeypatch.setitem(generate.BENCHMARKS, "tiny", tiny)
+    settings = {key: tiny[key] for key in ("seed", "width", "height", "num_frames", "gaussians_per_object", "compress")}
+    generate_dataset(tmp_path / "one", "bowling", "train", scenes=1, progress=False, **settings)
+    generate_dataset(tmp_path / "one", "cube_stacks", "test", scenes=1, progress=False, **settings)
+    scenes = generate.generate_benchmark(tmp_path / "two", "tiny", workers=2, progress=False)
+    one, two = _files(tmp_path / "one"), _files(tmp_path / "two")
+    assert two.pop(Path("benchmark.json")) and len(one) > 50 and one == two
+    # The deflated files load (Gaussians and the pickled Gamma / colour table).
+    params = json.loads((scenes[0] / "gt" / "sim_params.json").read_text())
+    gs = scenes[0] / "gs" / str(params["first_video_frame"])
+    assert len(wg.Gaussians.load(gs / "params_coarse.npz")) == 20 * len(params["objects"])
+    assert load_npz(gs / "gs_soft_ids_coarse.npz")["gaussian_ids_to_object_ids"].shape[1] == 4
+    # Resume: finished scenes are kept as they are, a missing one is rebuilt the same.
+    stamps = {p: p.stat().st_mtime_ns for p in scenes}
+    shutil.rmtree(scenes[1])
+    generate.generate_benchmark(tmp_path / "two", "tiny", workers=2, progress=False)
+    assert scenes[0].stat().st_mtime_ns == stamps[scenes[0]] and _files(tmp_path / "two") == {
+        **two, Path("benchmark.json"): (tmp_path / "two" / "benchmark.json").read_bytes()}
+    monkeypatch.setitem(generate.BENCHMARKS, "tiny", {**tiny, "name": "tiny-v2"})
+    with pytest.raises(ValueError, match="tiny-v1"):
+        generate.generate_benchmark(tmp_path / "two", "tiny", progress=False)
+
+
+def test_generator_arguments_are_checked(tmp_path):
+    from warpgs.data import generate
+
+    with pytest.raises(ValueError, match="workers"):
+        generate_dataset(tmp_path, "bowling", "train", scenes=1, workers=0)
+    with pytest.raises(ValueError, match="device"):
+        generate_dataset(tmp_path, "bowling", "train", scenes=1, device="gpu")
+    with pytest.raises(ValueError, match="benchmark"):
+        generate.generate_benchmark(tmp_path, "paper-1080")
+    with pytest.raises(SystemExit):
+        generate.main(["--benchmark", "paper", "--out", str(tmp_path), "--width", "320"])
+    assert not any(tmp_path.iterdir())

@@ -1,6 +1,10 @@
 """Simulated multi-view collision dataset in the paper's scene layout.
 
     python -m warpgs.data.generate --scenario bowling --scenes 4 --out data/sim --split train
+    python -m warpgs.data.generate --benchmark paper --out data/paper --workers 16 --device cuda
+
+``--benchmark`` builds a named spec of ``BENCHMARKS`` (the paper's splits of both scenarios, at
+640x480 or, ``paper-320``, 320x240) over processes, with one progress bar over all scenes.
 
 Per scene: newton (SolverXPBD) simulates the objects, newton's SensorCamera
 renders RGB, depth and per-shape masks in the calibrated rig, and the writer
@@ -16,9 +20,12 @@ skipping finished scenes.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
+import multiprocessing as mp
 import os
 import shutil
+import zipfile
 from pathlib import Path
 
 import cv2
@@ -35,7 +42,7 @@ from ..render import rendering_contributions
 from .scene import RELEASE_EXCLUDED_SCENES, colour_key
 from .simulate import FPS, SUBSTEPS, SimScene, body_poses, sample_scene, simulate
 
-__all__ = ["generate_scene", "generate_dataset", "object_mesh", "surface_gaussians", "first_video_frame",
+__all__ = ["generate_scene", "generate_dataset", "generate_benchmark", "BENCHMARKS", "object_mesh", "surface_gaussians", "first_video_frame",
            "scene_numbers", "SEG_PALETTE"]
 
 # Seg colours of objects 1..M (distinct, as the paper's colour-coded masks).
@@ -99,14 +106,14 @@ def surface_gaussians(meshes, colours, poses, per_object: int, rng) -> Gaussians
                      object_ids=torch.from_numpy(np.concatenate(ids)).long())
 
 
-def _camera_transforms(cams: Cameras) -> wp.array:
+def _camera_transforms(cams: Cameras, device: str) -> wp.array:
     """OpenCV world-to-camera -> newton camera-to-world transforms (camera looks along -Z, +Y up)."""
     c2w = cams.c2w.double()
     R = c2w[:, :3, :3] @ torch.diag(torch.tensor([1.0, -1.0, -1.0], dtype=torch.float64))
     q = wxyz_to_xyzw(matrix_to_quat(R)).float().numpy()
     p = c2w[:, :3, 3].float().numpy()
     return wp.array([wp.transform(wp.vec3(*pi), wp.quat(*qi)) for pi, qi in zip(p, q)], dtype=wp.transformf,
-                    device="cpu")
+                    device=device)
 
 
 def _write_png(path: Path, image: np.ndarray) -> None:
@@ -124,16 +131,42 @@ def _noisy_pose(pose: np.ndarray, sigma_t: float, sigma_r_deg: float, rng) -> np
     return out
 
 
+def _deflate_npz(path: Path) -> None:
+    """Rewrite an .npz with its entries deflated (zlib level 1: nearly as small as level 6, twice as fast)."""
+    packed = path.with_name(path.name + ".deflating")
+    with zipfile.ZipFile(path) as src, zipfile.ZipFile(packed, "w") as dst:
+        for info in src.infolist():
+            dst.writestr(zipfile.ZipInfo(info.filename, info.date_time), src.read(info),
+                         compress_type=zipfile.ZIP_DEFLATED, compresslevel=1)
+    os.replace(packed, path)
+
+
+def _check_device(device: str) -> None:
+    if not isinstance(device, str) or not (device == "cpu" or device == "cuda" or device.startswith("cuda:")):
+        raise ValueError(f"device: expected 'cpu', 'cuda' or 'cuda:N', got {device!r}")
+    if device != "cpu" and not wp.is_cuda_available():
+        raise ValueError(f"device: {device!r} requested, but Warp finds no CUDA device here")
+
+
 def first_video_frame(seed: int) -> int:
     """The video frame index a simulated scene starts at (files are numbered from it, as in the release)."""
     return int(np.random.default_rng([seed, 35]).integers(*FIRST_FRAME_RANGE))
 
 
 def generate_scene(out_dir: Path, scenario: str, seed: int, cams: Cameras, num_frames: int = 20,
-                   gaussians_per_object: int = 400, clean: bool = False) -> dict:
+                   gaussians_per_object: int = 400, clean: bool = False, device: str = "cpu",
+                   compress: bool = False) -> dict:
     """Simulate, render and write one scene folder (``num_frames`` gs/ frames, 3 more rgb frames),
-    its files numbered by video frame from ``first_video_frame(seed)``."""
+    its files numbered by video frame from ``first_video_frame(seed)``.
+
+    ``device``: where newton simulates and renders and Gamma is computed ("cpu", "cuda", "cuda:N").
+    CPU scenes are the same on every machine, CUDA scenes on every GPU; the two differ in rounding,
+    which the collisions amplify. ``compress``: deflate the .npz files (about 14x smaller: the
+    unused SH bands and most of Gamma are zeros).
+    """
     from newton.sensors import SensorCamera
+
+    _check_device(device)
 
     scene: SimScene = sample_scene(scenario, seed)
     rng = np.random.default_rng(seed + 1)
@@ -149,17 +182,17 @@ def generate_scene(out_dir: Path, scenario: str, seed: int, cams: Cameras, num_f
     velocities = np.zeros((total, m, 3))
     labels_all = np.zeros((total, c, h, w), dtype=np.int64)
     fy = float(cams.K[0, 1, 1])
-    rays = SensorCamera.compute_camera_rays_pinhole(w, h, camera_fov=2 * np.arctan(h / 2 / fy), device="cpu")
-    transforms = _camera_transforms(cams)
+    rays = SensorCamera.compute_camera_rays_pinhole(w, h, camera_fov=2 * np.arctan(h / 2 / fy), device=device)
+    transforms = _camera_transforms(cams, device)
     sensor = None
-    for frame, model, state in simulate(scene, total):
+    for frame, model, state in simulate(scene, total, device):
         if sensor is None:
             sensor = SensorCamera(model)
             sensor.create_default_light()
             color = sensor.allocate_image_color(c, w, h)
             depth = sensor.allocate_image_depth(c, w, h)
             index = sensor.allocate_image_shape_index(c, w, h)
-            world = wp.zeros(c, dtype=wp.int32, device="cpu")  # every view sees the one simulated world
+            world = wp.zeros(c, dtype=wp.int32, device=device)  # every view sees the one simulated world
         poses[frame] = body_poses(state.body_q.numpy())
         velocities[frame] = state.body_qd.numpy()[:, :3]
         model.bvh_refit_shapes(state)
@@ -184,9 +217,11 @@ def generate_scene(out_dir: Path, scenario: str, seed: int, cams: Cameras, num_f
     cams.to_json(tmp / "camera_meta.json")
     # Per-frame independent Gaussians, with Gamma from their rendering contributions to the masks.
     id_table = {name: [(i + 1, [int(x) for x in seg_colours[i]]) for i in range(m)] for name in cams.names}
+    cams_on_device = cams.to(device)
     for frame in range(num_frames):
         g = surface_gaussians(meshes, observed, poses[frame], gaussians_per_object, rng)
-        gamma = rendering_contributions(g, cams, torch.from_numpy(labels_all[frame]), m)
+        gamma = rendering_contributions(g.to(device), cams_on_device, torch.from_numpy(labels_all[frame]).to(device),
+                                        m).cpu()
         folder = tmp / "gs" / str(first + frame)
         folder.mkdir(parents=True, exist_ok=True)
         g.replace(object_ids=None).save(folder / "params_coarse.npz")
@@ -226,49 +261,154 @@ def generate_scene(out_dir: Path, scenario: str, seed: int, cams: Cameras, num_f
                               "frames": "files are numbered by video frame from first_video_frame (the push); "
                                         "gt/ rows are offsets 0.. from it; gs/ has 3 frames fewer than rgb/"}}
     (tmp / "gt" / "sim_params.json").write_text(json.dumps(params, indent=1))
+    if compress:
+        for path in sorted(tmp.rglob("*.npz")):
+            _deflate_npz(path)
     shutil.rmtree(out_dir, ignore_errors=True)
     os.replace(tmp, out_dir)
     return params
 
 
+# The named benchmarks, each a version: bump it whenever its spec or the generator's output changes (an
+# output folder holds one version, see generate_benchmark). Scene counts are the paper's splits.
+# 2000 Gaussians an object: a 640x480 pixel covers ~2.5 mm of the table, and 2000 samples space ~1.9 mm
+# on a pin and ~4.6 mm on the largest cube, so 12k-16k a scene (the paper's fits: tens of thousands).
+_PAPER_SCENES = {"bowling": {"train": 262, "test": 30}, "cube_stacks": {"train": 190, "test": 20}}
+_PAPER_SETTINGS = {"seed": 0, "rig": "table4", "num_frames": 20, "gaussians_per_object": 2000, "clean": False,
+                   "compress": True, "scenes": _PAPER_SCENES}
+BENCHMARKS = {
+    "paper": {"name": "paper-v1", "width": 640, "height": 480, **_PAPER_SETTINGS},
+    "paper-320": {"name": "paper-320-v1", "width": 320, "height": 240, **_PAPER_SETTINGS},  # fast experiments
+}
+_SCENE_SETTINGS = ("rig", "width", "height", "num_frames", "gaussians_per_object", "clean", "compress")
+
+
+def _scene_jobs(root: Path, scenario: str, split: str, scenes: int, seed: int) -> list[tuple[Path, str, int]]:
+    """(folder, scenario, scene seed) of the first ``scenes`` scenes of a split."""
+    split_offset = {"train": 0, "test": 1_000_000}.get(split, 2_000_000)
+    return [(Path(root) / scenario / split / f"scene_{number:05d}", scenario, seed * 10_000_000 + split_offset + i)
+            for i, number in enumerate(scene_numbers(scenario, scenes))]
+
+
+def _is_finished(scene: Path) -> bool:
+    return (scene / "gt" / "sim_params.json").exists()  # written last, before the rename
+
+
+def _generate_job(job: tuple[Path, str, int], settings: dict) -> Path:
+    path, scenario, seed = job
+    cams = Cameras.from_rig(settings["rig"], width=settings["width"], height=settings["height"])
+    generate_scene(path, scenario, seed, cams, settings["num_frames"], settings["gaussians_per_object"],
+                   settings["clean"], settings["device"], settings["compress"])
+    return path
+
+
+def _init_worker() -> None:
+    # One scene at a time per process, one thread each: the workers share the cores (Warp's CPU kernels
+    # run on one thread anyway).
+    torch.set_num_threads(1)
+    cv2.setNumThreads(1)
+
+
+def _run_jobs(jobs: list, settings: dict, workers: int, progress: bool, desc: str) -> None:
+    """Generate the unfinished scenes of ``jobs``, over ``workers`` processes, with one progress bar."""
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers: expected an int >= 1, got {workers!r}")
+    _check_device(settings["device"])
+    pending = [job for job in jobs if not _is_finished(job[0])]
+    processes = min(workers, len(pending))
+    with tqdm(total=len(jobs), initial=len(jobs) - len(pending), desc=desc, unit="scene",
+              disable=not progress) as bar:
+        if processes <= 1:
+            for job in pending:
+                _generate_job(job, settings)
+                bar.update()
+            return
+        # spawn, not fork: a forked child would share the parent's Warp / CUDA state. On CUDA the
+        # processes share the GPU, each with its own context.
+        with mp.get_context("spawn").Pool(processes, initializer=_init_worker) as pool:
+            for _ in pool.imap_unordered(functools.partial(_generate_job, settings=settings), pending):
+                bar.update()
+
+
 def generate_dataset(root: Path, scenario: str, split: str, scenes: int, seed: int = 0, width: int = 160,
                      height: int = 120, num_frames: int = 20, gaussians_per_object: int = 400, clean: bool = False,
-                     rig: str = "table4", progress: bool = True) -> list[Path]:
+                     rig: str = "table4", progress: bool = True, workers: int = 1, device: str = "cpu",
+                     compress: bool = False) -> list[Path]:
     """Write ``scenes`` scenes to ``root/scenario/split/scene_XXXXX`` (finished scenes are kept).
 
     Scenes are numbered as the release numbers them, skipping the numbers the paper excluded
     (``RELEASE_EXCLUDED_SCENES``), so the reader's default skip list keeps every simulated scene.
+    A scene depends only on its seed and the settings, not on ``workers`` (processes, one scene each).
     """
     if scenes < 1:
         raise ValueError(f"scenes: expected >= 1, got {scenes}")
-    cams = Cameras.from_rig(rig, width=width, height=height)
-    split_offset = {"train": 0, "test": 1_000_000}.get(split, 2_000_000)
-    out = []
-    for i, number in enumerate(tqdm(scene_numbers(scenario, scenes), desc=f"{scenario}/{split}", disable=not progress)):
-        path = Path(root) / scenario / split / f"scene_{number:05d}"
-        if not (path / "gt" / "sim_params.json").exists():
-            generate_scene(path, scenario, seed * 10_000_000 + split_offset + i, cams, num_frames,
-                           gaussians_per_object, clean)
-        out.append(path)
-    return out
+    Cameras.from_rig(rig, width=width, height=height)  # checks the rig and size before any scene starts
+    jobs = _scene_jobs(root, scenario, split, scenes, seed)
+    settings = {"rig": rig, "width": width, "height": height, "num_frames": num_frames,
+                "gaussians_per_object": gaussians_per_object, "clean": clean, "device": device, "compress": compress}
+    _run_jobs(jobs, settings, workers, progress, f"{scenario}/{split}")
+    return [job[0] for job in jobs]
+
+
+def generate_benchmark(root: Path, benchmark: str, workers: int = 1, device: str = "cpu",
+                       progress: bool = True) -> list[Path]:
+    """Write every scenario and split of ``BENCHMARKS[benchmark]`` under ``root`` (finished scenes are kept).
+
+    ``root/benchmark.json`` records the spec and the device kind; a root that holds another benchmark,
+    version or device kind is refused, since resuming into it would mix two datasets.
+    """
+    if benchmark not in BENCHMARKS:
+        raise ValueError(f"benchmark: expected one of {sorted(BENCHMARKS)}, got {benchmark!r}")
+    _check_device(device)
+    spec = BENCHMARKS[benchmark]
+    manifest = json.loads(json.dumps({**spec, "device": device.split(":")[0]}))
+    root = Path(root)
+    record = root / "benchmark.json"
+    if record.exists():
+        found = json.loads(record.read_text())
+        if found != manifest:
+            raise ValueError(f"{root}: holds {found.get('name')!r} built on {found.get('device')!r}, not "
+                             f"{spec['name']!r} on {manifest['device']!r}; pass another output folder")
+    else:
+        root.mkdir(parents=True, exist_ok=True)
+        record.write_text(json.dumps(manifest, indent=1))
+    jobs = [job for scenario, splits in spec["scenes"].items() for split, count in splits.items()
+            for job in _scene_jobs(root, scenario, split, count, spec["seed"])]
+    settings = {**{key: spec[key] for key in _SCENE_SETTINGS}, "device": device}
+    _run_jobs(jobs, settings, workers, progress, spec["name"])
+    return [job[0] for job in jobs]
 
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--scenario", required=True, choices=["bowling", "cube_stacks"])
-    p.add_argument("--scenes", type=int, required=True)
+    p.add_argument("--benchmark", choices=sorted(BENCHMARKS), help="a named benchmark: every scenario and split")
+    p.add_argument("--scenario", choices=["bowling", "cube_stacks"])
+    p.add_argument("--scenes", type=int)
     p.add_argument("--out", type=Path, required=True)
-    p.add_argument("--split", default="train")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--width", type=int, default=160)
-    p.add_argument("--height", type=int, default=120)
-    p.add_argument("--frames", type=int, default=20, help="gs/ frames per scene (rgb/ has 3 more)")
-    p.add_argument("--gaussians-per-object", type=int, default=400)
-    p.add_argument("--rig", default="table4", help="camera rig in assets/rigs")
-    p.add_argument("--clean", action="store_true", help="no pose-estimate noise (debugging)")
+    p.add_argument("--workers", type=int, default=1, help="processes, one scene at a time each")
+    p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N (newton, its renderer and Gamma)")
+    # Scene settings: a benchmark fixes them; for --scenario, unset means generate_dataset's default.
+    p.add_argument("--split")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--width", type=int, help="default 160")
+    p.add_argument("--height", type=int, help="default 120")
+    p.add_argument("--frames", type=int, dest="num_frames", help="gs/ frames per scene (rgb/ has 3 more), default 20")
+    p.add_argument("--gaussians-per-object", type=int, help="default 400")
+    p.add_argument("--rig", help="camera rig in assets/rigs, default table4")
+    p.add_argument("--clean", action="store_true", default=None, help="no pose-estimate noise (debugging)")
+    p.add_argument("--compress", action="store_true", default=None, help="deflate the .npz files")
     a = p.parse_args(argv)
-    generate_dataset(a.out, a.scenario, a.split, a.scenes, a.seed, a.width, a.height, a.frames,
-                     a.gaussians_per_object, a.clean, a.rig)
+    settings = {key: value for key, value in vars(a).items()
+                if key not in ("benchmark", "scenario", "scenes", "out", "workers", "device") and value is not None}
+    if a.benchmark:
+        if a.scenario or a.scenes is not None or settings:
+            p.error("--benchmark fixes the scenes and their settings: pass only --out, --workers and --device with it")
+        generate_benchmark(a.out, a.benchmark, a.workers, a.device)
+    elif a.scenario and a.scenes is not None:
+        generate_dataset(a.out, a.scenario, scenes=a.scenes, workers=a.workers, device=a.device,
+                         **{"split": "train", **settings})
+    else:
+        p.error("expected --benchmark NAME, or --scenario and --scenes")
 
 
 if __name__ == "__main__":
