@@ -323,3 +323,33 @@ def test_fit_rigid_fallbacks():
 def test_bad_inputs_get_clear_errors(call, err, match):
     with pytest.raises(err, match=match):
         call()
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_knn_far_from_the_origin(device):
+    """Scenes ~3e7 m from the origin (float64) search as they would near it: each is shifted to its
+    own first point before the float32 kernels. Where float32 cannot resolve the radius: ValueError."""
+    gen = torch.Generator().manual_seed(4)
+    near = torch.rand(300, 3, generator=gen, dtype=torch.float64) * 0.1
+    far = near + torch.tensor([3e7, -2e7, 1e7], dtype=torch.float64)
+    for points in (far, torch.cat([near, far])):
+        points = points.to(device)
+        idx, d2 = ops.knn(points, 8, 0.03, offsets=None if len(points) == 300 else
+                          torch.tensor([0, 300, 600], device=device))
+        assert bool((idx[:, 0] == torch.arange(len(points), device=device)).all())  # each point finds itself
+        last = idx[-300:]
+        _assert_same_neighbour_sets(torch.where(last >= 0, last - (len(points) - 300), -1), d2[-300:], near, near, 8,
+                                    0.03)
+    queries = (far[::10] + 0.001).to(device)
+    idx, d2 = ops.knn(far.to(device), 4, 0.03, queries=queries)
+    _assert_same_neighbour_sets(idx, d2, near, near[::10] + 0.001, 4, 0.03)
+    idx, row_splits = ops.radius_neighbors(far.to(device), 0.03)
+    ridx, rsplits = ref.radius_neighbors(near.to(device), 0.03)
+    assert torch.equal(row_splits, rsplits)
+    with pytest.raises(ValueError, match=r"points: torch.float32 coordinates 3(\.\d+)?e\+07 m from the origin are up to "
+                                         r"\d.\d+ m apart, coarser than radius / KNN_RADIUS_RESOLUTION"):
+        ops.knn(far.float().to(device), 8, 0.03)
+    spread = torch.tensor([[0.0, 0, 0], [1e6, 0, 0]], dtype=torch.float64, device=device)
+    with pytest.raises(ValueError, match=r"points: a scene spans 1e\+06 m from its first point"):
+        ops.knn(spread, 2, 0.03)
+    assert ops.knn(spread, 2, 1e3)[0].tolist() == [[0, -1], [1, -1]]

@@ -20,7 +20,7 @@ import torch
 import warp as wp
 
 from .bridge import kernel_arg, torch_stream, typed_kernel
-from .checks import check_offsets, check_tensor, checked_range
+from .checks import check_offsets, check_tensor, checked_range, values_trusted
 from .gaussians import scene_index
 from .kernels import collectives, neighbors, pointconv, umeyama, voxel
 
@@ -91,10 +91,51 @@ def _check_offsets(name: str, offsets, n: int, device) -> torch.Tensor | None:
     return None if offsets is None else check_offsets(name, offsets, n, device)
 
 
-def _with_groups(xyz: torch.Tensor, offsets: torch.Tensor | None) -> torch.Tensor:
-    """(N, 4) float32 x, y, z, scene: how the search kernels take points and queries."""
+KNN_RADIUS_RESOLUTION = 64  # the coordinates' float spacing must be at most radius / this, else ValueError
+
+
+def _scene_origins(points: torch.Tensor, offsets: torch.Tensor | None) -> torch.Tensor:
+    """(B, 3): each scene's first point (an empty scene takes any point: it has nothing to find)."""
+    if offsets is None:
+        return points[:1].detach()
+    return points.detach()[offsets[:-1].clamp(max=len(points) - 1)]
+
+
+def _check_resolution(name: str, xyz: torch.Tensor, local: torch.Tensor, radius: float) -> None:
+    """ValueError where the given coordinates, or float32 ones relative to their scene, are spaced
+    more coarsely than ``radius / KNN_RADIUS_RESOLUTION`` (one host read; skipped when values are trusted)."""
+    if values_trusted() or xyz.numel() == 0:
+        return
+    far, extent = torch.stack([xyz.detach().abs().amax(), local.abs().amax()]).double().tolist()
+    finest = radius / KNN_RADIUS_RESOLUTION
+    spacing = torch.finfo(xyz.dtype).eps * far
+    if spacing > finest:
+        raise ValueError(f"{name}: {xyz.dtype} coordinates {far:.3g} m from the origin are up to {spacing:.2g} m "
+                         f"apart, coarser than radius / KNN_RADIUS_RESOLUTION = {finest:.2g} m; give float64 "
+                         f"coordinates or move the scene near the origin")
+    spacing = torch.finfo(torch.float32).eps * extent
+    if spacing > finest:
+        raise ValueError(f"{name}: a scene spans {extent:.3g} m from its first point, where float32 distances "
+                         f"are up to {spacing:.2g} m apart, coarser than radius / KNN_RADIUS_RESOLUTION = "
+                         f"{finest:.2g} m; split the scene (offsets) or search with a larger radius")
+
+
+def _with_groups(name: str, xyz: torch.Tensor, offsets: torch.Tensor | None, origins: torch.Tensor,
+                 radius: float) -> torch.Tensor:
+    """(N, 4) float32 x, y, z relative to the scene's origin (``origins`` (B, 3)), and the scene:
+    how the search kernels take points and queries.
+
+    The shift is made in the wider of the two dtypes, so float32 keeps the distances within a scene
+    exact enough wherever the scene lies (3e7 m away, float32 coordinates are 2 m apart; relative
+    to the scene, micrometres)."""
+    dtype = torch.promote_types(xyz.dtype, origins.dtype)
     scene = scene_index(offsets, len(xyz), xyz.device, dtype=torch.int32)
-    return torch.cat([xyz.detach().float(), scene[:, None].float()], 1)
+    if offsets is None:
+        local = xyz.detach().to(dtype) - origins.to(dtype)
+    else:  # rows past the last scene (a plan's spare capacity, trusted) take the last origin: they find nothing
+        local = xyz.detach().to(dtype) - origins.to(dtype)[scene.clamp(max=len(origins) - 1)]
+    _check_resolution(name, xyz, local, radius)
+    return torch.cat([local.float(), scene[:, None].float()], 1)
 
 
 def _prepare_search(points, radius, offsets, queries, query_offsets):
@@ -116,8 +157,12 @@ def _prepare_search(points, radius, offsets, queries, query_offsets):
         if (offsets is None) != (query_offsets is None) or (
                 offsets is not None and len(offsets) != len(query_offsets)):
             raise ValueError("query_offsets: must give as many scenes as offsets (both or neither)")
-    pts = _with_groups(points, offsets)
-    qs = pts if queries is points and query_offsets is offsets else _with_groups(queries, query_offsets)
+    # Both searched relative to the points' scene origins: the kernels' float32 resolves the
+    # radius at any distance from the origin (see _with_groups).
+    origins = _scene_origins(points, offsets)
+    pts = _with_groups("points", points, offsets, origins, radius)
+    qs = pts if queries is points and query_offsets is offsets else \
+        _with_groups("queries", queries, query_offsets, origins, radius)
     return pts, qs
 
 
@@ -177,8 +222,12 @@ def knn(points, k: int, radius: float, offsets=None, queries=None, query_offsets
         idx: (Q, k) int64 indices into ``points``, sorted by distance (ties by index), -1 padded.
         d2: (Q, k) float32 squared distances [m^2], inf where padded.
 
-    Distances are computed in float32. With ``stages`` given the search reads nothing back
-    to the host, so it can be captured in a CUDA graph.
+    Distances are computed in float32 relative to each scene's first point (shifted in the
+    input's dtype), so a scene searches alike anywhere: a ValueError says where the coordinates,
+    or float32 ones across a scene, are spaced more coarsely than ``radius /
+    KNN_RADIUS_RESOLUTION`` (float32 input ~3e7 m from the origin with a 3 cm radius: give
+    float64). With ``stages`` given, and inside ``trusted_values()`` (which skips that check),
+    the search reads nothing back to the host, so it can be captured in a CUDA graph.
     """
     _check_k(k)
     if stages is not None and (isinstance(stages, bool) or not isinstance(stages, int)
