@@ -140,3 +140,27 @@ def test_captured_step_reports_its_flags(monkeypatch):
     eager_out = small.zeros_like()
     wg.step(model, small, eager_out)
     assert torch.allclose(wp.to_torch(small_out.positions), wp.to_torch(eager_out.positions), atol=1e-5)
+
+
+def test_zero_quaternions_and_huge_object_ids_are_refused(model):
+    """A zero rotation would normalise to NaN; an id of 1e6 would make an (N, 1e6 + 1) membership
+    (38 GB for 10k Gaussians): both refused with the limit named, in the model and in wg.step."""
+    positions, quats, ids = touching_objects(10)
+    zero = quats.clone()
+    zero[7] = 0.0
+    with pytest.raises(ValueError, match=r"quats: 1 rotation\(s\) of norm < MIN_QUAT_NORM = 1e-12 .* first at row 7"):
+        model(positions, zero, ids)
+    with pytest.raises(ValueError, match=r"quats: 1 rotation\(s\) of norm < MIN_QUAT_NORM"):
+        wg.step(model, wg.State.from_torch(positions, zero, ids), wg.State.from_torch(positions, quats, ids))
+    huge = ids.clone()
+    huge[3] = 10**6
+    message = rf"object_ids: id 1000000 is over the limit of MAX_OBJECTS = {wg.checks.MAX_OBJECTS} objects"
+    with pytest.raises(ValueError, match=message):
+        model(positions, quats, huge)
+    with pytest.raises(ValueError, match=message):
+        wg.step(model, wg.State.from_torch(positions, quats, huge), wg.State.from_torch(positions, quats, ids))
+    with pytest.raises(ValueError, match=message):
+        model.plan(positions, quats, huge)
+    tiny = quats * 1e-6  # unnormalised but a rotation: the model normalises it
+    x, q = model(positions, tiny, ids)
+    assert torch.isfinite(x).all() and torch.allclose(q, model(positions, quats, ids)[1], atol=1e-5)

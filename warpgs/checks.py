@@ -9,8 +9,11 @@ from collections.abc import Iterator
 import numpy as np
 import torch
 
-__all__ = ["as_tensor", "check_tensor", "check_offsets", "trusted_values", "values_trusted", "value_range",
-           "checked_range"]
+__all__ = ["as_tensor", "check_tensor", "check_offsets", "check_quats", "check_object_count", "trusted_values",
+           "values_trusted", "value_range", "checked_range", "MAX_OBJECTS", "MIN_QUAT_NORM"]
+
+MAX_OBJECTS = 4096  # hard object ids per scene (0 .. MAX_OBJECTS-1): each id is a column of an (N, M) membership
+MIN_QUAT_NORM = 1e-12  # a rotation quaternion's smallest norm: below it, normalising gives NaN or noise
 
 _state = threading.local()
 
@@ -87,3 +90,22 @@ def check_offsets(name: str, offsets, n: int, device=None) -> torch.Tensor:
     if int(off_cpu[0]) != 0 or int(off_cpu[-1]) != n or bool((off_cpu[1:] < off_cpu[:-1]).any()):
         raise ValueError(f"{name}: must start at 0, end at N={n} and never decrease, got {off_cpu.tolist()}")
     return off
+
+
+def check_quats(name: str, quats: torch.Tensor) -> None:
+    """Refuse rotation quaternions (N, 4) of norm below ``MIN_QUAT_NORM`` (a zero quaternion is no
+    rotation; normalising it gives NaN). Skipped inside :func:`trusted_values`."""
+    if values_trusted() or quats.numel() == 0:
+        return
+    small = quats.detach().norm(dim=-1) < MIN_QUAT_NORM
+    if bool(small.any()):
+        rows = small.nonzero()[:, 0]
+        raise ValueError(f"{name}: {len(rows)} rotation(s) of norm < MIN_QUAT_NORM = {MIN_QUAT_NORM} (a zero "
+                         f"quaternion is no rotation), first at row {int(rows[0])}")
+
+
+def check_object_count(name: str, largest_id: int) -> None:
+    """Refuse a hard object id that would make the (N, M) membership wider than ``MAX_OBJECTS``."""
+    if largest_id >= MAX_OBJECTS:
+        raise ValueError(f"{name}: id {largest_id} is over the limit of MAX_OBJECTS = {MAX_OBJECTS} objects (ids "
+                         f"0..{MAX_OBJECTS - 1}); hard ids index the objects of a scene, number them from 0")

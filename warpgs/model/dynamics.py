@@ -22,7 +22,8 @@ from torch import nn
 from .. import ops
 from ..atomic import atomic_write
 from ..checkpoint import check_model_checkpoint
-from ..checks import check_offsets, check_tensor, checked_range, trusted_values, value_range
+from ..checks import (check_object_count, check_offsets, check_quats, check_tensor, checked_range,
+                      trusted_values, value_range)
 from ..gaussians import scene_index
 from ..kernels.voxel import CELL_BITS
 from .config import ModelConfig
@@ -47,6 +48,7 @@ def membership(object_ids: torch.Tensor, num_gaussians: int, object_centric: boo
         lo, hi = value_range(object_ids)
         if lo < 0:
             raise ValueError("object_ids: hard ids must be >= 0")
+        check_object_count("object_ids", hi)  # before allocating (N, hi + 1)
         # A scatter, not one_hot, which checks the (just checked) range again with two host reads.
         return torch.zeros(num_gaussians, hi + 1, device=object_ids.device).scatter_(1, object_ids[:, None], 1.0)
     span = checked_range(object_ids) if object_ids.is_floating_point() else None
@@ -318,6 +320,7 @@ def _checked_tensors(positions, quats, offsets):
     if n == 0:
         raise ValueError("positions: the scene is empty (N=0)")
     quats = check_tensor("quats", quats, (n, 4), dtypes=(positions.dtype,), device=positions.device)
+    check_quats("quats", quats)
     offsets = None if offsets is None else check_offsets("offsets", offsets, n, positions.device)
     return positions, quats, offsets
 
