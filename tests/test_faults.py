@@ -83,7 +83,7 @@ def test_damaged_edited_or_foreign_checkpoints_are_refused(tiny_root, tmp_path):
     with pytest.raises(ValueError, match="checksum mismatch"):
         train(cfg, tmp_path / "run", resume=True, progress=False)
     # A checkpoint from another run's configuration, dropped into this run folder.
-    train(tiny_config(tiny_root, epochs=1, lr=5e-3), tmp_path / "other", progress=False)
+    train(tiny_config(tiny_root, epochs=1, optimizer={"lr": 5e-3}), tmp_path / "other", progress=False)
     ckpt.write_bytes((tmp_path / "other" / "checkpoint.pt").read_bytes())
     with pytest.raises(ValueError, match="different configuration"):
         train(cfg, tmp_path / "run", resume=True, progress=False)

@@ -31,10 +31,11 @@ from .data import SceneDataset
 from .distributed import resolve_device
 from .gaussians import Gaussians
 from .metrics import chamfer_cm, delta_avg, delta_counts, psnr, ssim
-from .model import DynamicsModel, rollout
+from .model import DynamicsModel, bundled_checkpoints, resolve_checkpoint, rollout
 from .render import render
 
-__all__ = ["evaluate_predictor", "evaluate_run", "markdown_table", "summarize_runs", "EVAL_MIN_GS_FRAMES"]
+__all__ = ["evaluate_predictor", "evaluate_model", "evaluate_run", "evaluate_checkpoint", "markdown_table",
+           "summarize_runs", "EVAL_MIN_GS_FRAMES"]
 
 EVAL_MIN_GS_FRAMES = 4  # three input frames and at least one predicted frame with gs/ Gaussians
 
@@ -203,18 +204,18 @@ def _model_description(run_dir: Path) -> str:
     return text
 
 
-def evaluate_run(run_dir: Path, data_root: Path | None = None, progress: bool = True,
-                 device: str | torch.device = "cpu", videos: bool = True, references: bool = True) -> str:
-    """Evaluate the run's final model (and, with ``references``, the reference predictors) on every test split;
-    writes eval.md / eval.json (and, with ``videos``, an mp4 per test scene)."""
-    run_dir = Path(run_dir)
-    config = json.loads((run_dir / "config.json").read_text())
-    root = Path(data_root or config["data"])
-    model = DynamicsModel.load(run_dir / "model.pt").eval().to(device)
+def evaluate_model(model: DynamicsModel, description: str, scenarios, id_mode: str, root: Path, out_dir: Path,
+                   progress: bool = True, device: str | torch.device = "cpu", videos: bool = True,
+                   references: bool = True) -> str:
+    """Evaluate ``model`` (and, with ``references``, the reference predictors) on the test split of every
+    scenario under ``root``; writes eval.md / eval.json, plots/ and (with ``videos``) an mp4 per test
+    scene into ``out_dir``. ``description`` says in the report which model "warpgs (trained)" is."""
+    out_dir = Path(out_dir)
+    model = model.eval().to(device)
     results, text = {}, []
-    for scenario in config["scenarios"]:
-        ds = SceneDataset(root, scenario, "test", future=1, id_mode=config["id_mode"], min_gs_frames=EVAL_MIN_GS_FRAMES)
-        video_dir = run_dir / "videos" / scenario if videos else None
+    for scenario in scenarios:
+        ds = SceneDataset(root, scenario, "test", future=1, id_mode=id_mode, min_gs_frames=EVAL_MIN_GS_FRAMES)
+        video_dir = out_dir / "videos" / scenario if videos else None
         rows = {"warpgs (trained)": evaluate_predictor(lambda x, q, i, s: rollout(model, x, q, i, s), ds, progress,
                                                        video_dir=video_dir, device=device)}
         for name, fn in REFERENCE_PREDICTORS.items() if references else ():
@@ -222,20 +223,44 @@ def evaluate_run(run_dir: Path, data_root: Path | None = None, progress: bool = 
         results[scenario] = rows
         for key, label in [("psnr_per_frame", "PSNR [dB]"), ("position_error_cm_per_frame", "object position error [cm]"),
                            ("rotation_error_deg_per_frame", "object rotation error [deg]")]:
-            _plot(run_dir / "plots" / f"{scenario}_{key}.png", rows, key, label)
+            _plot(out_dir / "plots" / f"{scenario}_{key}.png", rows, key, label)
         text += [f"## {scenario} ({len(ds.scenes)} test scenes)", "", markdown_table(rows), ""]
         accuracy = {n: m.get("outcome_accuracy") for n, m in rows.items() if m.get("outcome_accuracy") is not None}
         if accuracy:
             text += ["Fallen-or-standing outcome of pins / cubes predicted right (from gt/): "
                      + ", ".join(f"{n} {100 * a:.0f}%" for n, a in accuracy.items()), ""]
-    text.append(f"warpgs (trained) is {_model_description(run_dir)}. LPIPS: n/a (its backbone weights are not "
-                f"available offline). ± is the std over test scenes.")
+    text.append(f"warpgs (trained) is {description}. LPIPS: n/a (its backbone weights are not available "
+                f"offline). ± is the std over test scenes.")
     report = "\n".join(text)
-    with atomic_write(run_dir / "eval.md") as tmp:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with atomic_write(out_dir / "eval.md") as tmp:
         tmp.write_text(report + "\n")
-    with atomic_write(run_dir / "eval.json") as tmp:
+    with atomic_write(out_dir / "eval.json") as tmp:
         tmp.write_text(json.dumps(results, indent=1))
     return report
+
+
+def evaluate_run(run_dir: Path, data_root: Path | None = None, progress: bool = True,
+                 device: str | torch.device = "cpu", videos: bool = True, references: bool = True) -> str:
+    """Evaluate a run folder's final model on every test split of its scenarios (see :func:`evaluate_model`)."""
+    run_dir = Path(run_dir)
+    config = json.loads((run_dir / "config.json").read_text())
+    root = Path(data_root or config["data"])
+    model = DynamicsModel.load(run_dir / "model.pt")
+    return evaluate_model(model, _model_description(run_dir), config["scenarios"], config["id_mode"], root, run_dir,
+                          progress, device, videos, references)
+
+
+def evaluate_checkpoint(checkpoint: str, data_root: Path, out_dir: Path, scenarios=None, progress: bool = True,
+                        device: str | torch.device = "cpu") -> str:
+    """Evaluate a bundled model (by name: ``bundled_checkpoints()``) or a model file on ``data_root``.
+
+    A bundled model is evaluated on its own scenario unless ``scenarios`` says otherwise."""
+    path, info = resolve_checkpoint(checkpoint)
+    scenarios = list(scenarios or info.get("scenarios") or ["bowling", "cube_stacks"])
+    description = f"{path}" + (f" ({info['description']})" if info.get("description") else "")
+    return evaluate_model(DynamicsModel.load(path), description, scenarios, info.get("id_mode", "vote"),
+                          Path(data_root), out_dir, progress, device)
 
 
 SUMMARY_KEYS = ("PSNR", "SSIM", "LPIPS", "CD", "delta_avg", "outcome_accuracy")
@@ -268,14 +293,30 @@ def summarize_runs(run_dirs: list[Path]) -> str:
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--run", type=Path, action="append", required=True,
-                   help="a run folder written by python -m warpgs.train; repeat for mean +- std over runs (seeds)")
+    which = p.add_mutually_exclusive_group(required=True)
+    which.add_argument("--run", type=Path, action="append",
+                       help="a run folder written by python -m warpgs.train; repeat for mean +- std over runs (seeds)")
+    which.add_argument("--checkpoint", help=f"a bundled model ({', '.join(bundled_checkpoints())}) or a model.pt file; "
+                                            f"needs --data; writes into --out-dir")
     p.add_argument("--data", type=Path, default=None, help="dataset root (default: the run's)")
+    p.add_argument("--scenario", action="append", default=None,
+                   help="with --checkpoint: the scenarios to evaluate on (default: the model's own)")
+    p.add_argument("--out-dir", type=Path, default=Path("runs") / "eval",
+                   help="with --checkpoint: where eval.md, eval.json, plots/ and videos/ go")
     p.add_argument("--device", default="auto", help="auto (CUDA if available), cpu or cuda[:N]")
     p.add_argument("--out", type=Path, default=None, help="also write the (summary) report to this markdown file")
     p.add_argument("--reuse", action="store_true", help="use a run's existing eval.json instead of evaluating again")
     a = p.parse_args(argv)
     device = resolve_device(a.device)
+    if a.checkpoint is not None:
+        if a.data is None:
+            p.error("--checkpoint needs --data (a dataset root in the scene layout)")
+        try:
+            report = evaluate_checkpoint(a.checkpoint, a.data, a.out_dir, a.scenario, device=device)
+        except ValueError as e:
+            p.exit(2, f"{p.prog}: error: {e}\n")
+        print(report)
+        return
     reports = []
     for run in a.run:
         if not (a.reuse and (run / "eval.json").is_file()):

@@ -33,7 +33,8 @@ from ..atomic import atomic_write
 from ..cameras import Cameras
 from ..npzfile import load_npz
 from .generate import _write_png
-from .scene import Scene, _read_png
+from ..imagefile import read_png
+from .scene import Scene
 
 __all__ = ["RawScene", "simulate_raw_scene"]
 
@@ -87,7 +88,7 @@ class RawScene:
     def rgb(self, view: int, frame: int) -> np.ndarray | None:
         """(H, W, 3) uint8 RGB, or None where the frame is missing."""
         path = self._file("rgb", self.cameras.names[view], frame)
-        return None if path is None else cv2.cvtColor(_read_png(path, self._size, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+        return None if path is None else cv2.cvtColor(read_png(path, self._size, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
 
     def depth(self, view: int, frame: int) -> np.ndarray | None:
         """(H, W) float32 depth [m] (0 = unknown), or None where missing."""
@@ -102,7 +103,7 @@ class RawScene:
         path = self._file("depth", cam, frame)
         if path is None:
             return None
-        im = _read_png(path, self._size, dtype=np.uint16)
+        im = read_png(path, self._size, dtype=np.uint16)
         if im.ndim != 2:
             raise ValueError(f"{path}: depth PNGs must be single-channel uint16 [mm]")
         return im.astype(np.float32) / 1000.0
@@ -116,7 +117,7 @@ class RawScene:
         path = self._file("masks", self.cameras.names[view], frame)
         if path is None:
             return None
-        im = _read_png(path, self._size)
+        im = read_png(path, self._size)
         if im.ndim == 2:
             return im.astype(np.int64)
         rgb = cv2.cvtColor(im[..., :3], cv2.COLOR_BGR2RGB).astype(np.int64)

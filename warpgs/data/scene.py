@@ -41,6 +41,7 @@ import torch
 
 from ..cameras import Cameras
 from ..gaussians import Gaussians
+from ..imagefile import read_png
 from ..model.rotations import matrix_to_quat, quat_multiply
 from ..render import assign_object_ids
 from ..npzfile import load_npz
@@ -57,18 +58,6 @@ def _is_rigid(pose: np.ndarray, tol: float = 1e-3) -> bool:
     R = pose[:3, :3]
     return (np.abs(R @ R.T - np.eye(3)).max() < tol and abs(np.linalg.det(R) - 1) < tol
             and np.allclose(pose[3], [0, 0, 0, 1], atol=tol))
-
-
-def _read_png(path: Path, size: tuple[int, int], flags=cv2.IMREAD_UNCHANGED, dtype=None) -> np.ndarray:
-    """An image of ``size`` (width, height), optionally of one ``dtype``; ValueError naming the file otherwise."""
-    image = cv2.imread(str(path), flags)
-    if image is None:
-        raise ValueError(f"{path}: not a readable image")
-    if (image.shape[1], image.shape[0]) != size:
-        raise ValueError(f"{path}: image is {image.shape[1]}x{image.shape[0]}, the cameras are {size[0]}x{size[1]}")
-    if dtype is not None and image.dtype != dtype:
-        raise ValueError(f"{path}: image has dtype {image.dtype}, expected {np.dtype(dtype)}")
-    return image
 
 
 @dataclass
@@ -272,14 +261,14 @@ class Scene:
 
     def images(self, t: int) -> torch.Tensor:
         """(C, H, W, 3) float RGB in [0, 1] of frame ``t``."""
-        ims = [cv2.cvtColor(_read_png(f[t], self._size, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB) for f in self.rgb_files]
+        ims = [cv2.cvtColor(read_png(f[t], self._size, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB) for f in self.rgb_files]
         return torch.from_numpy(np.stack(ims)).float() / 255.0
 
     def labels(self, t: int) -> torch.Tensor:
         """(C, H, W) int64 labels 0..M of frame ``t`` from colour-coded (or single-channel label) seg PNGs."""
         out = []
         for files in self.seg_files:
-            seg = _read_png(files[t], self._size)
+            seg = read_png(files[t], self._size)
             if seg.dtype != np.uint8 and seg.ndim == 3:
                 raise ValueError(f"{files[t]}: colour seg image has dtype {seg.dtype}, expected uint8")
             if seg.ndim == 2:
@@ -301,7 +290,7 @@ class Scene:
         ims = []
         for cam in self.cameras.names:
             path = self.path / "depth" / cam / self.rgb_files[0][t].name
-            im = _read_png(path, self._size, dtype=np.uint16)
+            im = read_png(path, self._size, dtype=np.uint16)
             if im.ndim != 2:
                 raise ValueError(f"{path}: depth PNGs must be single-channel uint16 [mm], got {im.shape[2]} channels")
             ims.append(im)

@@ -10,6 +10,7 @@ Gaussians. Training, ``rollout`` and ``warpgs.step`` all go through
 
 from __future__ import annotations
 
+import json
 import math
 import os
 from dataclasses import dataclass
@@ -31,9 +32,9 @@ from .hierarchy import PAIRS, build_hierarchy
 from .rotations import matrix_to_quat, quat_multiply, rotation_6d_to_matrix
 from .unet import UNet
 
-__all__ = ["DynamicsModel", "StepPlan", "rollout", "membership", "PRETRAINED"]
+__all__ = ["DynamicsModel", "StepPlan", "rollout", "membership", "PRETRAINED", "bundled_checkpoints", "resolve_checkpoint"]
 
-PRETRAINED = "default_quick.pt"  # assets/checkpoints: trained by `python -m warpgs.train` (quick preset)
+PRETRAINED = "default_quick"  # assets/checkpoints: trained by `python -m warpgs.train` (quick preset)
 
 
 def membership(object_ids: torch.Tensor, num_gaussians: int, object_centric: bool) -> torch.Tensor:
@@ -304,12 +305,32 @@ class DynamicsModel(nn.Module):
         return model
 
     @classmethod
-    def from_pretrained(cls, path: str | os.PathLike | None = None) -> "DynamicsModel":
-        """The bundled checkpoint (no argument), or any file written by :meth:`save`."""
-        if path is not None:
-            return cls.load(path)
-        with resources.as_file(resources.files("warpgs.assets") / "checkpoints" / PRETRAINED) as bundled:
-            return cls.load(bundled)
+    def from_pretrained(cls, name_or_path: str | os.PathLike | None = None) -> "DynamicsModel":
+        """A bundled model by name (``bundled_checkpoints()``; no argument: the default run's), or any
+        file written by :meth:`save`."""
+        path, _ = resolve_checkpoint(PRETRAINED if name_or_path is None else name_or_path)
+        return cls.load(path)
+
+
+def bundled_checkpoints() -> list[str]:
+    """Names of the models in assets/checkpoints (each a ``NAME.pt`` beside a ``NAME.json`` that says
+    what produced it: scenarios, config, commit, data)."""
+    folder = resources.files("warpgs.assets") / "checkpoints"
+    return sorted(p.name[:-3] for p in folder.iterdir() if p.name.endswith(".pt"))
+
+
+def resolve_checkpoint(name_or_path: str | os.PathLike) -> tuple[Path, dict]:
+    """(model file, its description from NAME.json or {}) of a bundled name or a path."""
+    text = str(name_or_path)
+    if text in bundled_checkpoints():
+        folder = Path(str(resources.files("warpgs.assets") / "checkpoints"))
+        info = folder / f"{text}.json"
+        return folder / f"{text}.pt", json.loads(info.read_text()) if info.is_file() else {}
+    path = Path(name_or_path)
+    if not path.is_file():
+        raise ValueError(f"checkpoint: {text!r} is neither a bundled model ({', '.join(bundled_checkpoints())}) "
+                         f"nor a file")
+    return path, {}
 
 
 def _checked_tensors(positions, quats, offsets):
