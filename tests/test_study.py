@@ -3,8 +3,10 @@
 import json
 
 import numpy as np
+import pytest
 
 from warpgs.study import _welch_worse, run_study, study_report
+from warpgs.train import TrainConfig
 from test_train import tiny_root  # noqa: F401  (the module-scoped dataset fixture)
 
 
@@ -39,3 +41,22 @@ def test_study_trains_each_row_and_seed_once_and_reports(tiny_root, tmp_path):  
     report = study_report(results, tmp_path / "out", "tiny study")
     assert "| both losses |" in report and "| GS-Dynamics* |" in report and "| constant velocity |" in report
     assert "**" in report and (tmp_path / "out" / "bowling_cd_delta.png").stat().st_size > 0
+
+
+def test_scaling_rows_train_on_the_first_n_scenes(tmp_path, tiny_root):  # noqa: F811
+    import shutil
+
+    from warpgs.study import scaling_rows
+    from warpgs.train import _datasets
+    from warpgs.typed_config import build, merge
+
+    root = tmp_path / "data"
+    for number in ("00000", "00001", "00002"):
+        shutil.copytree(tiny_root / "bowling" / "train" / "scene_00000", root / "bowling" / "train" / f"scene_{number}")
+    rows = scaling_rows([1, 2])
+    assert list(rows) == ["warpgs, 1 train scenes", "warpgs, 2 train scenes"]
+    cfg = build(TrainConfig, merge({"scenarios": ["bowling"], "validation_scenes": 1}, rows["warpgs, 1 train scenes"]))
+    (train_set,), (val_set,) = _datasets(root, cfg, verbose=False)
+    assert [s.name for s in train_set.scenes] == ["scene_00000"] and [s.name for s in val_set.scenes] == ["scene_00002"]
+    with pytest.raises(ValueError, match="train_scenes: .* has 2 training scenes after holding back 1, fewer than 3"):
+        _datasets(root, build(TrainConfig, {"scenarios": ["bowling"], "validation_scenes": 1, "train_scenes": 3}), False)

@@ -17,7 +17,6 @@ table.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import warnings
 from pathlib import Path
@@ -28,9 +27,9 @@ from .atomic import atomic_write
 from .distributed import resolve_device
 from .evaluate import evaluate_run
 from .train import PRESETS, TrainConfig, train
-from .typed_config import build, merge
+from .typed_config import build, merge, parse_override
 
-__all__ = ["ABLATION_ROWS", "SCALES", "run_study", "study_report"]
+__all__ = ["ABLATION_ROWS", "RESULT_ROWS", "ROW_SETS", "SCALES", "run_study", "scaling_rows", "study_report"]
 
 # The paper's ablation table, top to bottom (Pos. loss, Rend. loss, O-centric, Disc. ID, P. fit, HEM),
 # then GS-Dynamics*. Per-scenario overrides: {"scenario": {...}}.
@@ -46,6 +45,17 @@ ABLATION_ROWS: dict[str, dict] = {
                      "bowling": {"model": {"gs_dynamics": {"grid_size": 0.04, "radius": 0.08}}},
                      "cube_stacks": {"model": {"gs_dynamics": {"grid_size": 0.02, "radius": 0.05}}}},
 }
+
+# docs/results.md: the trained model beside GS-Dynamics* trained the same way (HEM on in both).
+RESULT_ROWS: dict[str, dict] = {"warpgs": {"hard_example_mining": True},
+                                "GS-Dynamics*": {**ABLATION_ROWS["GS-Dynamics*"], "hard_example_mining": True}}
+ROW_SETS = {"ablation": ABLATION_ROWS, "results": RESULT_ROWS}
+
+
+def scaling_rows(counts: list[int]) -> dict[str, dict]:
+    """Rows of the scaling curve: the model trained on the first N training scenes, for each N."""
+    return {f"warpgs, {n} train scenes": {"train_scenes": n, "hard_example_mining": True} for n in counts}
+
 
 # Common bases: every row starts from one of these (uniform sampling; rows switch HEM on).
 SCALES = {
@@ -179,11 +189,36 @@ def _bar_plot(path: Path, table: dict, scenario: str) -> None:
     plt.close(fig)
 
 
+def _scaling_plot(path: Path, results: dict, counts: list[int]) -> None:
+    """Test CD and delta_avg (mean +- std over seeds) against the number of training scenes, per scenario."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+    for ax, (key, label) in zip(axes, [("CD", "test CD [cm] ↓"), ("delta_avg", "test δ_avg [%] ↑")]):
+        for scenario, rows in results.items():
+            values = [np.array([e["warpgs (trained)"][key] for e in rows[name]]) for name in scaling_rows(counts)]
+            ax.errorbar(counts, [v.mean() for v in values], yerr=[v.std(ddof=1) if len(v) > 1 else 0 for v in values],
+                        marker="o", capsize=3, label=scenario)
+        ax.set(xscale="log", xlabel="training scenes", ylabel=label)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_write(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=110)
+    plt.close(fig)
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(prog="python -m warpgs.study", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--scale", choices=sorted(SCALES), default="cpu", help="training base of every row")
-    p.add_argument("--rows", type=Path, default=None, help="JSON {name: TrainConfig overrides}; default: the paper's")
+    p.add_argument("--rows", default="ablation",
+                   help=f"a row set ({', '.join(ROW_SETS)}) or a JSON file {{name: TrainConfig overrides}}")
+    p.add_argument("--scaling", type=int, nargs="+", default=None, metavar="N",
+                   help="instead of --rows: the scaling curve, one row per number of training scenes")
     p.add_argument("--data", default=None, help="dataset root (default: the embedded default dataset)")
     p.add_argument("--scenarios", nargs="+", default=["bowling", "cube_stacks"])
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
@@ -191,17 +226,24 @@ def main(argv=None) -> None:
     p.add_argument("--runs", type=Path, default=Path("runs") / "study", help="one run folder per (scenario, row, seed)")
     p.add_argument("--out", type=Path, default=Path("docs") / "study", help="report folder (README.md + plots)")
     a = p.parse_args(argv)
-    rows = ABLATION_ROWS if a.rows is None else json.loads(a.rows.read_text())
-    base = dict(SCALES[a.scale])
-    for pair in a.set:
-        key, _, value = pair.partition("=")
-        if key not in {f.name for f in dataclasses.fields(TrainConfig)}:
-            p.error(f"--set: unknown TrainConfig field {key!r}")
+    if a.scaling:
+        rows = scaling_rows(a.scaling)
+    elif a.rows in ROW_SETS:
+        rows = ROW_SETS[a.rows]
+    else:
         try:
-            base[key] = json.loads(value)
-        except json.JSONDecodeError:
-            base[key] = value
+            rows = json.loads(Path(a.rows).read_text())
+        except (OSError, json.JSONDecodeError) as e:
+            p.error(f"--rows: {a.rows!r} is neither a row set ({', '.join(ROW_SETS)}) nor a readable JSON file ({e})")
+    base = dict(SCALES[a.scale])
+    try:
+        for pair in a.set:
+            base = merge(base, parse_override(TrainConfig, pair))
+    except ValueError as e:
+        p.error(str(e))
     results = run_study(rows, base, a.scenarios, a.seeds, a.runs, a.data)
+    if a.scaling:
+        _scaling_plot(a.out / "scaling.png", results, a.scaling)
     report = study_report(results, a.out, f"warpgs study ({a.scale} scale, seeds {a.seeds})")
     report += "\n\nBase configuration of every row:\n\n```json\n" + json.dumps(base, indent=1) + "\n```\n"
     a.out.mkdir(parents=True, exist_ok=True)

@@ -115,6 +115,7 @@ class TrainConfig:
     rotation_augmentation: bool = True
     id_mode: str = "vote"
     validation_scenes: int = 0
+    train_scenes: int | None = None  # train on the first N usable scenes per scenario (None: all; the scaling curve)
     views_per_step: int | None = None  # cameras rendered per training window, drawn at random (None: all)
     include_excluded: bool = False  # also train on the scene numbers the paper excluded from the release
     seed: int = 0
@@ -129,6 +130,8 @@ class TrainConfig:
                 raise ValueError(f"{name}: expected an int >= 1, got {getattr(self, name)}")
         if self.views_per_step is not None and self.views_per_step < 1:
             raise ValueError(f"views_per_step: expected None (all cameras) or an int >= 1, got {self.views_per_step}")
+        if self.train_scenes is not None and self.train_scenes < 1:
+            raise ValueError(f"train_scenes: expected None (all) or an int >= 1, got {self.train_scenes}")
         if self.validation_scenes < 0:
             raise ValueError(f"validation_scenes: expected >= 0, got {self.validation_scenes}")
         if not self.scenarios:
@@ -294,10 +297,17 @@ def _datasets(root: Path, cfg: TrainConfig, verbose: bool) -> tuple[list[SceneDa
         if v and len(ds.scenes) <= v:
             raise ValueError(f"validation_scenes: {root / scenario / 'train'} has {len(ds.scenes)} usable scenes; "
                              f"holding back {v} would leave none to train on")
+        n = len(ds.scenes)
         if v:
-            n = len(ds.scenes)
             val = ds.subset(range(n - v, n), min_gs_frames=EVAL_MIN_GS_FRAMES)
-            ds = ds.subset(range(n - v))
+            n -= v
+        if cfg.train_scenes is not None:
+            if cfg.train_scenes > n:
+                raise ValueError(f"train_scenes: {root / scenario / 'train'} has {n} training scenes"
+                                 f"{f' after holding back {v}' if v else ''}, fewer than {cfg.train_scenes}")
+            n = cfg.train_scenes
+        if n < len(ds.scenes):
+            ds = ds.subset(range(n))
         train_sets.append(ds)
         val_sets.append(val if v else None)
     return train_sets, val_sets
