@@ -262,7 +262,7 @@ def _files(root):
     return {p.relative_to(root): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
 
 
-def test_benchmark_workers_resume_and_spec_check(tmp_path, monkeypatch):
+def test_benchmark_workers_resume_and_spec_check(tmp_path):
     """Two worker processes write the same bytes as one; a rerun skips finished scenes; a folder of
     another spec is refused."""
     from warpgs.data import generate
@@ -270,11 +270,10 @@ def test_benchmark_workers_resume_and_spec_check(tmp_path, monkeypatch):
     tiny = {"name": "tiny-v1", "seed": 7, "rig": "table4", "width": 32, "height": 24, "num_frames": 2,
             "gaussians_per_object": 20, "clean": False, "compress": True,
             "scenes": {"bowling": {"train": 1}, "cube_stacks": {"test": 1}}}
-    monkeypatch.setitem(generate.BENCHMARKS, "tiny", tiny)
     settings = {key: tiny[key] for key in ("seed", "width", "height", "num_frames", "gaussians_per_object", "compress")}
     generate_dataset(tmp_path / "one", "bowling", "train", scenes=1, progress=False, **settings)
     generate_dataset(tmp_path / "one", "cube_stacks", "test", scenes=1, progress=False, **settings)
-    scenes = generate.generate_benchmark(tmp_path / "two", "tiny", workers=2, progress=False)
+    scenes = generate.generate_benchmark(tmp_path / "two", tiny, workers=2, progress=False)
     one, two = _files(tmp_path / "one"), _files(tmp_path / "two")
     assert two.pop(Path("benchmark.json")) and len(one) > 50 and one == two
     # The deflated files load (Gaussians and the pickled Gamma / colour table).
@@ -285,12 +284,11 @@ def test_benchmark_workers_resume_and_spec_check(tmp_path, monkeypatch):
     # Resume: finished scenes are kept as they are, a missing one is rebuilt the same.
     stamps = {p: p.stat().st_mtime_ns for p in scenes}
     shutil.rmtree(scenes[1])
-    generate.generate_benchmark(tmp_path / "two", "tiny", workers=2, progress=False)
+    generate.generate_benchmark(tmp_path / "two", tiny, workers=2, progress=False)
     assert scenes[0].stat().st_mtime_ns == stamps[scenes[0]] and _files(tmp_path / "two") == {
         **two, Path("benchmark.json"): (tmp_path / "two" / "benchmark.json").read_bytes()}
-    monkeypatch.setitem(generate.BENCHMARKS, "tiny", {**tiny, "name": "tiny-v2"})
     with pytest.raises(ValueError, match="tiny-v1"):
-        generate.generate_benchmark(tmp_path / "two", "tiny", progress=False)
+        generate.generate_benchmark(tmp_path / "two", {**tiny, "name": "tiny-v2"}, progress=False)
 
 
 def test_generator_arguments_are_checked(tmp_path):

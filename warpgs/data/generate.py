@@ -271,8 +271,9 @@ def generate_scene(out_dir: Path, scenario: str, seed: int, cams: Cameras, num_f
 
 # The named benchmarks, each a version: bump it whenever its spec or the generator's output changes (an
 # output folder holds one version, see generate_benchmark). Scene counts are the paper's splits.
-# 2000 Gaussians an object: a 640x480 pixel covers ~2.5 mm of the table, and 2000 samples space ~1.9 mm
-# on a pin and ~4.6 mm on the largest cube, so 12k-16k a scene (the paper's fits: tens of thousands).
+# 2000 Gaussians an object: a 640x480 pixel covers ~2.5 mm of the table, and 2000 samples space ~2 mm
+# on a pin and ~4.6 mm on a mean cube (about one a pixel), 12k-16k a scene (the paper's fits: tens of
+# thousands); on CPU, Gamma's time grows with them (README, "Simulated benchmark").
 _PAPER_SCENES = {"bowling": {"train": 262, "test": 30}, "cube_stacks": {"train": 190, "test": 20}}
 _PAPER_SETTINGS = {"seed": 0, "rig": "table4", "num_frames": 20, "gaussians_per_object": 2000, "clean": False,
                    "compress": True, "scenes": _PAPER_SCENES}
@@ -302,11 +303,16 @@ def _generate_job(job: tuple[Path, str, int], settings: dict) -> Path:
     return path
 
 
-def _init_worker() -> None:
-    # One scene at a time per process, one thread each: the workers share the cores (Warp's CPU kernels
-    # run on one thread anyway).
+def _one_thread() -> tuple[int, int]:
+    """Let torch and OpenCV use one thread; returns their previous thread counts.
+
+    A scene's torch work is many small ops (validation, copies), which threads only slow down, twice
+    over on busy cores (2.2x a scene on 2 shared cores); Warp's CPU kernels run on one thread anyway.
+    """
+    previous = torch.get_num_threads(), cv2.getNumThreads()
     torch.set_num_threads(1)
     cv2.setNumThreads(1)
+    return previous
 
 
 def _run_jobs(jobs: list, settings: dict, workers: int, progress: bool, desc: str) -> None:
@@ -319,13 +325,18 @@ def _run_jobs(jobs: list, settings: dict, workers: int, progress: bool, desc: st
     with tqdm(total=len(jobs), initial=len(jobs) - len(pending), desc=desc, unit="scene",
               disable=not progress) as bar:
         if processes <= 1:
-            for job in pending:
-                _generate_job(job, settings)
-                bar.update()
+            torch_threads, cv2_threads = _one_thread()
+            try:
+                for job in pending:
+                    _generate_job(job, settings)
+                    bar.update()
+            finally:
+                torch.set_num_threads(torch_threads)
+                cv2.setNumThreads(cv2_threads)
             return
         # spawn, not fork: a forked child would share the parent's Warp / CUDA state. On CUDA the
         # processes share the GPU, each with its own context.
-        with mp.get_context("spawn").Pool(processes, initializer=_init_worker) as pool:
+        with mp.get_context("spawn").Pool(processes, initializer=_one_thread) as pool:
             for _ in pool.imap_unordered(functools.partial(_generate_job, settings=settings), pending):
                 bar.update()
 
@@ -350,17 +361,24 @@ def generate_dataset(root: Path, scenario: str, split: str, scenes: int, seed: i
     return [job[0] for job in jobs]
 
 
-def generate_benchmark(root: Path, benchmark: str, workers: int = 1, device: str = "cpu",
+def generate_benchmark(root: Path, benchmark: str | dict, workers: int = 1, device: str = "cpu",
                        progress: bool = True) -> list[Path]:
-    """Write every scenario and split of ``BENCHMARKS[benchmark]`` under ``root`` (finished scenes are kept).
+    """Write every scenario and split of a benchmark under ``root`` (finished scenes are kept).
 
+    ``benchmark``: a name of ``BENCHMARKS``, or a spec with the same keys (timings, tests).
     ``root/benchmark.json`` records the spec and the device kind; a root that holds another benchmark,
     version or device kind is refused, since resuming into it would mix two datasets.
     """
-    if benchmark not in BENCHMARKS:
-        raise ValueError(f"benchmark: expected one of {sorted(BENCHMARKS)}, got {benchmark!r}")
+    if isinstance(benchmark, dict):
+        missing = sorted({"name", "seed", "scenes", *_SCENE_SETTINGS} - set(benchmark))
+        if missing:
+            raise ValueError(f"benchmark: the spec lacks keys {missing}")
+        spec = benchmark
+    elif benchmark in BENCHMARKS:
+        spec = BENCHMARKS[benchmark]
+    else:
+        raise ValueError(f"benchmark: expected one of {sorted(BENCHMARKS)} or a spec dict, got {benchmark!r}")
     _check_device(device)
-    spec = BENCHMARKS[benchmark]
     manifest = json.loads(json.dumps({**spec, "device": device.split(":")[0]}))
     root = Path(root)
     record = root / "benchmark.json"
