@@ -42,7 +42,8 @@ from ..render import rendering_contributions
 from .scene import RELEASE_EXCLUDED_SCENES, colour_key
 from .simulate import FPS, SUBSTEPS, SimScene, body_poses, sample_scene, simulate
 
-__all__ = ["generate_scene", "generate_dataset", "generate_benchmark", "BENCHMARKS", "object_mesh", "surface_gaussians", "first_video_frame",
+__all__ = ["generate_scene", "generate_dataset", "generate_benchmark", "BENCHMARKS", "object_mesh", "surface_gaussians",
+           "first_video_frame",
            "scene_numbers", "SEG_PALETTE"]
 
 # Seg colours of objects 1..M (distinct, as the paper's colour-coded masks).
@@ -160,8 +161,8 @@ def generate_scene(out_dir: Path, scenario: str, seed: int, cams: Cameras, num_f
     its files numbered by video frame from ``first_video_frame(seed)``.
 
     ``device``: where newton simulates and renders and Gamma is computed ("cpu", "cuda", "cuda:N").
-    CPU scenes are the same on every machine, CUDA scenes on every GPU; the two differ in rounding,
-    which the collisions amplify. ``compress``: deflate the .npz files (about 14x smaller: the
+    CPU scenes repeat byte for byte, CUDA scenes are meant to match on every GPU; the two differ in
+    rounding, which the collisions amplify. ``compress``: deflate the .npz files (about 14x smaller: the
     unused SH bands and most of Gamma are zeros).
     """
     from newton.sensors import SensorCamera

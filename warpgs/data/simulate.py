@@ -137,7 +137,7 @@ def simulate(scene: SimScene, num_frames: int, device: str = "cpu"):
     Body i of ``state.body_q`` is ``scene.objects[i]``; read it before the next iteration. A frame's
     substeps are captured once as a Warp graph and replayed (on CPU as on CUDA): the same kernels with
     the same arguments, without the per-launch Python cost. On CUDA the contacts are sorted and the
-    solver's atomics ordered (``GPU_TO_GPU``), so a scene is the same on every GPU; CPU is deterministic
+    solver's atomics ordered (``GPU_TO_GPU``: Warp's mode meant to match across GPUs); CPU is deterministic
     as it is (one thread) and keeps its default kernels, so CPU results stay as they were.
     """
     import newton
