@@ -289,6 +289,8 @@ def test_benchmark_workers_resume_and_spec_check(tmp_path):
         **two, Path("benchmark.json"): (tmp_path / "two" / "benchmark.json").read_bytes()}
     with pytest.raises(ValueError, match="tiny-v1"):
         generate.generate_benchmark(tmp_path / "two", {**tiny, "name": "tiny-v2"}, progress=False)
+    with pytest.raises(ValueError, match="without benchmark.json"):
+        generate.generate_benchmark(tmp_path / "one", tiny, progress=False)  # generate_dataset's scenes
 
 
 def test_generator_arguments_are_checked(tmp_path):

@@ -368,7 +368,7 @@ def generate_benchmark(root: Path, benchmark: str | dict, workers: int = 1, devi
 
     ``benchmark``: a name of ``BENCHMARKS``, or a spec with the same keys (timings, tests).
     ``root/benchmark.json`` records the spec and the device kind; a root that holds another benchmark,
-    version or device kind is refused, since resuming into it would mix two datasets.
+    version or device kind, or files but no record, is refused, since resuming into it would mix two datasets.
     """
     if isinstance(benchmark, dict):
         missing = sorted({"name", "seed", "scenes", *_SCENE_SETTINGS} - set(benchmark))
@@ -388,6 +388,9 @@ def generate_benchmark(root: Path, benchmark: str | dict, workers: int = 1, devi
         if found != manifest:
             raise ValueError(f"{root}: holds {found.get('name')!r} built on {found.get('device')!r}, not "
                              f"{spec['name']!r} on {manifest['device']!r}; pass another output folder")
+    elif root.is_dir() and any(root.iterdir()):  # scenes of an unknown spec: resuming would keep them
+        raise ValueError(f"{root}: not empty and without benchmark.json (not written by generate_benchmark); "
+                         f"pass an empty or new output folder")
     else:
         root.mkdir(parents=True, exist_ok=True)
         record.write_text(json.dumps(manifest, indent=1))
