@@ -44,7 +44,7 @@ def _object_outcomes(scene, gt: dict, g, pred_x, x0) -> dict:
     """Object-level physical metrics from gt/: per-object position / rotation error over time and
     whether each pin or cube's fallen-or-standing outcome is predicted right."""
     ids = g.object_ids if g.object_ids.ndim == 1 else g.object_ids.argmax(1)
-    true_poses = torch.from_numpy(gt["poses"][:3 + len(pred_x)])  # (3 + steps, M, 4, 4): inputs and predicted frames
+    true_poses = torch.from_numpy(gt["poses"][:3 + len(pred_x)]).to(x0.device)  # (3 + steps, M, 4, 4): inputs and predicted frames
     rel = true_poses[3:] @ torch.linalg.inv(true_poses[0])[None]  # true motion from frame 0
     true_x = torch.einsum("fnij,nj->fni", rel[:, ids, :3, :3].float(), x0) + rel[:, ids, :3, 3].float()
     pos_err, rot_err, correct, judged = [], [], 0, 0
@@ -53,7 +53,7 @@ def _object_outcomes(scene, gt: dict, g, pred_x, x0) -> dict:
         if int(sel.sum()) < 3:
             continue
         pos_err.append(100 * (pred_x[:, sel] - true_x[:, sel]).norm(dim=-1).mean(1))  # (steps,) cm
-        R_pred = torch.stack([ops.fit_rigid(x0[sel], p[sel], torch.zeros(int(sel.sum()), dtype=torch.int64), 1)[0][0]
+        R_pred = torch.stack([ops.fit_rigid(x0[sel], p[sel], torch.zeros(int(sel.sum()), dtype=torch.int64, device=x0.device), 1)[0][0]
                               for p in pred_x])
         R_true = rel[:, m, :3, :3].float()
         cos = ((R_pred.transpose(1, 2) @ R_true).diagonal(dim1=1, dim2=2).sum(-1) - 1) / 2
@@ -123,14 +123,14 @@ def evaluate_predictor(predict, dataset: SceneDataset, progress: bool = False, v
             _video(Path(video_dir) / f"{scene.name}.mp4", video)
         last = Gaussians.load(scene.gs_folder(last_gs) / "params_coarse.npz").means.float()
         chamfers.append(chamfer_cm(pred_x[-1], last.to(pred_x.device)))
-        pred_x = pred_x.cpu()
+        pred_dev, pred_x = pred_x, pred_x.cpu()
         scene_counts = delta_counts(pred_x[-1], x[-1])
         scene_deltas.append(delta_avg(scene_counts, len(g)))
         counts += scene_counts
         total += len(g)
         gt = scene.ground_truth()
         if gt is not None:
-            objects.append(_object_outcomes(scene, gt, g, pred_x, x[0]))
+            objects.append(_object_outcomes(scene, gt, g_dev, pred_dev, x[0].to(device)))  # fit_rigid on device
     result = {"PSNR": float(torch.cat(psnrs).mean()) if images else None,
               "SSIM": float(torch.cat(ssims).mean()) if images else None, "LPIPS": None,
               "CD": float(torch.tensor(chamfers).mean()), "delta_avg": delta_avg(counts, total),

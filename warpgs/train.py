@@ -142,9 +142,11 @@ class TrainConfig:
 
 # Presets are TrainConfig overrides (nested mappings); TrainConfig's own defaults are the released code's.
 PRESETS = {
-    # quick: CPU-sized, both scenarios in one run (reported per scenario).
-    "quick": dict(batch_size=4, epochs=5, samples_per_scene=4, hard_example_mining=False, validation_scenes=1,
-                  optimizer=dict(warmup_epochs=0.5, milestones=(0.6, 0.85))),
+    # quick: CPU-sized (README's first command), both scenarios in one run (reported per scenario), on the
+    # position loss alone: on 2 cores the rendering term costs a quarter more per step and, measured over the
+    # same 192 steps, gave a weaker model on cube stacks (docs/architecture.md, "The default CPU run").
+    "quick": dict(batch_size=4, epochs=8, samples_per_scene=8, hard_example_mining=False, validation_scenes=1,
+                  loss=dict(lambda_rend=0.0), optimizer=dict(warmup_epochs=0.5, milestones=(0.6, 0.85))),
     # paper: one scenario per run (--scenario), the released objective, schedule and augmentation.
     "paper": dict(batch_size=12, epochs=50, samples_per_scene=10, hard_example_mining=True, validation_scenes=2,
                   model=ModelConfig.paper().to_dict()),
@@ -154,7 +156,8 @@ PER_SCENARIO_PRESETS = ("paper",)  # presets that train one scenario per run, as
 
 def _some_views(s: Sample, views: list[int]) -> Sample:
     """A sample seen by some of its cameras only (the released code's ``view_num``)."""
-    return dataclasses.replace(s, cameras=s.cameras[views], images=s.images[:, views], labels=s.labels[:, views])
+    return dataclasses.replace(s, cameras=s.cameras[views], images=None if s.images is None else s.images[:, views],
+                               labels=None if s.labels is None else s.labels[:, views])
 
 
 def _rotate_sample(s: Sample, angle: float) -> Sample:
@@ -224,7 +227,9 @@ class _SummedLoss(torch.nn.Module):
 
 def _sample_to(s: Sample, device: torch.device) -> Sample:
     return dataclasses.replace(s, gaussians=s.gaussians.to(device), positions=s.positions.to(device),
-                               quats=s.quats.to(device), images=s.images.to(device), labels=s.labels.to(device),
+                               quats=s.quats.to(device),
+                               images=None if s.images is None else s.images.to(device),
+                               labels=None if s.labels is None else s.labels.to(device),
                                cameras=s.cameras.to(device))
 
 
@@ -292,7 +297,7 @@ def _datasets(root: Path, cfg: TrainConfig, verbose: bool) -> tuple[list[SceneDa
     train_sets, val_sets = [], []
     for scenario in cfg.scenarios:
         ds = SceneDataset(root, scenario, "train", cfg.future, cfg.id_mode, include_excluded=cfg.include_excluded,
-                          verbose=verbose)
+                          verbose=verbose, images=cfg.loss.lambda_rend > 0, labels=False)
         v = cfg.validation_scenes
         if v and len(ds.scenes) <= v:
             raise ValueError(f"validation_scenes: {root / scenario / 'train'} has {len(ds.scenes)} usable scenes; "

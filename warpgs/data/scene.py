@@ -68,8 +68,10 @@ class Sample:
     positions: (3 + K, N, 3) [m] pseudo-label positions at frames start .. start + 2 + K;
         the first three are the model's inputs.
     quats: (3 + K, N, 4) w, x, y, z rotations at the same frames.
-    images: (K, C, H, W, 3) masked RGB of the K predicted frames, in [0, 1].
-    labels: (K, C, H, W) int64 object labels of those frames (0 = background).
+    images: (K, C, H, W, 3) masked RGB of the K predicted frames, in [0, 1], or None for a dataset
+        made with ``images=False``.
+    labels: (K, C, H, W) int64 object labels of those frames (0 = background), or None for a dataset
+        made with ``labels=False`` (training reads no seg images: the loss does not use them).
     cameras: the scene's C cameras.
     """
 
@@ -78,8 +80,8 @@ class Sample:
     gaussians: Gaussians
     positions: torch.Tensor
     quats: torch.Tensor
-    images: torch.Tensor
-    labels: torch.Tensor
+    images: torch.Tensor | None
+    labels: torch.Tensor | None
     cameras: Cameras
 
 
@@ -273,11 +275,14 @@ class Scene:
                 raise ValueError(f"{files[t]}: colour seg image has dtype {seg.dtype}, expected uint8")
             if seg.ndim == 2:
                 lab = seg.astype(np.int64)
-            else:
-                rgb = cv2.cvtColor(seg[..., :3], cv2.COLOR_BGR2RGB)
-                lab = np.zeros(rgb.shape[:2], dtype=np.int64)
-                for m, colour in enumerate(self.object_colours):
-                    lab[(rgb == colour).all(-1)] = m + 1
+            else:  # BGR pixels and object colours as 24-bit keys, matched by a search in the sorted colours
+                bgr = seg[..., :3].astype(np.int64)
+                keys = (bgr[..., 2] << 16) | (bgr[..., 1] << 8) | bgr[..., 0]
+                colours = self.object_colours.astype(np.int64)
+                known = (colours[:, 0] << 16) | (colours[:, 1] << 8) | colours[:, 2]
+                order = np.argsort(known)
+                at = np.minimum(np.searchsorted(known[order], keys), len(known) - 1)
+                lab = np.where(known[order][at] == keys, order[at] + 1, 0)
             if lab.max() > self.num_objects:
                 raise ValueError(f"{files[t]}: label {lab.max()} > {self.num_objects} objects")
             out.append(lab)
@@ -363,10 +368,13 @@ class SceneDataset(torch.utils.data.Dataset):
         include_excluded: also read the scene numbers the paper excluded from the release
             (``RELEASE_EXCLUDED_SCENES``); by default they are skipped and their count reported.
         verbose: print what was skipped.
+        images, labels: read each window's rgb images and its seg images as labels (``Sample.images``,
+            ``Sample.labels``; None otherwise: training without the rendering loss reads neither).
     """
 
     def __init__(self, root: str | Path, scenario: str, split: str, future: int = 3, id_mode: str = "vote",
-                 min_gs_frames: int | None = None, include_excluded: bool = False, verbose: bool = True):
+                 min_gs_frames: int | None = None, include_excluded: bool = False, verbose: bool = True,
+                 images: bool = True, labels: bool = True):
         folder = Path(root) / scenario / split
         if not folder.is_dir():
             raise ValueError(f"root: {folder} does not exist (expected <root>/<scenario>/<split>/scene_*)")
@@ -398,7 +406,7 @@ class SceneDataset(torch.utils.data.Dataset):
                   f"(include_excluded=True reads them)")
         if not self.scenes:
             raise ValueError(f"root: no usable scene in {folder} ({len(paths)} found; skipped: {self.skipped})")
-        self.future, self.id_mode = future, id_mode
+        self.future, self.id_mode, self.with_images, self.with_labels = future, id_mode, images, labels
         self.window_counts = [scene.num_gs_frames - future + 1 for scene in self.scenes]
         self.windows = [(i, s) for i, n in enumerate(self.window_counts) for s in range(n)]  # (scene, start offset)
 
@@ -424,8 +432,9 @@ class SceneDataset(torch.utils.data.Dataset):
         frames = range(start, start + 3 + self.future)
         x, q = scene.moved(g, start, frames)
         targets = frames[3:]
-        return Sample(scene.name, start, g, x, q, torch.stack([scene.images(f) for f in targets]),
-                      torch.stack([scene.labels(f) for f in targets]), scene.cameras)
+        images = torch.stack([scene.images(f) for f in targets]) if self.with_images else None
+        labels = torch.stack([scene.labels(f) for f in targets]) if self.with_labels else None
+        return Sample(scene.name, start, g, x, q, images, labels, scene.cameras)
 
     def __getitem__(self, index: int) -> Sample:
         return self.sample(*self.windows[index])
