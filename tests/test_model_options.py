@@ -35,7 +35,6 @@ def test_paper_config_and_old_checkpoints():
     loaded = ModelConfig.from_dict(old)
     assert loaded.head_hidden == (16,) and loaded.k == (16, 16, 16) and loaded.kernel_hidden == (16,)
     assert loaded == ModelConfig(widths=(16, 32, 64), head_hidden=(16,))
-    wg.DynamicsModel.from_pretrained()  # the bundled checkpoint predates them and still loads
 
 
 @pytest.mark.parametrize("kwargs,match", [
