@@ -21,7 +21,8 @@ import warp as wp
 
 import warpgs as wg
 from warpgs.data.generate import object_mesh, surface_gaussians
-from warpgs.data.simulate import FPS, SimObject, SimScene, simulate
+from warpgs.conventions import FPS
+from warpgs.data.simulate import SimObject, SimScene, simulate
 
 PUSH_FRAMES = 3  # frames newton drives the ball before the learned model takes over (wg.step needs 3)
 GAUSSIANS_PER_OBJECT = 300  # surface Gaussians per object (the default dataset's density)

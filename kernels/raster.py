@@ -23,6 +23,7 @@ Pixel (u, v) covers [u, u+1) x [v, v+1); its centre is (u + 0.5, v + 0.5).
 
 import warp as wp
 
+from .. import conventions
 from .collectives import warp_any, warp_leader, warp_max, warp_sum
 
 __all__ = ["TILE_SIZE", "NEAR_PLANE", "project_kernel", "tile_keys_kernel", "tile_ranges_kernel",
@@ -37,7 +38,7 @@ DEPTH_MIN_ALPHA = wp.constant(1.0e-6)  # expected depth is 0 where less is drawn
 LOW_PASS = wp.constant(0.3)  # [px^2] added to the 2D covariance (anti-aliasing dilation)
 FOV_CLAMP = wp.constant(1.3)  # Jacobian evaluated inside 1.3x the field of view, as 3DGS does
 
-SH_C0 = wp.constant(0.28209479177387814)
+SH_C0 = wp.constant(conventions.SH_C0)
 SH_C1 = wp.constant(0.4886025119029199)
 
 

@@ -5,6 +5,7 @@ from conftest import DEVICES, random_gaussians
 
 import warpgs as wg
 from warpgs.checks import trusted_values
+from warpgs.conventions import SH_C0
 from warpgs.plyfile import read_ply
 
 
@@ -180,7 +181,7 @@ def test_npz_has_the_paper_layout(tmp_path):
         rgb = d["rgb_colors"][0]
     assert shapes == {"means3D": (1, 5, 3), "unnorm_rotations": (1, 5, 4), "log_scales": (1, 5, 3),
                       "logit_opacities": (1, 5, 1), "shs": (1, 5, 16, 3), "rgb_colors": (1, 5, 3)}
-    assert np.allclose(rgb, np.clip(wg.gaussians.SH_C0 * g.sh[:, 0].numpy() + 0.5, 0, 1))
+    assert np.allclose(rgb, np.clip(SH_C0 * g.sh[:, 0].numpy() + 0.5, 0, 1))
 
 
 def test_reads_the_fixture_scene_unchanged(fixture_scene):
@@ -198,7 +199,7 @@ def test_npz_without_time_axis_and_colour_only(tmp_path):
     np.savez(tmp_path / "a.npz", means3D=np.zeros((n, 3), np.float32), unnorm_rotations=np.tile([1, 0, 0, 0], (n, 1)).astype(np.float32),
              log_scales=np.zeros((n, 3), np.float32), logit_opacities=np.zeros((n, 1), np.float32), rgb_colors=rgb)
     g = wg.Gaussians.load(tmp_path / "a.npz")
-    assert g.sh_degree == 0 and np.allclose(wg.gaussians.SH_C0 * g.sh[:, 0].numpy() + 0.5, rgb, atol=1e-6)
+    assert g.sh_degree == 0 and np.allclose(SH_C0 * g.sh[:, 0].numpy() + 0.5, rgb, atol=1e-6)
 
 
 @pytest.mark.parametrize("mutate,match", [

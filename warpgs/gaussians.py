@@ -24,12 +24,12 @@ import torch
 
 from .atomic import atomic_write
 from .checks import as_tensor, check_offsets, values_trusted
+from .conventions import SH_C0
 from .npzfile import load_npz
 from .plyfile import read_ply, write_ply
 
-__all__ = ["Gaussians", "SH_C0", "scene_index", "sh_coeffs_for_degree", "sh_degree_for_coeffs"]
+__all__ = ["Gaussians", "scene_index", "sh_coeffs_for_degree", "sh_degree_for_coeffs"]
 
-SH_C0 = 0.28209479177387814  # degree-0 real spherical harmonic, 1 / (2 sqrt(pi))
 _SH_COEFFS = {1: 0, 4: 1, 9: 2, 16: 3}  # coefficients per channel -> degree
 
 

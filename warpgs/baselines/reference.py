@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import torch
 
-from ..data.simulate import FPS, GRAVITY
+from ..conventions import FPS, GRAVITY
 from ..gaussians import scene_index
 
 GRAVITY_PER_FRAME2 = GRAVITY / FPS**2  # [m / frame^2]; one step is one video frame

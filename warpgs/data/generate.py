@@ -36,11 +36,12 @@ from tqdm import tqdm
 
 from ..bridge import wxyz_to_xyzw
 from ..cameras import Cameras
-from ..gaussians import SH_C0, Gaussians
+from ..conventions import FPS, SH_C0
+from ..gaussians import Gaussians
 from ..model.rotations import matrix_to_quat
 from ..render import rendering_contributions
 from .scene import RELEASE_EXCLUDED_SCENES, colour_key
-from .simulate import FPS, SUBSTEPS, SimScene, body_poses, sample_scene, simulate
+from .simulate import SUBSTEPS, SimScene, body_poses, sample_scene, simulate
 
 __all__ = ["generate_scene", "generate_dataset", "generate_benchmark", "BENCHMARKS", "object_mesh", "surface_gaussians",
            "first_video_frame",

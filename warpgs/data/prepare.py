@@ -45,7 +45,8 @@ from tqdm import tqdm
 
 from .. import ops
 from ..cameras import Cameras
-from ..gaussians import SH_C0, Gaussians
+from ..conventions import SH_C0
+from ..gaussians import Gaussians
 from ..render import render, rendering_contributions
 from .generate import SEG_PALETTE, _write_png
 from .raw import RawScene

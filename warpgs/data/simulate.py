@@ -14,11 +14,11 @@ from dataclasses import dataclass, field
 import numpy as np
 import warp as wp
 
-__all__ = ["SimObject", "SimScene", "sample_scene", "build_model", "simulate", "body_poses", "FPS", "SUBSTEPS"]
+from ..conventions import FPS
 
-FPS = 30  # video frame rate [1/s]
+__all__ = ["SimObject", "SimScene", "sample_scene", "build_model", "simulate", "body_poses", "SUBSTEPS"]
+
 SUBSTEPS = 20  # XPBD substeps per frame; even, so a frame's substeps end in the state buffer they start from
-GRAVITY = 9.81  # [m / s^2]
 
 
 @dataclass

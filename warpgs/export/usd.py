@@ -34,7 +34,8 @@ import torch
 from ..atomic import atomic_write
 from ..bridge import wxyz_to_xyzw, xyzw_to_wxyz
 from ..cameras import Cameras
-from ..gaussians import SH_C0, Gaussians, sh_coeffs_for_degree
+from ..conventions import SH_C0
+from ..gaussians import Gaussians, sh_coeffs_for_degree
 from .rollout import Rollout, usd_name
 
 __all__ = ["export_usd", "read_usd"]
