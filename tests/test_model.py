@@ -4,9 +4,10 @@ import pytest
 import torch
 
 import warpgs as wg
+from warpgs.kernels.reference import quat_to_matrix  # the torch twin's, independent of the maths it checks
 from warpgs.model.hierarchy import build_hierarchy
 from warpgs.model.layers import PointConv
-from warpgs.model.rotations import matrix_to_quat, quat_multiply, quat_to_matrix, rotation_6d_to_matrix
+from warpgs.model.rotations import matrix_to_quat, quat_multiply, rotation_6d_to_matrix
 
 
 def touching_objects(n_per=200, seed=0, offset=(0.0, 0.0)):

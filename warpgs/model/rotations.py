@@ -6,9 +6,7 @@ import functools
 
 import torch
 
-from ..kernels.reference import quat_to_matrix  # one definition, shared with the reference renderer
-
-__all__ = ["quat_to_matrix", "matrix_to_quat", "quat_multiply", "rotation_6d_to_matrix"]
+__all__ = ["matrix_to_quat", "quat_multiply", "rotation_6d_to_matrix"]
 
 
 # Each op below is one linear map of its inputs' entries: a step calls them on every
