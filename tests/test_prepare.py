@@ -110,7 +110,7 @@ def test_object_ids_of_gaussians(prepared):
     sim, out, _ = prepared
     sim, out = Scene(sim), Scene(out)
     match = _match_objects(sim, out)
-    for frame in out.gs_frames:
+    for frame in range(out.num_gs_frames):
         # Measured 95-96% at 128x96 (the misses lie within ~5 mm of two touching cubes); 98% at 640x480.
         assert _id_accuracy(sim, out, match, frame) >= 0.93
 
@@ -142,7 +142,7 @@ def test_paper_resolution_meets_the_targets(tmp_path):
     assert min(p for per_view in report["psnr"].values() for p in per_view.values()) >= 30.0
     sim, out = Scene(sim), Scene(tmp_path / "out")
     match = _match_objects(sim, out)
-    assert min(_id_accuracy(sim, out, match, f) for f in out.gs_frames) >= 0.97
+    assert min(_id_accuracy(sim, out, match, f) for f in range(out.num_gs_frames)) >= 0.97
     for o, (t_max, r_max) in _pose_errors(sim, out, match).items():
         assert t_max <= 0.01 and r_max <= 3.0, (o, t_max, r_max)
 
@@ -158,7 +158,7 @@ def test_missing_frames_and_empty_masks_warn_and_still_prepare(simulated, tmp_pa
     _, raw = simulated
     broken = tmp_path / "raw"
     shutil.copytree(raw, broken)
-    (broken / "rgb" / "cam2" / "00002.png").unlink()  # one camera misses a frame
+    (broken / "rgb" / "cam2" / f"{RawScene(raw).first_frame + 2:05d}.png").unlink()  # one camera misses frame 2
     masks = sorted((broken / "masks" / "cam3").glob("*.png"))
     import cv2
     for path in masks[3:]:  # every object leaves camera 3's view
@@ -186,22 +186,30 @@ def test_stereo_depth_files_and_a_frame_no_camera_has(simulated, tmp_path):
     for png in sorted((alt / "depth").rglob("*.png")):
         np.save(png.with_suffix(".npy"), cv2.imread(str(png), cv2.IMREAD_UNCHANGED).astype(np.float32) / 1000.0)
         png.unlink()
+    first = RawScene(raw).first_frame  # files are numbered by video frame
     for cam in RawScene(raw).cameras.names:
-        (alt / "rgb" / cam / "00001.png").unlink()
+        (alt / "rgb" / cam / f"{first + 1:05d}.png").unlink()
     with pytest.warns(UserWarning, match="frame 1: no camera sees an object"):
         prepare_scene(alt, tmp_path / "out", PrepareConfig(iterations=10, max_gaussians=1500, device="cpu"),
                       progress=False)
     out = tmp_path / "out" / "gs"
-    assert (out / "1" / "params_coarse.npz").read_bytes() == (out / "0" / "params_coarse.npz").read_bytes()
+    assert (out / str(first + 1) / "params_coarse.npz").read_bytes() == \
+        (out / str(first) / "params_coarse.npz").read_bytes()
     assert np.isfinite(Scene(tmp_path / "out").poses).all()
+
+
+def _first(raw) -> int:
+    """The video frame a raw scene starts at (its smallest rgb file name)."""
+    return min(int(f.stem) for f in (raw / "rgb").rglob("*.png"))
 
 
 @pytest.mark.parametrize("damage, message", [
     (lambda p: (p / "camera_meta.json").unlink(), "camera_meta.json"),
     (lambda p: np.savez(p / "tracks" / "cam0.npz", xy=np.zeros((3, 2))), "xy must be"),
     (lambda p: [f.unlink() for f in (p / "rgb").rglob("*.png")], "no frames"),
-    (lambda p: [f.unlink() for f in sorted((p / "rgb").rglob("*.png")) if int(f.stem) > 2], "at least 4"),
-    (lambda p: [f.unlink() for f in sorted((p / "rgb").rglob("*.png")) if int(f.stem) == 0], "frame 0 has no camera"),
+    (lambda p: [f.unlink() for f in sorted((p / "rgb").rglob("*.png")) if int(f.stem) > _first(p) + 2], "at least 4"),
+    (lambda p: [f.unlink() for f in sorted((p / "masks").rglob("*.png")) if int(f.stem) == _first(p)],
+     "frame 0 has no camera"),
 ])
 def test_bad_raw_scenes_get_clear_errors(simulated, tmp_path, damage, message):
     _, raw = simulated
