@@ -201,3 +201,28 @@ def test_scene_too_short_for_the_rollout_is_skipped(fixture_scene, tmp_path, cap
     shutil.rmtree(tmp_path / "bowling" / "test" / "scene_00001")
     with pytest.raises(ValueError, match="no usable scene"):
         SceneDataset(tmp_path, "bowling", "test", future=5)
+
+
+def test_inconsistent_scenes_are_refused_or_warned(fixture_scene, tmp_path):
+    scene_dir = _copy_fixture(fixture_scene, tmp_path)
+    path = scene_dir / "gs" / "36" / "gs_soft_ids_coarse.npz"
+    data = load_npz(path)
+    gamma = data["gaussian_ids_to_object_ids"]
+    _rewrite_npz(path, gaussian_ids_to_object_ids=gamma[:, :, :3])  # 3 object columns, 5 colours
+    with pytest.raises(ValueError, match="has 3 object columns, obj_id_to_color has 5 objects"):
+        Scene(scene_dir).gaussians(1)
+    _rewrite_npz(path, gaussian_ids_to_object_ids=np.zeros_like(gamma))  # every Gaussian background
+    with pytest.raises(ValueError, match="every Gaussian has zero scores"):
+        Scene(scene_dir).gaussians(1)
+    padded = np.concatenate([gamma, np.zeros((*gamma.shape[:2], 6), gamma.dtype)], 2)  # padded as released
+    _rewrite_npz(path, gaussian_ids_to_object_ids=padded)
+    assert torch.equal(Scene(scene_dir).gaussians(1).object_ids, Scene(fixture_scene).gaussians(1).object_ids)
+    # float64 Gaussians (what Gaussians.save writes for a float64 scene) are read as float32.
+    params = scene_dir / "gs" / "37" / "params_coarse.npz"
+    p = dict(np.load(params))
+    np.savez(params, **{k: v.astype(np.float64) if v.dtype.kind == "f" else v for k, v in p.items()})
+    assert Scene(scene_dir).gaussians(2).dtype == torch.float32
+    # No obj_poses at all: every object stays put, and the reader says so.
+    shutil.rmtree(scene_dir / "obj_poses")
+    with pytest.warns(UserWarning, match="no camera has a pose of object 1"):
+        Scene(scene_dir)
