@@ -8,10 +8,21 @@ import pytest
 import torch
 
 import warpgs as wg
-from warpgs.data.generate import generate_dataset
 from warpgs.data import SceneDataset
-from warpgs.train import (PRESETS, LossConfig, OptimizerConfig, TrainConfig, _sample_to, batch_loss, config_from_args,
-                          lr_factor, plot_learning_curve, position_loss, train)
+from warpgs.data.generate import generate_dataset
+from warpgs.train import (
+    PRESETS,
+    LossConfig,
+    OptimizerConfig,
+    TrainConfig,
+    _sample_to,
+    batch_loss,
+    config_from_args,
+    lr_factor,
+    plot_learning_curve,
+    position_loss,
+    train,
+)
 from warpgs.typed_config import build, merge
 
 
@@ -82,10 +93,12 @@ def test_resume_refuses_a_different_configuration(tiny_root, tmp_path):
 def test_config_presets_files_and_overrides(tmp_path):
     cfg = config_from_args("quick", None, ["epochs=7", "scenarios=[\"bowling\"]"], None)
     assert cfg.epochs == 7 and cfg.scenarios == ("bowling",) and not cfg.hard_example_mining
-    assert config_from_args("quick", None, ["scenarios=bowling,cube_stacks"], None).scenarios == ("bowling", "cube_stacks")
+    cfg = config_from_args("quick", None, ["scenarios=bowling,cube_stacks"], None)
+    assert cfg.scenarios == ("bowling", "cube_stacks")
     assert config_from_args("quick", None, ["scenarios=bowling"], None).scenarios == ("bowling",)  # not letters
     (tmp_path / "c.json").write_text(json.dumps({"optimizer": {"lr": 0.01}}))
-    cfg = config_from_args("paper", tmp_path / "c.json", ["model.k=8", "loss.position_sum_xyz=false"], "/data", "bowling")
+    cfg = config_from_args("paper", tmp_path / "c.json", ["model.k=8", "loss.position_sum_xyz=false"], "/data",
+                           "bowling")
     assert cfg.optimizer.lr == 0.01 and cfg.optimizer.name == "adamw" and cfg.model.k == (8, 8, 8)
     assert cfg.model.block == "bottleneck" and cfg.model.head_hidden == (256, 256, 256)  # the released model
     assert cfg.loss.position_sum_xyz is False and cfg.scenarios == ("bowling",) and cfg.batch_size == 12
@@ -202,3 +215,28 @@ def test_training_on_cuda_matches_cpu(tmp_path, fixture_scene):
     trained = train(cfg, tmp_path / "run", progress=False)
     assert next(trained.parameters()).is_cuda
     assert all(torch.isfinite(p).all() for p in trained.parameters())
+
+
+def test_paper_preset_per_scenario_on_the_released_layout_from_the_command_line(fixture_scene, tmp_path, capsys):
+    from warpgs.evaluate import main as eval_main
+    from warpgs.train import main as train_main
+
+    root = tmp_path / "release"  # the vendored scene, numbered from video frame 35 as released
+    for split in ("train", "test"):
+        shutil.copytree(fixture_scene, root / "bowling" / split / "scene_00000")
+    shutil.copytree(fixture_scene, root / "bowling" / "train" / "scene_00013")  # excluded by the paper: skipped
+    run = tmp_path / "run"
+    small = ["epochs=1", "samples_per_scene=1", "batch_size=1", "validation_scenes=0", "hard_example_mining=false",
+             "model.widths=[8,16,16]", "model.head_hidden=[16]", "device=cpu"]
+    train_main(["--preset", "paper", "--scenario", "bowling", "--data", str(root), "--run", str(run)]
+               + [arg for pair in small for arg in ("--set", pair)])
+    out = capsys.readouterr().out
+    assert "skipped 1 scene(s) the paper excluded" in out and "## bowling (1 test scenes)" in out
+    config = json.loads((run / "config.json").read_text())
+    assert config["scenarios"] == ["bowling"] and config["model"]["block"] == "bottleneck"
+    assert config["optimizer"]["name"] == "adamw" and config["loss"]["position_scale"] == 10.0
+    eval_main(["--run", str(run), "--reuse"])
+    assert "warpgs (trained)" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as e:
+        eval_main(["--run", str(tmp_path / "nowhere")])
+    assert e.value.code == 2

@@ -1,10 +1,11 @@
 """python -m warpgs.eval --run DIR [--run DIR2 ...]: rollouts over every test scene and the paper's metrics.
 
 Each test scene is rolled out from its first three frames to its last gs/
-frame (scenes with fewer than 4 gs/ frames are skipped). Metrics (ARCHITECTURE.md): PSNR / SSIM on every predicted frame and
-view (prediction rendered on black against the masked rgb; LPIPS is reported as
-unavailable: its backbone weights cannot be fetched here), Chamfer distance [cm]
-on that last frame (against its own gs/ Gaussians), delta_avg [%] on it too,
+frame (scenes with fewer than 4 gs/ frames are skipped). Metrics (ARCHITECTURE.md):
+PSNR / SSIM on every predicted frame and view (prediction rendered on black against
+the masked rgb; LPIPS is reported as unavailable: its backbone weights cannot be
+fetched here), Chamfer distance [cm] on that last frame (against its own gs/
+Gaussians), delta_avg [%] on it too,
 pooled over all Gaussians of the split. The trained model is compared with the reference
 predictors in one markdown table. For simulated scenes (gt/ present) it adds
 object-level physical metrics: per-object position and rotation error over
@@ -44,7 +45,8 @@ def _object_outcomes(scene, gt: dict, g, pred_x, x0) -> dict:
     """Object-level physical metrics from gt/: per-object position / rotation error over time and
     whether each pin or cube's fallen-or-standing outcome is predicted right."""
     ids = g.object_ids if g.object_ids.ndim == 1 else g.object_ids.argmax(1)
-    true_poses = torch.from_numpy(gt["poses"][:3 + len(pred_x)]).to(x0.device)  # (3 + steps, M, 4, 4): inputs and predicted frames
+    # (3 + steps, M, 4, 4): inputs and predicted frames
+    true_poses = torch.from_numpy(gt["poses"][:3 + len(pred_x)]).to(x0.device)
     rel = true_poses[3:] @ torch.linalg.inv(true_poses[0])[None]  # true motion from frame 0
     true_x = torch.einsum("fnij,nj->fni", rel[:, ids, :3, :3].float(), x0) + rel[:, ids, :3, 3].float()
     pos_err, rot_err, correct, judged = [], [], 0, 0
@@ -53,8 +55,8 @@ def _object_outcomes(scene, gt: dict, g, pred_x, x0) -> dict:
         if int(sel.sum()) < 3:
             continue
         pos_err.append(100 * (pred_x[:, sel] - true_x[:, sel]).norm(dim=-1).mean(1))  # (steps,) cm
-        R_pred = torch.stack([ops.fit_rigid(x0[sel], p[sel], torch.zeros(int(sel.sum()), dtype=torch.int64, device=x0.device), 1)[0][0]
-                              for p in pred_x])
+        one_segment = torch.zeros(int(sel.sum()), dtype=torch.int64, device=x0.device)
+        R_pred = torch.stack([ops.fit_rigid(x0[sel], p[sel], one_segment, 1)[0][0] for p in pred_x])
         R_true = rel[:, m, :3, :3].float()
         cos = ((R_pred.transpose(1, 2) @ R_true).diagonal(dim1=1, dim2=2).sum(-1) - 1) / 2
         rot_err.append(torch.rad2deg(torch.arccos(cos.clamp(-1, 1))))
@@ -139,8 +141,8 @@ def evaluate_predictor(predict, dataset: SceneDataset, progress: bool = False, v
                             "PSNR": [sum(c) / len(c) for c in curves] if images else None}}
     if objects:
         steps = min(len(o["position_error_cm"]) for o in objects)
-        result["position_error_cm_per_frame"] = torch.stack([o["position_error_cm"][:steps] for o in objects]).mean(0).tolist()
-        result["rotation_error_deg_per_frame"] = torch.stack([o["rotation_error_deg"][:steps] for o in objects]).mean(0).tolist()
+        for key in ("position_error_cm", "rotation_error_deg"):
+            result[f"{key}_per_frame"] = torch.stack([o[key][:steps] for o in objects]).mean(0).tolist()
         judged = sum(o["outcomes_judged"] for o in objects)
         result["outcome_accuracy"] = sum(o["outcomes_correct"] for o in objects) / judged if judged else None
     return result
@@ -221,7 +223,8 @@ def evaluate_model(model: DynamicsModel, description: str, scenarios, id_mode: s
         for name, fn in REFERENCE_PREDICTORS.items() if references else ():
             rows[name] = evaluate_predictor(fn, ds, device=device)
         results[scenario] = rows
-        for key, label in [("psnr_per_frame", "PSNR [dB]"), ("position_error_cm_per_frame", "object position error [cm]"),
+        for key, label in [("psnr_per_frame", "PSNR [dB]"),
+                           ("position_error_cm_per_frame", "object position error [cm]"),
                            ("rotation_error_deg_per_frame", "object rotation error [deg]")]:
             _plot(out_dir / "plots" / f"{scenario}_{key}.png", rows, key, label)
         text += [f"## {scenario} ({len(ds.scenes)} test scenes)", "", markdown_table(rows), ""]
@@ -318,10 +321,18 @@ def main(argv=None) -> None:
         print(report)
         return
     reports = []
-    for run in a.run:
-        if not (a.reuse and (run / "eval.json").is_file()):
-            reports.append(evaluate_run(run, a.data, device=device))
-    report = summarize_runs(a.run) if len(a.run) > 1 else (reports[0] if reports else (a.run[0] / "eval.md").read_text())
+    try:
+        for run in a.run:
+            if not (run / "config.json").is_file() or not (run / "model.pt").is_file():
+                raise ValueError(f"--run: {run} is not a finished run folder (it needs config.json and model.pt)")
+            if not (a.reuse and (run / "eval.json").is_file()):
+                reports.append(evaluate_run(run, a.data, device=device))
+        if len(a.run) > 1:
+            report = summarize_runs(a.run)
+        else:
+            report = reports[0] if reports else (a.run[0] / "eval.md").read_text()
+    except (ValueError, OSError) as e:  # a bad run folder or data root: one line, not a traceback
+        p.exit(2, f"{p.prog}: error: {e}\n")
     print(report)
     if a.out is not None:
         with atomic_write(a.out) as tmp:

@@ -32,21 +32,21 @@ import torch
 from tqdm import tqdm
 
 from .atomic import atomic_write
+from .baselines import REFERENCE_PREDICTORS
 from .cameras import Cameras
-from .checks import trusted_values
 from .checkpoint import config_hash, digest, load_checkpoint, save_checkpoint
+from .checks import trusted_values
 from .data import Sample, SceneDataset, default_dataset_root
 from .distributed import World, init_world
-from .gaussians import Gaussians
-from .baselines import REFERENCE_PREDICTORS
 from .evaluate import EVAL_MIN_GS_FRAMES, evaluate_predictor, evaluate_run
+from .gaussians import Gaussians
 from .model import DynamicsModel, ModelConfig, rollout
 from .model.rotations import quat_multiply
-from .typed_config import build, merge, parse_override
 from .render import render
+from .typed_config import build, merge, parse_override
 
-__all__ = ["TrainConfig", "OptimizerConfig", "LossConfig", "PRESETS", "train", "batch_loss", "position_loss", "lr_factor",
-           "plot_learning_curve"]
+__all__ = ["TrainConfig", "OptimizerConfig", "LossConfig", "PRESETS", "train", "batch_loss", "position_loss",
+           "lr_factor", "plot_learning_curve"]
 
 
 @dataclass(kw_only=True)
@@ -204,7 +204,8 @@ def batch_loss(model: DynamicsModel, samples: list[Sample], cfg: TrainConfig) ->
             total = total + cfg.loss.lambda_rend * l1
         if cfg.loss.lambda_pos > 0:
             per_point = position_loss(x, positions[3 + k], cfg.loss)
-            total = total + cfg.loss.lambda_pos * torch.zeros(len(samples), device=device).index_add(0, scene, per_point) / counts
+            per_scene_sum = torch.zeros(len(samples), device=device).index_add(0, scene, per_point)
+            total = total + cfg.loss.lambda_pos * per_scene_sum / counts
     return total / cfg.future
 
 
@@ -434,11 +435,13 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, stop_after_step
         saved = _resumable_config(json.loads((run_dir / "config.json").read_text()))
         differing = sorted(k for k in set(saved) | set(resumable) if saved.get(k) != resumable.get(k))
         if differing:
-            raise ValueError(f"--resume: {run_dir / 'config.json'} differs from this run's configuration in {differing}")
+            raise ValueError(f"--resume: {run_dir / 'config.json'} differs from this run's configuration "
+                             f"in {differing}")
     _claim_run_folder(run_dir, resume, overwrite and main_rank)
     datasets, val_sets = _datasets(root, cfg, verbose=main_rank)
     max_cameras = [max(len(scene.cameras) for scene in ds.scenes) for ds in datasets]
-    if cfg.views_per_step is not None and cfg.views_per_step > min(min(len(sc.cameras) for sc in ds.scenes) for ds in datasets):
+    fewest_cameras = min(min(len(sc.cameras) for sc in ds.scenes) for ds in datasets)
+    if cfg.views_per_step is not None and cfg.views_per_step > fewest_cameras:
         raise ValueError(f"views_per_step: {cfg.views_per_step} is more than a training scene's cameras")
     torch.manual_seed(cfg.seed)
     random.seed(cfg.seed)
@@ -473,7 +476,8 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, stop_after_step
                 f.write(json.dumps(record) + "\n")
 
     if main_rank and any(v is not None for v in val_sets) and step == 0:
-        write_log({"step": 0, "event": "reference_validation", "references": _reference_validation(val_sets, cfg, device)})
+        write_log({"step": 0, "event": "reference_validation",
+                   "references": _reference_validation(val_sets, cfg, device)})
     board = None
     if main_rank:
         from torch.utils.tensorboard import SummaryWriter
@@ -628,7 +632,7 @@ def main(argv=None) -> None:
     try:
         cfg = config_from_args(a.preset, a.config, a.set, a.data, a.scenario)
         train(cfg, a.run, resume=a.resume, overwrite=a.overwrite)
-    except ValueError as e:
+    except (ValueError, OSError) as e:  # bad configuration or data, a full disk: one line, not a traceback
         if a.debug:
             raise
         p.exit(2, f"{p.prog}: error: {e}\n")
