@@ -88,7 +88,8 @@ def kernel_table(fn, device: str, rows: int = 15) -> str:
     key = (lambda e: e.device_time_total) if cuda else (lambda e: e.self_cpu_time_total)
     events.sort(key=key, reverse=True)
     total = sum(key(e) for e in events)
-    lines = [f"{sum(e.count for e in events)} {'kernel launches' if cuda else 'op calls'}, {total / 1e3:.2f} ms of {'GPU' if cuda else 'CPU'} time",
+    lines = [f"{sum(e.count for e in events)} {'kernel launches' if cuda else 'op calls'}, "
+             f"{total / 1e3:.2f} ms of {'GPU' if cuda else 'CPU'} time",
              "", "| kernel | calls | time [ms] | share |", "|---|---|---|---|"]
     for e in events[:rows]:
         lines.append(f"| {e.key[:70]} | {e.count} | {key(e) / 1e3:.3f} | {key(e) / total:.1%} |")

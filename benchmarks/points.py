@@ -105,15 +105,18 @@ def forward_backward(fn):
 def cases(n: int, device: str):
     """(operation, implementation, setup -> args, call) for one size."""
     r = knn_radius(n)
-    pts = lambda: (make_points(n, device),)
+    def pts():
+        return (make_points(n, device),)
     yield "knn k=16", "warpgs (cell grid, as the model calls it)", pts, trusted(planned_knn(r))
     yield "knn k=16", "warpgs, with value checks and planning", pts, lambda p: wg.ops.knn(p, K, r)
     if device == "cpu":
         yield "knn k=16", "KD-tree (scipy cKDTree)", pts, lambda p: kdtree(p, K, r)
     if device != "cpu" or n <= 100_000:
         yield "knn k=16", "torch.cdist + topk", pts, lambda p: cdist_topk(p, K, r)
-    fwd = lambda: aggregate_inputs(n, device, False)
-    both = lambda: aggregate_inputs(n, device, True)
+    def fwd():
+        return aggregate_inputs(n, device, False)
+    def both():
+        return aggregate_inputs(n, device, True)
     fused = wg.ops.masked_pointconv_aggregate
     yield "aggregate fwd", "warpgs (fused Warp kernel)", fwd, trusted(fused)
     yield "aggregate fwd", "warpgs, with value checks", fwd, fused

@@ -77,7 +77,8 @@ def main() -> None:
     parser.add_argument("--profile", type=int, nargs="+", default=[], metavar="N",
                         help="also print where the device time of each implementation's passes at N Gaussians goes")
     args = parser.parse_args()
-    cams = wg.Cameras.from_rig("table4", width=args.width, height=args.height, radius=0.7, elevation=0.5).to(args.device)
+    cams = wg.Cameras.from_rig("table4", width=args.width, height=args.height, radius=0.7,
+                               elevation=0.5).to(args.device)
     try:
         import gsplat  # noqa: F401
         have_gsplat = args.device.startswith("cuda")
@@ -93,7 +94,8 @@ def main() -> None:
             label = "fwd+bwd" if backward else "fwd"
             ours = warpgs_runner(g, cams, backward)
             t, mem = measure(ours, args.device, args.repeats)
-            print(f"| {n:,} | {label} | warpgs (as training calls it) | {t * 1e3:.2f} | {mem:.1f} | 1.00x | |", flush=True)
+            print(f"| {n:,} | {label} | warpgs (as training calls it) | {t * 1e3:.2f} | {mem:.1f} | 1.00x | |",
+                  flush=True)
             tc, memc = measure(warpgs_runner(g, cams, backward, trusted=False), args.device, args.repeats)
             print(f"| {n:,} | {label} | warpgs, with value checks | {tc * 1e3:.2f} | {memc:.1f} | {tc / t:.2f}x | |",
                   flush=True)

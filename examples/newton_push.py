@@ -20,8 +20,8 @@ import torch
 import warp as wp
 
 import warpgs as wg
-from warpgs.data.generate import object_mesh, surface_gaussians
 from warpgs.conventions import FPS
+from warpgs.data.generate import object_mesh, surface_gaussians
 from warpgs.data.simulate import SimObject, SimScene, simulate
 
 PUSH_FRAMES = 3  # frames newton drives the ball before the learned model takes over (wg.step needs 3)
@@ -96,7 +96,8 @@ def main() -> None:
     print(f"{frames} frames on {device}: ball moved {float(moved[ids == 0].mean()):.3f} m, "
           f"pins moved {float(moved[ids != 0].mean()):.3f} m")
     if a.out:
-        rollout = wg.Rollout(g, positions, quats, wg.Cameras.from_rig("table4"), "newton_push", input_frames=PUSH_FRAMES)
+        rollout = wg.Rollout(g, positions, quats, wg.Cameras.from_rig("table4"), "newton_push",
+                             input_frames=PUSH_FRAMES)
         wg.export_usd(rollout, a.out, fps=FPS)
         print(f"wrote {a.out}")
 

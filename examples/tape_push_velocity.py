@@ -17,8 +17,8 @@ import numpy as np
 import warp as wp
 
 import warpgs as wg
-from warpgs.data.generate import object_mesh, surface_gaussians
 from warpgs.conventions import FPS
+from warpgs.data.generate import object_mesh, surface_gaussians
 from warpgs.data.simulate import SimObject
 
 STEPS = 4  # learned steps (video frames) after the push; each is rendered and compared

@@ -11,8 +11,8 @@ Stages (each a kernel, launched in order by ``warpgs.render``):
    pair-tile intersection, then ``wp.utils.radix_sort_pairs``.
 3. ``tile_ranges_kernel``: each tile's [start, end) in the sorted list.
 4. ``rasterize_forward_kernel``: per pixel (launched tile by tile, so a warp's
-   lanes share a tile), front-to-back alpha compositing over its tile's list (alpha = min(0.99, o G), skipped below 1/255, stop before
-   transmittance falls under 1e-4); optionally the per-object maximum of each
+   lanes share a tile), front-to-back alpha compositing over its tile's list (alpha = min(0.99, o G),
+   skipped below 1/255, stop before transmittance falls under 1e-4); optionally the per-object maximum of each
    Gaussian's contribution alpha T to the label masks (paper Sec. 3.4).
 5. ``rasterize_backward_kernel``: hand-written adjoint of stage 4, walking
    each tile's list back to front in the same shared-memory batches, gradients summed

@@ -141,9 +141,10 @@ def quat_to_matrix(q):
     """(..., 4) unnormalised w, x, y, z -> (..., 3, 3)."""
     q = q / q.norm(dim=-1, keepdim=True)
     w, x, y, z = q.unbind(-1)
-    return torch.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-                        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-                        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1).reshape(*q.shape[:-1], 3, 3)
+    R = torch.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+                     2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+                     2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1)
+    return R.reshape(*q.shape[:-1], 3, 3)
 
 
 def _composite_weights(means, quats, log_scales, logit_opacities, sh, K, w2c, width, height, sh_degree):
@@ -178,7 +179,8 @@ def _composite_weights(means, quats, log_scales, logit_opacities, sh, K, w2c, wi
         order = order[valid[order]]
         dxy = pix[:, None, :] - mean2d[order][None]  # (P, n, 2)
         cn = conic[order]
-        power = -0.5 * (cn[:, 0] * dxy[..., 0] ** 2 + cn[:, 2] * dxy[..., 1] ** 2) - cn[:, 1] * dxy[..., 0] * dxy[..., 1]
+        power = (-0.5 * (cn[:, 0] * dxy[..., 0] ** 2 + cn[:, 2] * dxy[..., 1] ** 2)
+                 - cn[:, 1] * dxy[..., 0] * dxy[..., 1])
         alpha = torch.minimum(o[order] * torch.exp(power), torch.tensor(0.99, dtype=means.dtype))
         alpha = torch.where((power <= 0) & (alpha >= 1 / 255), alpha, torch.zeros_like(alpha))
         trans = torch.cumprod(torch.cat([torch.ones_like(alpha[:, :1]), 1 - alpha], 1), 1)
@@ -203,7 +205,8 @@ def render(means, quats, log_scales, logit_opacities, sh, K, w2c, width, height,
         dsum = wgt @ z
         rgbs.append((wgt @ col + t_final[:, None] * bg).reshape(height, width, 3))
         alphas.append(acc.reshape(height, width))
-        depths.append(torch.where(acc > 1e-6, dsum / acc.clamp_min(1e-6), torch.zeros_like(dsum)).reshape(height, width))
+        depths.append(torch.where(acc > 1e-6, dsum / acc.clamp_min(1e-6),
+                                  torch.zeros_like(dsum)).reshape(height, width))
     return torch.stack(rgbs), torch.stack(alphas), torch.stack(depths)
 
 

@@ -23,7 +23,8 @@ def _cuda_available() -> bool:
 
 
 # Tests written once and run per device: CPU always, CUDA under the gpu marker.
-DEVICES = ["cpu", pytest.param("cuda", marks=[pytest.mark.gpu, pytest.mark.skipif(not _cuda_available(), reason="no CUDA device")])]
+DEVICES = ["cpu", pytest.param("cuda", marks=[pytest.mark.gpu,
+                                               pytest.mark.skipif(not _cuda_available(), reason="no CUDA device")])]
 
 
 @pytest.fixture
@@ -40,7 +41,8 @@ def make_fixture_run(run: Path, evaluation: dict | None = None) -> Path:
 
     torch.manual_seed(0)
     wg.DynamicsModel(wg.ModelConfig(widths=[8, 16, 16], k=8)).save(run / "model.pt")
-    (run / "config.json").write_text(json.dumps({"data": str(FIXTURE_ROOT), "scenarios": ["bowling"], "id_mode": "vote"}))
+    (run / "config.json").write_text(json.dumps({"data": str(FIXTURE_ROOT), "scenarios": ["bowling"],
+                                                 "id_mode": "vote"}))
     if evaluation is not None:
         (run / "eval.json").write_text(json.dumps(evaluation))
     return run

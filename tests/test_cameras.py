@@ -8,7 +8,8 @@ import warpgs as wg
 
 
 def test_look_at_puts_the_target_at_the_principal_point():
-    cams = wg.Cameras.look_at([[1.0, 0.5, 0.8], [-0.3, -1.0, 0.4]], [0.0, 0.0, 0.1], width=320, height=240, fov_x_deg=90)
+    cams = wg.Cameras.look_at([[1.0, 0.5, 0.8], [-0.3, -1.0, 0.4]], [0.0, 0.0, 0.1], width=320, height=240,
+                              fov_x_deg=90)
     uv, z = cams.project(torch.tensor([[0.0, 0.0, 0.1]]))
     assert torch.allclose(uv[:, 0], torch.tensor([[160.0, 120.0]] * 2), atol=1e-4)
     assert bool((z > 0).all())
@@ -89,13 +90,18 @@ def test_subsets_cat_and_transformed():
     (dict(K=torch.eye(3)[None], w2c=torch.eye(4)[None], width=0, height=4), ValueError, "width"),
     (dict(K=torch.eye(3)[None], w2c=torch.eye(4)[None], width=4, height=2.5), ValueError, "height"),
     (dict(K=torch.eye(3), w2c=torch.eye(4)[None], width=4, height=4), ValueError, "K: expected shape"),
-    (dict(K=torch.eye(3)[None], w2c=torch.eye(4).expand(2, 4, 4), width=4, height=4), ValueError, "w2c: expected shape"),
-    (dict(K=torch.eye(3, dtype=torch.float64)[None], w2c=torch.eye(4)[None], width=4, height=4), TypeError, "w2c: expected dtype"),
-    (dict(K=torch.eye(3, dtype=torch.int64)[None], w2c=torch.eye(4)[None], width=4, height=4), TypeError, "K: expected float32"),
+    (dict(K=torch.eye(3)[None], w2c=torch.eye(4).expand(2, 4, 4), width=4, height=4),
+     ValueError, "w2c: expected shape"),
+    (dict(K=torch.eye(3, dtype=torch.float64)[None], w2c=torch.eye(4)[None], width=4, height=4),
+     TypeError, "w2c: expected dtype"),
+    (dict(K=torch.eye(3, dtype=torch.int64)[None], w2c=torch.eye(4)[None], width=4, height=4),
+     TypeError, "K: expected float32"),
     (dict(K=-torch.eye(3)[None], w2c=torch.eye(4)[None], width=4, height=4), ValueError, "focal lengths"),
-    (dict(K=torch.tensor([[[1.0, 0.1, 0], [0, 1, 0], [0, 0, 1]]]), w2c=torch.eye(4)[None], width=4, height=4), ValueError, "skew"),
+    (dict(K=torch.tensor([[[1.0, 0.1, 0], [0, 1, 0], [0, 0, 1]]]), w2c=torch.eye(4)[None], width=4, height=4),
+     ValueError, "skew"),
     (dict(K=torch.eye(3)[None], w2c=2 * torch.eye(4)[None], width=4, height=4), ValueError, "last row"),
-    (dict(K=torch.eye(3)[None], w2c=torch.diag(torch.tensor([1.0, 1, -1, 1]))[None], width=4, height=4), ValueError, "rotation"),
+    (dict(K=torch.eye(3)[None], w2c=torch.diag(torch.tensor([1.0, 1, -1, 1]))[None], width=4, height=4),
+     ValueError, "rotation"),
     (dict(K=torch.full((1, 3, 3), float("nan")), w2c=torch.eye(4)[None], width=4, height=4), ValueError, "NaN"),
     (dict(K=torch.eye(3)[None], w2c=torch.eye(4)[None], width=4, height=4, names=["a", "b"]), ValueError, "names"),
     (dict(K=[[1, 0, 0]], w2c=torch.eye(4)[None], width=4, height=4), TypeError, "K: expected a torch.Tensor"),

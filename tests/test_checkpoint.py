@@ -40,9 +40,11 @@ def _edited(tmp_path, stored, **config):
 
 
 @pytest.mark.parametrize("field, value, message", [
-    ("widths", [10**6, 10**6, 10**6], rf"config field 'widths' asks for 1000000, over MAX_MODEL_WIDTH = {MAX_MODEL_WIDTH}"),
+    ("widths", [10**6, 10**6, 10**6],
+     rf"config field 'widths' asks for 1000000, over MAX_MODEL_WIDTH = {MAX_MODEL_WIDTH}"),
     ("c_mid", 10**5, r"config field 'c_mid' asks for 100000, over MAX_MODEL_WIDTH"),
-    ("kernel_hidden", [8] * 1000, rf"config field 'kernel_hidden' asks for 1000 hidden layers, over MAX_MODEL_LAYERS = {MAX_MODEL_LAYERS}"),
+    ("kernel_hidden", [8] * 1000,
+     rf"config field 'kernel_hidden' asks for 1000 hidden layers, over MAX_MODEL_LAYERS = {MAX_MODEL_LAYERS}"),
     ("head_hidden", [2**40], r"config field 'head_hidden' asks for 1099511627776, over MAX_MODEL_WIDTH"),
     ("widths", [4000, 4000, 4000], r"weight '.*' is \(.*\) in the file, its config's model has \(.*4000.*\)"),
 ])
@@ -68,8 +70,10 @@ def test_baseline_configs_are_held_to_the_limits(tmp_path):
     path = tmp_path / "model.pt"
     wg.DynamicsModel(wg.ModelConfig(architecture="gs_dynamics", gs_dynamics={"hidden": 8, "steps": 1})).save(path)
     ckpt = torch.load(path, weights_only=True)
-    for edit, message in [({"hidden": 10**7}, r"config field 'gs_dynamics.hidden' asks for 10000000, over MAX_MODEL_WIDTH"),
-                          ({"steps": 10**6}, r"config field 'gs_dynamics.steps' asks for 1000000, over MAX_MODEL_LAYERS"),
+    for edit, message in [({"hidden": 10**7},
+                           r"config field 'gs_dynamics.hidden' asks for 10000000, over MAX_MODEL_WIDTH"),
+                          ({"steps": 10**6},
+                           r"config field 'gs_dynamics.steps' asks for 1000000, over MAX_MODEL_LAYERS"),
                           ({"steps": 2}, r"its weights do not match its config's model \(missing \['net.message.1")]:
         torch.save({"config": {**ckpt["config"], "gs_dynamics": {**ckpt["config"]["gs_dynamics"], **edit}},
                     "state_dict": ckpt["state_dict"]}, path)

@@ -1,12 +1,11 @@
 """The bundled models: found by name, described, evaluated on any data root."""
 
 import pytest
+from conftest import FIXTURE_ROOT
 
 import warpgs as wg
 from warpgs.evaluate import evaluate_checkpoint
 from warpgs.model import bundled_checkpoints, resolve_checkpoint
-
-from conftest import FIXTURE_ROOT
 
 
 def test_bundled_models_load_by_name():

@@ -7,11 +7,11 @@ import sys
 
 import pytest
 import torch
+from test_train import tiny_config, tiny_root  # noqa: F401  (the module-scoped dataset fixture)
 
 import warpgs as wg
 from warpgs.distributed import init_world
 from warpgs.train import train
-from test_train import tiny_config, tiny_root  # noqa: F401  (the module-scoped dataset fixture)
 
 
 def test_two_gloo_ranks_match_one_process(tiny_root, tmp_path):  # noqa: F811
@@ -34,7 +34,8 @@ def test_two_gloo_ranks_match_one_process(tiny_root, tmp_path):  # noqa: F811
     assert len(ends) == cfg.epochs
     assert all(len(r["rank_parameter_digests"]) == 2 and len(set(r["rank_parameter_digests"])) == 1 for r in ends)
     # The same losses were logged (global means over both ranks' windows).
-    losses = lambda run: [r["loss"] for r in map(json.loads, (tmp_path / run / "metrics.jsonl").read_text().splitlines())  # noqa: E731
+    losses = lambda run: [r["loss"] for r in map(json.loads,  # noqa: E731
+                                                 (tmp_path / run / "metrics.jsonl").read_text().splitlines())
                           if "event" not in r]
     assert losses("ddp") == pytest.approx(losses("single"), rel=1e-4)
 

@@ -4,12 +4,12 @@ import json
 
 import pytest
 import torch
+from test_train import tiny_config, tiny_root  # noqa: F401  (the module-scoped dataset fixture)
 
 import warpgs.checkpoint
 import warpgs.train
 from warpgs.checkpoint import config_hash, load_checkpoint
 from warpgs.train import train
-from test_train import tiny_config, tiny_root  # noqa: F401  (the module-scoped dataset fixture)
 
 
 def _records(run):

@@ -194,7 +194,8 @@ def scene_copy(work):
     return dst
 
 
-image_damage = st.sampled_from(["wider", "taller", "gray", "rgba", "uint16", "uint8", "truncated", "not_png", "labels_big"])
+image_damage = st.sampled_from(["wider", "taller", "gray", "rgba", "uint16", "uint8", "truncated", "not_png",
+                                "labels_big"])
 
 
 def _write_damaged(path: Path, original: np.ndarray, how: str) -> None:
@@ -301,13 +302,13 @@ _MB = 1 << 20
 shapes = st.lists(st.one_of(st.integers(0, 40), st.integers(2**20, 2**40), st.integers(2**61, 2**63 - 1)),
                   max_size=4).map(tuple)
 small_shapes = st.lists(st.integers(0, 8), max_size=3).map(tuple)
-dtypes = st.sampled_from(["<f4", "<f8", "|u1", "<i8", "|b1", "<c16", "|S7", "|V3", "<U2", "[('a', '<f4'), ('b', '|u1')]",
-                          "[('a', '<f4', (1000, 1000))]", "[('m', '<f8', (2, 3))]"])
+dtypes = st.sampled_from(["<f4", "<f8", "|u1", "<i8", "|b1", "<c16", "|S7", "|V3", "<U2",
+                          "[('a', '<f4'), ('b', '|u1')]", "[('a', '<f4', (1000, 1000))]", "[('m', '<f8', (2, 3))]"])
 
 
 @FUZZ
-@given(shape=st.one_of(small_shapes, shapes), descr=dtypes, fortran=st.booleans(), data_bytes=st.one_of(st.just("exact"), st.integers(0, 4096)),
-       compress=st.booleans())
+@given(shape=st.one_of(small_shapes, shapes), descr=dtypes, fortran=st.booleans(),
+       data_bytes=st.one_of(st.just("exact"), st.integers(0, 4096)), compress=st.booleans())
 def test_npz_header_shape_and_dtype_lies(work, shape, descr, fortran, data_bytes, compress):
     """Any shape (up to 2^63 per axis) and dtype over any amount of data: an array whose bytes the entry
     holds, or a ValueError before anything near the declared size is allocated."""

@@ -196,7 +196,8 @@ def test_reads_the_fixture_scene_unchanged(fixture_scene):
 def test_npz_without_time_axis_and_colour_only(tmp_path):
     n = 4
     rgb = np.random.rand(n, 3).astype(np.float32)
-    np.savez(tmp_path / "a.npz", means3D=np.zeros((n, 3), np.float32), unnorm_rotations=np.tile([1, 0, 0, 0], (n, 1)).astype(np.float32),
+    np.savez(tmp_path / "a.npz", means3D=np.zeros((n, 3), np.float32),
+             unnorm_rotations=np.tile([1, 0, 0, 0], (n, 1)).astype(np.float32),
              log_scales=np.zeros((n, 3), np.float32), logit_opacities=np.zeros((n, 1), np.float32), rgb_colors=rgb)
     g = wg.Gaussians.load(tmp_path / "a.npz")
     assert g.sh_degree == 0 and np.allclose(SH_C0 * g.sh[:, 0].numpy() + 0.5, rgb, atol=1e-6)
@@ -213,7 +214,8 @@ def test_npz_without_time_axis_and_colour_only(tmp_path):
 ])
 def test_bad_npz_names_file_and_field(tmp_path, mutate, match):
     n = 4
-    arrays = dict(means3D=np.zeros((1, n, 3), np.float32), unnorm_rotations=np.tile([1, 0, 0, 0], (1, n, 1)).astype(np.float32),
+    arrays = dict(means3D=np.zeros((1, n, 3), np.float32),
+                  unnorm_rotations=np.tile([1, 0, 0, 0], (1, n, 1)).astype(np.float32),
                   log_scales=np.zeros((1, n, 3), np.float32), logit_opacities=np.zeros((1, n, 1), np.float32),
                   shs=np.zeros((1, n, 16, 3), np.float32))
     mutate(arrays)

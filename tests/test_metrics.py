@@ -5,7 +5,6 @@ import pytest
 import torch
 from scipy.ndimage import gaussian_filter
 
-import warpgs as wg
 from warpgs.baselines import constant_velocity, constant_velocity_gravity, stay_still
 from warpgs.metrics import chamfer_cm, delta_avg, delta_counts, psnr, ssim
 

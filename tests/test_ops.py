@@ -37,7 +37,8 @@ def _assert_same_neighbour_sets(idx, d2, points, queries, k, radius):
         if a != b:  # allowed only for ties at the k-th distance
             kth = ours_d[q][fin[q]].max()
             for j in a ^ b:
-                assert abs(np.linalg.norm(points[j].cpu().double().numpy() - queries[q].cpu().double().numpy()) - kth) < 1e-6
+                gap = np.linalg.norm(points[j].cpu().double().numpy() - queries[q].cpu().double().numpy())
+                assert abs(gap - kth) < 1e-6
 
 
 @pytest.mark.parametrize("device", DEVICES)
@@ -252,7 +253,8 @@ def test_fit_rigid_noisy_matches_svd_reference_and_gradients(device):
     R, t = ops.fit_rigid(ins[0], ins[1], seg.to(device), 4, weights=ins[2])
     Rr, tr = ref.fit_rigid(rins[0], rins[1], seg, 4, weights=rins[2])
     assert torch.allclose(R.cpu(), Rr, atol=1e-10) and torch.allclose(t.cpu(), tr, atol=1e-10)
-    gR, gt = torch.randn(4, 3, 3, generator=gen, dtype=torch.float64), torch.randn(4, 3, generator=gen, dtype=torch.float64)
+    gR = torch.randn(4, 3, 3, generator=gen, dtype=torch.float64)
+    gt = torch.randn(4, 3, generator=gen, dtype=torch.float64)
     ga = torch.autograd.grad((R * gR.to(device)).sum() + (t * gt.to(device)).sum(), ins)
     gr = torch.autograd.grad((Rr * gR).sum() + (tr * gt).sum(), rins)
     for name, a, b in zip(["src", "dst", "weights"], ga, gr):
@@ -266,7 +268,8 @@ def test_fit_rigid_gradcheck_float64_and_near_symmetric_spread():
     src[6:] = torch.tensor([[1.0, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 0.3]], dtype=torch.float64)
     dst = src @ _random_rotation(gen, torch.float64).T + 0.1 * torch.randn(11, 3, generator=gen, dtype=torch.float64)
     wts = torch.rand(11, generator=gen, dtype=torch.float64) + 0.5
-    fn = lambda a, b, c: torch.cat([x.reshape(-1) for x in ops.fit_rigid(a, b, seg, 2, weights=c)])
+    def fn(a, b, c):
+        return torch.cat([x.reshape(-1) for x in ops.fit_rigid(a, b, seg, 2, weights=c)])
     assert torch.autograd.gradcheck(fn, tuple(t.requires_grad_() for t in (src, dst, wts)))
 
 
@@ -302,8 +305,10 @@ def test_fit_rigid_fallbacks():
     (lambda: ops.radius_neighbors(torch.rand(5, 3, dtype=torch.float16), 0.1), TypeError, "points: expected dtype"),
     (lambda: ops.voxel_clusters(torch.rand(5, 3), 0.0), ValueError, "cell_size"),
     (lambda: ops.voxel_clusters(torch.rand(5, 3) * 1e6, 0.01), ValueError, "points: span cells"),
-    (lambda: ops.voxel_clusters(torch.rand(5, 3), 0.1, torch.full((5,), 1 << 15)), ValueError, "groups: expected values"),
-    (lambda: ops.voxel_pool(torch.rand(5, 2), torch.tensor([0, 1, 2, 3, 9]), 4), ValueError, "cluster: values must lie"),
+    (lambda: ops.voxel_clusters(torch.rand(5, 3), 0.1, torch.full((5,), 1 << 15)),
+     ValueError, "groups: expected values"),
+    (lambda: ops.voxel_pool(torch.rand(5, 2), torch.tensor([0, 1, 2, 3, 9]), 4),
+     ValueError, "cluster: values must lie"),
     (lambda: ops.voxel_unpool(torch.rand(3, 2), torch.tensor([0, 3])), ValueError, "cluster: values must lie"),
     (lambda: ops.masked_pointconv_aggregate(torch.rand(4, 3), torch.rand(2, 2, 4), torch.tensor([[0, 4], [1, 1]]),
                                             torch.rand(2, 2)), ValueError, "idx: values must be -1"),
@@ -313,12 +318,15 @@ def test_fit_rigid_fallbacks():
                                             torch.rand(2, 2)), TypeError, "w: expected dtype"),
     (lambda: ops.masked_pointconv_aggregate(torch.rand(4, 3), torch.rand(2, 2, 4), torch.zeros(2, 2, dtype=torch.int32),
                                             torch.rand(2, 2)), TypeError, "idx: expected dtype"),
-    (lambda: ops.masked_pointconv_aggregate(torch.full((4, 3), float("nan")), torch.rand(2, 2, 4), torch.zeros(2, 2).long(),
-                                            torch.rand(2, 2)), ValueError, "x: contains NaN"),
-    (lambda: ops.fit_rigid(torch.rand(5, 3), torch.rand(4, 3), torch.zeros(5).long(), 1), ValueError, "dst: expected shape"),
+    (lambda: ops.masked_pointconv_aggregate(torch.full((4, 3), float("nan")), torch.rand(2, 2, 4),
+                                            torch.zeros(2, 2).long(), torch.rand(2, 2)), ValueError, "x: contains NaN"),
+    (lambda: ops.fit_rigid(torch.rand(5, 3), torch.rand(4, 3), torch.zeros(5).long(), 1),
+     ValueError, "dst: expected shape"),
     (lambda: ops.fit_rigid(torch.rand(5, 3), torch.rand(5, 3), torch.zeros(5).long(), 0), ValueError, "num_segments"),
-    (lambda: ops.fit_rigid(torch.rand(5, 3), torch.rand(5, 3), torch.full((5,), 2), 2), ValueError, "segment_ids: values"),
-    (lambda: ops.fit_rigid(torch.rand(5, 3), torch.rand(5, 3), torch.zeros(5).long(), 1, -torch.ones(5)), ValueError, "weights: must be >= 0"),
+    (lambda: ops.fit_rigid(torch.rand(5, 3), torch.rand(5, 3), torch.full((5,), 2), 2),
+     ValueError, "segment_ids: values"),
+    (lambda: ops.fit_rigid(torch.rand(5, 3), torch.rand(5, 3), torch.zeros(5).long(), 1, -torch.ones(5)),
+     ValueError, "weights: must be >= 0"),
 ])
 def test_bad_inputs_get_clear_errors(call, err, match):
     with pytest.raises(err, match=match):
@@ -346,8 +354,8 @@ def test_knn_far_from_the_origin(device):
     idx, row_splits = ops.radius_neighbors(far.to(device), 0.03)
     ridx, rsplits = ref.radius_neighbors(near.to(device), 0.03)
     assert torch.equal(row_splits, rsplits)
-    with pytest.raises(ValueError, match=r"points: torch.float32 coordinates 3(\.\d+)?e\+07 m from the origin are up to "
-                                         r"\d.\d+ m apart, coarser than radius / KNN_RADIUS_RESOLUTION"):
+    with pytest.raises(ValueError, match=r"points: torch.float32 coordinates 3(\.\d+)?e\+07 m from the origin "
+                                         r"are up to \d.\d+ m apart, coarser than radius / KNN_RADIUS_RESOLUTION"):
         ops.knn(far.float().to(device), 8, 0.03)
     spread = torch.tensor([[0.0, 0, 0], [1e6, 0, 0]], dtype=torch.float64, device=device)
     with pytest.raises(ValueError, match=r"points: a scene spans 1e\+06 m from its first point"):

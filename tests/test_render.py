@@ -104,7 +104,8 @@ def test_gradients_match_reference_autograd(device, kind):
     g = scene(kind, n=50, seed=7)
     cams = cameras(2)
     gen = torch.Generator().manual_seed(0)
-    cot = [torch.randn(2, H, W, 3, generator=gen), torch.randn(2, H, W, generator=gen), torch.randn(2, H, W, generator=gen)]
+    cot = [torch.randn(2, H, W, 3, generator=gen), torch.randn(2, H, W, generator=gen),
+           torch.randn(2, H, W, generator=gen)]
 
     def ours(f):
         o = wg.render(wg.Gaussians(*[t.to(device) for t in f]), cams.to(device))
@@ -190,7 +191,8 @@ def test_block_batches_match_the_reference_with_cpu_blocks(cpu_blocks, kind):
     g = scene(kind, n=800, seed=5)  # up to ~620 Gaussians a tile: several batches of 256
     cams = cameras(2)
     gen = torch.Generator().manual_seed(2)
-    cot = [torch.randn(2, H, W, 3, generator=gen), torch.randn(2, H, W, generator=gen), torch.randn(2, H, W, generator=gen)]
+    cot = [torch.randn(2, H, W, 3, generator=gen), torch.randn(2, H, W, generator=gen),
+           torch.randn(2, H, W, generator=gen)]
     rgb, alpha, depth = ref.render(g.means, g.quats, g.log_scales, g.logit_opacities, g.sh, cams.K, cams.w2c, W, H)
     out = wg.render(g, cams)
     for ours, theirs in ((out.rgb, rgb), (out.alpha, alpha), (out.depth, depth)):

@@ -114,7 +114,7 @@ def test_captured_steps_replay_the_eager_steps():
 @pytest.mark.gpu
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
 def test_captured_step_reports_its_flags(monkeypatch):
-    
+
     monkeypatch.setattr(step_module, "GRAPH_CHECK_STEPS", 2)
     model = _cuda_model()
     positions, quats, ids = [t.to("cuda") for t in touching_objects(100)]

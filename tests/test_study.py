@@ -4,10 +4,10 @@ import json
 
 import numpy as np
 import pytest
+from test_train import tiny_root  # noqa: F401  (the module-scoped dataset fixture)
 
 from warpgs.study import _welch_worse, run_study, study_report
 from warpgs.train import TrainConfig
-from test_train import tiny_root  # noqa: F401  (the module-scoped dataset fixture)
 
 
 def test_welch_test_marks_only_clear_differences():
@@ -59,4 +59,5 @@ def test_scaling_rows_train_on_the_first_n_scenes(tmp_path, tiny_root):  # noqa:
     (train_set,), (val_set,) = _datasets(root, cfg, verbose=False)
     assert [s.name for s in train_set.scenes] == ["scene_00000"] and [s.name for s in val_set.scenes] == ["scene_00002"]
     with pytest.raises(ValueError, match="train_scenes: .* has 2 training scenes after holding back 1, fewer than 3"):
-        _datasets(root, build(TrainConfig, {"scenarios": ["bowling"], "validation_scenes": 1, "train_scenes": 3}), False)
+        _datasets(root, build(TrainConfig, {"scenarios": ["bowling"], "validation_scenes": 1, "train_scenes": 3}),
+                  False)

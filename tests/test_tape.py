@@ -55,7 +55,8 @@ def _grad(a) -> torch.Tensor:
 @pytest.mark.parametrize("device", DEVICES)
 def test_render_on_tape_matches_torch_and_finite_differences(device):
     g = random_gaussians(12, sh_degree=1, seed=11)
-    g = g.replace(means=g.means + torch.tensor([0.0, 0.0, 0.1]), log_scales=torch.tensor([[-2.2, -3.0, -3.6]]).repeat(12, 1),
+    g = g.replace(means=g.means + torch.tensor([0.0, 0.0, 0.1]),
+                  log_scales=torch.tensor([[-2.2, -3.0, -3.6]]).repeat(12, 1),
                   logit_opacities=torch.full((12,), -0.5)).to(device)
     cams = wg.Cameras.ring(num_cameras=4, width=32, height=24, radius=0.6, elevation=0.4,
                            target=(0.0, 0.0, 0.1)).to(device)

@@ -26,7 +26,7 @@ import torch
 import warp as wp
 
 from . import ops
-from .bridge import active_tape, torch_on_warp_stream, wxyz_to_xyzw, xyzw_to_wxyz
+from .bridge import active_tape, torch_on_warp_stream, xyzw_to_wxyz
 from .cameras import Cameras
 from .gaussians import Gaussians
 from .render import render as _render_torch

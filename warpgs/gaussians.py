@@ -296,7 +296,8 @@ class Gaussians:
             kind = None if g.object_ids is None else g.object_ids.ndim
             kind0 = None if scenes[0].object_ids is None else scenes[0].object_ids.ndim
             if kind != kind0:
-                raise ValueError(f"scenes[{i}]: object_ids kind differs from scenes[0] (all hard, all soft or all none)")
+                raise ValueError(f"scenes[{i}]: object_ids kind differs from scenes[0] "
+                                 "(all hard, all soft or all none)")
         counts = torch.tensor([len(g) for g in scenes], dtype=torch.int64)
         offsets = torch.cat([torch.zeros(1, dtype=torch.int64), counts.cumsum(0)]).to(scenes[0].device)
         fields = {name: torch.cat([getattr(g, name) for g in scenes]) for name in cls._FLOAT_FIELDS}

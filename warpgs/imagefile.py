@@ -20,7 +20,8 @@ __all__ = ["png_size", "read_png", "MAX_IMAGE_PIXELS"]
 
 MAX_IMAGE_PIXELS = 1 << 26  # width x height of any image read (8192 x 8192; the cameras are far smaller)
 _SIGNATURE = b"\x89PNG\r\n\x1a\n"
-_IHDR = struct.Struct(">I4sIIBBBBBI")  # length, b"IHDR", width, height, depth, colour, compression, filter, interlace, CRC
+# length, b"IHDR", width, height, depth, colour, compression, filter, interlace, CRC
+_IHDR = struct.Struct(">I4sIIBBBBBI")
 
 
 def _size_from_header(path: Path, head: bytes) -> tuple[int, int]:

@@ -37,7 +37,8 @@ def write_ply(path: str | os.PathLike, columns: dict[str, np.ndarray], comments:
     arrays = {name: np.ascontiguousarray(col) for name, col in columns.items()}
     n = {a.shape for a in arrays.values()}
     if len(n) != 1 or len(next(iter(n))) != 1:
-        raise ValueError(f"columns: expected 1-D arrays of one length, got shapes { {k: a.shape for k, a in arrays.items()} }")
+        shapes = {k: a.shape for k, a in arrays.items()}
+        raise ValueError(f"columns: expected 1-D arrays of one length, got shapes {shapes}")
     count = next(iter(n))[0]
     fields = []
     for name, a in arrays.items():
@@ -64,7 +65,8 @@ def read_ply(path: str | os.PathLike) -> dict[str, np.ndarray]:
         head = f.read(MAX_HEADER_BYTES)
         end = head.find(b"end_header")
         if not head.startswith(b"ply") or end < 0:
-            raise ValueError(f"{path}: not a PLY file (no 'ply' magic or no 'end_header' in the first {MAX_HEADER_BYTES} bytes)")
+            raise ValueError(f"{path}: not a PLY file "
+                             f"(no 'ply' magic or no 'end_header' in the first {MAX_HEADER_BYTES} bytes)")
         nl = head.find(b"\n", end)
         if nl < 0:
             raise ValueError(f"{path}: PLY header is not terminated by a newline")
@@ -75,7 +77,8 @@ def read_ply(path: str | os.PathLike) -> dict[str, np.ndarray]:
             if name == "vertex":
                 break
             if fmt == "ascii" or any(t is None for _, t in props):
-                raise ValueError(f"{path}: element {name!r} before 'vertex' cannot be skipped (list properties or ascii)")
+                raise ValueError(f"{path}: element {name!r} before 'vertex' cannot be skipped "
+                                 "(list properties or ascii)")
             skip += count * int(np.dtype([(p, t) for p, t in props]).itemsize)
         else:
             raise ValueError(f"{path}: PLY file has no 'vertex' element")

@@ -240,7 +240,8 @@ def _setup(gaussians, cameras, background, sh_degree, camera_scenes) -> tuple[_S
     if sh_degree is None:
         sh_degree = gaussians.sh_degree
     if not isinstance(sh_degree, int) or not 0 <= sh_degree <= gaussians.sh_degree:
-        raise ValueError(f"sh_degree: expected an int in 0..{gaussians.sh_degree} (the Gaussians' degree), got {sh_degree!r}")
+        raise ValueError(f"sh_degree: expected an int in 0..{gaussians.sh_degree} (the Gaussians' degree), "
+                         f"got {sh_degree!r}")
     b, c, n = gaussians.num_scenes, len(cameras), len(gaussians)
     # What the launches need on the host, read in one go (each read waits for the device): the
     # range of given camera_scenes (a value check) and the largest packed scene.

@@ -73,7 +73,8 @@ class State:
         if previous_means is None:
             previous_means = means.expand(2, -1, -1)
         if tuple(previous_means.shape) != (2, len(gaussians), 3):
-            raise ValueError(f"previous_means: expected shape (2, {len(gaussians)}, 3), got {tuple(previous_means.shape)}")
+            raise ValueError(f"previous_means: expected shape (2, {len(gaussians)}, 3), "
+                             f"got {tuple(previous_means.shape)}")
         positions = torch.cat([previous_means.to(means), means[None]])
         return cls.from_torch(positions, gaussians.quats, gaussians.object_ids, gaussians.offsets)
 
@@ -87,10 +88,12 @@ def _check_state(name: str, s: State, device) -> None:
     if not isinstance(s, State):
         raise TypeError(f"{name}: expected warpgs.State, got {type(s).__name__}")
     if s.positions.dtype != wp.vec3 or s.positions.ndim != 2 or s.positions.shape[0] != 3:
-        raise ValueError(f"{name}.positions: expected a (3, N) wp.vec3 array, got {s.positions.dtype} {s.positions.shape}")
+        raise ValueError(f"{name}.positions: expected a (3, N) wp.vec3 array, "
+                         f"got {s.positions.dtype} {s.positions.shape}")
     n = s.positions.shape[1]
     if s.rotations.dtype != wp.quat or s.rotations.shape != (n,):
-        raise ValueError(f"{name}.rotations: expected a ({n},) wp.quat array, got {s.rotations.dtype} {s.rotations.shape}")
+        raise ValueError(f"{name}.rotations: expected a ({n},) wp.quat array, "
+                         f"got {s.rotations.dtype} {s.rotations.shape}")
     if s.object_ids.shape[0] != n:
         raise ValueError(f"{name}.object_ids: expected {n} rows, got {s.object_ids.shape}")
     for field in ("positions", "rotations", "object_ids"):

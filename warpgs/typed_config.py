@@ -130,7 +130,8 @@ def parse_override(cls, pair: str) -> dict:
             raise ValueError(f"--set {path}: {'.'.join(keys[:depth])} has no fields")
         fields = {f.name for f in dataclasses.fields(kind) if f.init}
         if key not in fields:
-            raise ValueError(f"--set {path}: unknown {kind.__name__} field {where!r} (known: {', '.join(sorted(fields))})")
+            raise ValueError(f"--set {path}: unknown {kind.__name__} field {where!r} "
+                             f"(known: {', '.join(sorted(fields))})")
         kind = _hints(kind)[key]
         origin, args = typing.get_origin(kind), typing.get_args(kind)
         if origin in (typing.Union, types.UnionType) and depth < len(keys) - 1:

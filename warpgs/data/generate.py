@@ -254,7 +254,8 @@ def generate_scene(out_dir: Path, scenario: str, seed: int, cams: Cameras, num_f
              kinds=np.array([o.kind for o in scene.objects]), extents=np.array([o.extents for o in scene.objects]),
              masses=np.array([o.mass for o in scene.objects]), frictions=np.array([o.friction for o in scene.objects]),
              seg_colors=seg_colours, times=np.arange(total) / FPS)
-    params = {"scenario": scenario, "seed": seed, "first_video_frame": first, "simulator": "newton SolverXPBD", "fps": FPS,
+    params = {"scenario": scenario, "seed": seed, "first_video_frame": first, "simulator": "newton SolverXPBD",
+              "fps": FPS,
               "substeps_per_frame": SUBSTEPS, "n_frames_gs": num_frames, "n_frames_rgb": total,
               "table_friction": scene.table_friction, "obj_pose_noise": noise, "clean": clean,
               "objects": [{"kind": o.kind, "size": list(o.size), "mass": o.mass, "friction": o.friction,

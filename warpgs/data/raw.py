@@ -31,9 +31,9 @@ import torch
 
 from ..atomic import atomic_write
 from ..cameras import Cameras
+from ..imagefile import read_png
 from ..npzfile import load_npz
 from .generate import _write_png
-from ..imagefile import read_png
 from .scene import Scene
 
 __all__ = ["RawScene", "simulate_raw_scene"]

@@ -43,8 +43,8 @@ from ..cameras import Cameras
 from ..gaussians import Gaussians
 from ..imagefile import read_png
 from ..model.rotations import matrix_to_quat, quat_multiply
-from ..render import assign_object_ids
 from ..npzfile import load_npz
+from ..render import assign_object_ids
 
 __all__ = ["Scene", "Sample", "SceneDataset", "colour_key", "scene_number", "RELEASE_EXCLUDED_SCENES"]
 
@@ -160,14 +160,16 @@ class Scene:
                 raise ValueError(f"{path}: obj_id_to_color[{cam!r}] entries must be (id, [r, g, b]) ({e})") from e
             for i, rgb in pairs:
                 if len(rgb) != 3 or not all(0 <= c <= 255 for c in rgb):
-                    raise ValueError(f"{path}: obj_id_to_color[{cam!r}]: colour {list(rgb)} is not an RGB triple 0..255")
+                    raise ValueError(f"{path}: obj_id_to_color[{cam!r}]: colour {list(rgb)} "
+                                     "is not an RGB triple 0..255")
                 if by_colour.setdefault(rgb, i) != i:
                     raise ValueError(f"{path}: obj_id_to_color gives colour {list(rgb)} two ids, "
                                      f"{by_colour[rgb]} and {i} (camera {cam!r})")
         by_id: dict[int, tuple] = {}
         for rgb, i in by_colour.items():
             if by_id.setdefault(i, rgb) != rgb:
-                raise ValueError(f"{path}: obj_id_to_color gives object {i} two colours, {list(by_id[i])} and {list(rgb)}")
+                raise ValueError(f"{path}: obj_id_to_color gives object {i} two colours, "
+                                 f"{list(by_id[i])} and {list(rgb)}")
         if sorted(by_id) != list(range(1, len(by_id) + 1)):
             raise ValueError(f"{path}: obj_id_to_color ids must be 1..M, got {sorted(by_id)}")
         return np.array([by_id[i] for i in sorted(by_id)], dtype=np.uint8)

@@ -60,7 +60,8 @@ class Rollout:
             raise TypeError(f"cameras: expected warpgs.Cameras or None, got {type(self.cameras).__name__}")
         if not isinstance(self.name, str) or not self.name or not (self.name[0].isalpha() or self.name[0] == "_") \
                 or not all(c.isalnum() or c == "_" for c in self.name):
-            raise ValueError(f"name: expected letters, digits and underscores starting with a letter, got {self.name!r}")
+            raise ValueError(f"name: expected letters, digits and underscores starting with a letter, "
+                             f"got {self.name!r}")
         if isinstance(self.input_frames, bool) or not isinstance(self.input_frames, int) \
                 or not 0 <= self.input_frames <= t:
             raise ValueError(f"input_frames: expected an int in [0, {t}], got {self.input_frames!r}")

@@ -23,8 +23,15 @@ from torch import nn
 from .. import ops
 from ..atomic import atomic_write
 from ..checkpoint import check_model_checkpoint
-from ..checks import (check_object_count, check_offsets, check_quats, check_tensor, checked_range,
-                      trusted_values, value_range)
+from ..checks import (
+    check_object_count,
+    check_offsets,
+    check_quats,
+    check_tensor,
+    checked_range,
+    trusted_values,
+    value_range,
+)
 from ..gaussians import scene_index
 from ..kernels.voxel import CELL_BITS
 from .config import ModelConfig
@@ -32,7 +39,8 @@ from .hierarchy import PAIRS, build_hierarchy
 from .rotations import matrix_to_quat, quat_multiply, rotation_6d_to_matrix
 from .unet import UNet
 
-__all__ = ["DynamicsModel", "StepPlan", "rollout", "membership", "PRETRAINED", "bundled_checkpoints", "resolve_checkpoint"]
+__all__ = ["DynamicsModel", "StepPlan", "rollout", "membership", "PRETRAINED", "bundled_checkpoints",
+           "resolve_checkpoint"]
 
 PRETRAINED = "default_quick"  # assets/checkpoints: trained by `python -m warpgs.train` (quick preset)
 
@@ -93,7 +101,8 @@ class StepPlan:
     def problems(self, flags: int) -> list[str]:
         """What the bits of ``flags`` (an int read from ``self.flags``) say, in words."""
         words = {self.FLAG_OVERFLOW: f"a voxel level overflowed its capacity {self.capacities}",
-                 self.FLAG_BAD_IDS: f"object ids outside [0, {self.num_objects}) (hard) or negative / non-finite (soft)",
+                 self.FLAG_BAD_IDS: f"object ids outside [0, {self.num_objects}) (hard) "
+                                    "or negative / non-finite (soft)",
                  self.FLAG_NON_FINITE: "NaN or Inf in positions or rotations",
                  self.FLAG_OUT_OF_GRID: "positions beyond the voxel grid's reach"}
         return [text for bit, text in words.items() if flags & bit]
