@@ -323,10 +323,11 @@ def main(argv=None) -> None:
     reports = []
     try:
         for run in a.run:
+            if a.reuse and (run / "eval.json").is_file():
+                continue
             if not (run / "config.json").is_file() or not (run / "model.pt").is_file():
                 raise ValueError(f"--run: {run} is not a finished run folder (it needs config.json and model.pt)")
-            if not (a.reuse and (run / "eval.json").is_file()):
-                reports.append(evaluate_run(run, a.data, device=device))
+            reports.append(evaluate_run(run, a.data, device=device))
         if len(a.run) > 1:
             report = summarize_runs(a.run)
         else:
