@@ -227,6 +227,7 @@ def test_paper_preset_per_scenario_on_the_released_layout_from_the_command_line(
     shutil.copytree(fixture_scene, root / "bowling" / "train" / "scene_00013")  # excluded by the paper: skipped
     run = tmp_path / "run"
     small = ["epochs=1", "samples_per_scene=1", "batch_size=1", "validation_scenes=0", "hard_example_mining=false",
+             "loader_workers=2",
              "model.widths=[8,16,16]", "model.head_hidden=[16]", "device=cpu"]
     train_main(["--preset", "paper", "--scenario", "bowling", "--data", str(root), "--run", str(run)]
                + [arg for pair in small for arg in ("--set", pair)])
@@ -240,3 +241,12 @@ def test_paper_preset_per_scenario_on_the_released_layout_from_the_command_line(
     with pytest.raises(SystemExit) as e:
         eval_main(["--run", str(tmp_path / "nowhere")])
     assert e.value.code == 2
+
+
+def test_loader_workers_and_batched_mining_change_nothing(tiny_root, tmp_path):
+    # Windows read by two worker processes, and hard-example scores taken batch_size at a time, give the
+    # run of the loop reading every window itself.
+    alone = train(tiny_config(tiny_root), tmp_path / "alone", progress=False)
+    workers = train(tiny_config(tiny_root, loader_workers=2), tmp_path / "workers", progress=False)
+    for (name, a), b in zip(alone.state_dict().items(), workers.state_dict().values()):
+        assert torch.equal(a, b), name

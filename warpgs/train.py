@@ -116,6 +116,7 @@ class TrainConfig:
     id_mode: str = "vote"
     validation_scenes: int = 0
     train_scenes: int | None = None  # train on the first N usable scenes per scenario (None: all; the scaling curve)
+    loader_workers: int = 0  # processes reading windows ahead of the training loop (0: the loop reads them)
     views_per_step: int | None = None  # cameras rendered per training window, drawn at random (None: all)
     include_excluded: bool = False  # also train on the scene numbers the paper excluded from the release
     seed: int = 0
@@ -130,6 +131,8 @@ class TrainConfig:
                 raise ValueError(f"{name}: expected an int >= 1, got {getattr(self, name)}")
         if self.views_per_step is not None and self.views_per_step < 1:
             raise ValueError(f"views_per_step: expected None (all cameras) or an int >= 1, got {self.views_per_step}")
+        if self.loader_workers < 0:
+            raise ValueError(f"loader_workers: expected an int >= 0, got {self.loader_workers}")
         if self.train_scenes is not None and self.train_scenes < 1:
             raise ValueError(f"train_scenes: expected None (all) or an int >= 1, got {self.train_scenes}")
         if self.validation_scenes < 0:
@@ -149,6 +152,7 @@ PRESETS = {
                   loss=dict(lambda_rend=0.0), optimizer=dict(warmup_epochs=0.5, milestones=(0.6, 0.85))),
     # paper: one scenario per run (--scenario), the released objective, schedule and augmentation.
     "paper": dict(batch_size=12, epochs=50, samples_per_scene=10, hard_example_mining=True, validation_scenes=2,
+                  loader_workers=8,
                   model=ModelConfig.paper().to_dict()),
 }
 PER_SCENARIO_PRESETS = ("paper",)  # presets that train one scenario per run, as the paper's tables are per scenario
@@ -490,13 +494,14 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, stop_after_step
             plan = _epoch_plan(ds, weights[d], cfg, epoch_rng)
             batches += [(d, plan[i:i + cfg.batch_size]) for i in range(0, len(plan), cfg.batch_size)]
         order = epoch_rng.permutation(len(batches))
-        bar = tqdm(order, desc=f"epoch {epoch + 1}/{cfg.epochs}", disable=not progress)
+        shards = [world.shard(list(range(len(batches[b][1])))) for b in order]
+        loader = _epoch_loader(datasets, [batches[b] for b in order], shards, cfg.loader_workers)
+        bar = tqdm(zip(order, shards, loader), total=len(order), desc=f"epoch {epoch + 1}/{cfg.epochs}",
+                   disable=not progress)
         model.train()
-        for b in bar:
+        for b, mine, samples in bar:
             d, windows = batches[b]
             angles = epoch_rng.uniform(0, 2 * math.pi, len(windows)) if cfg.rotation_augmentation else None
-            mine = world.shard(list(range(len(windows))))
-            samples = [datasets[d][int(windows[i])] for i in mine]
             if angles is not None:
                 samples = [_rotate_sample(s, float(angles[i])) for s, i in zip(samples, mine)]
             if cfg.views_per_step is not None:  # drawn for every window, so that all ranks draw alike
@@ -571,17 +576,52 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, stop_after_step
     return model
 
 
+class _EpochWindows(torch.utils.data.Dataset):
+    """Item k: this rank's samples of the epoch's k-th batch, in the order the training loop takes them."""
+
+    def __init__(self, datasets: list[SceneDataset], batches: list, shards: list):
+        self.datasets, self.batches, self.shards = datasets, batches, shards
+
+    def __len__(self) -> int:
+        return len(self.batches)
+
+    def __getitem__(self, k: int) -> list[Sample]:
+        d, windows = self.batches[k]
+        return [self.datasets[d][int(windows[i])] for i in self.shards[k]]
+
+
+def _as_is(samples: list[Sample]) -> list[Sample]:
+    return samples
+
+
+def _one_torch_thread(_worker: int) -> None:
+    torch.set_num_threads(1)
+
+
+def _epoch_loader(datasets, batches, shards, workers: int) -> torch.utils.data.DataLoader:
+    """The epoch's samples, read by ``workers`` processes ahead of the loop (0: in the loop). Reading has
+    no randomness, so the samples, and the run, are the same for any number of workers."""
+    return torch.utils.data.DataLoader(_EpochWindows(datasets, batches, shards), batch_size=None, shuffle=False,
+                                       num_workers=workers, collate_fn=_as_is, worker_init_fn=_one_torch_thread,
+                                       prefetch_factor=4 if workers else None)
+
+
 def _score_windows(model: DynamicsModel, datasets, cfg: TrainConfig, world: World) -> list:
-    """Hard-example mining: every window's loss, as sampling weights per scene (windows shared out over ranks)."""
+    """Hard-example mining: every window's loss, as sampling weights per scene (windows shared out over ranks,
+    scored ``batch_size`` at a time)."""
     model.eval()
     weights = []
     with torch.no_grad():
         for ds in datasets:
             sizes = ds.window_counts
             flat = torch.zeros(len(ds.windows), dtype=torch.float64)
-            for j in world.shard(list(range(len(ds.windows)))):
-                sample = _sample_to(ds[j], world.device)
-                flat[j] = float(batch_loss(model, [sample], cfg)[0])
+            mine = world.shard(list(range(len(ds.windows))))
+            groups = [mine[i:i + cfg.batch_size] for i in range(0, len(mine), cfg.batch_size)]
+            loader = _epoch_loader([ds], [(0, group) for group in groups], [list(range(len(g))) for g in groups],
+                                   cfg.loader_workers)
+            for group, samples in zip(groups, loader):
+                losses = batch_loss(model, [_sample_to(s, world.device) for s in samples], cfg)
+                flat[group] = losses.double().cpu()
             flat = world.all_reduce_sum(flat).numpy()
             weights.append([np.maximum(part, 1e-8) for part in np.split(flat, np.cumsum(sizes)[:-1])])
     model.train()
