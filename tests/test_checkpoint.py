@@ -6,8 +6,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import warpgs as wg
-import warpgs.model.dynamics
 from warpgs.checkpoint import MAX_MODEL_LAYERS, MAX_MODEL_WIDTH
+from warpgs.model.networks import NETWORKS
 
 SMALL = dict(widths=[8, 16, 16], k=8)
 
@@ -23,13 +23,13 @@ def stored(tmp_path_factory):
 @pytest.fixture
 def built_on(monkeypatch):
     """The devices networks are built on: only the meta device (which allocates nothing) for a refused file."""
-    real, devices = warpgs.model.dynamics.UNet, []
+    real, devices = NETWORKS["warpgs"], []
 
-    def unet(*args, **kwargs):
+    def network(*args, **kwargs):
         devices.append(torch.empty(()).device.type)
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(warpgs.model.dynamics, "UNet", unet)
+    monkeypatch.setitem(NETWORKS, "warpgs", network)
     return devices
 
 

@@ -28,11 +28,7 @@ LAYERS = {
 }
 
 # Upward imports that need a larger restructuring than a move, each with why it is still here.
-EXCEPTIONS = {
-    ("warpgs.model.dynamics", "warpgs.baselines.gs_dynamics"):
-        "DynamicsModel builds the GS-Dynamics baseline network by its architecture name; a network "
-        "interface the model holds (issue 29) removes it",
-}
+EXCEPTIONS: dict[tuple[str, str], str] = {}
 
 TWIN = "warpgs.kernels.reference"
 # Files outside tests/ that may import the twins, each with why.

@@ -115,7 +115,7 @@ def test_gradients_reach_every_parameter(cfg):
     loss.backward()
     missing = [n for n, p in model.named_parameters() if p.grad is None or not bool(p.grad.abs().sum() > 0)]
     assert not missing, f"no gradient reaches {missing}"
-    assert model.rotation_head == (not model.config.pose_fitting)
+    assert model.net.rotation_head == (not model.config.pose_fitting)
 
 
 def test_rollout_and_checkpoint_round_trip(tmp_path, model):
@@ -167,7 +167,7 @@ def test_config_validation(kwargs, match):
 
 
 def test_gs_dynamics_config_bounds_the_skinning_neighbours():
-    from warpgs.baselines.gs_dynamics import GSDynamicsConfig
+    from warpgs.model.networks.gs_dynamics import GSDynamicsConfig
     with pytest.raises(ValueError, match="skin_k: at most 32"):
         GSDynamicsConfig(skin_k=33)
     assert GSDynamicsConfig(skin_k=32).skin_k == 32
@@ -186,21 +186,55 @@ def test_bad_model_inputs(model):
 
 
 def test_knn_plans_are_kept_across_steps_and_never_change_the_result():
-    from warpgs.model.dynamics import KNN_REPLAN_STEPS
     from warpgs.model.hierarchy import PAIRS
+    from warpgs.model.networks.object_centric import KNN_REPLAN_STEPS
 
     torch.manual_seed(0)
     model = wg.DynamicsModel().eval()
     positions, quats, ids = touching_objects(60)
     with torch.no_grad():
         planned = model(positions, quats, ids)
-        assert set(model._knn_stages) == set(PAIRS)  # one plan per (query, source) level pair
-        first = dict(model._knn_stages)
+        assert set(model.net._knn_stages) == set(PAIRS)  # one plan per (query, source) level pair
+        first = dict(model.net._knn_stages)
         for stages in (1, 4):  # any plan, same neighbours
-            model._knn_stages.update({pair: stages for pair in PAIRS})
+            model.net._knn_stages.update({pair: stages for pair in PAIRS})
             again = model(positions, quats, ids)
-            assert model._knn_stages == {pair: stages for pair in PAIRS}  # reused, not re-planned
+            assert model.net._knn_stages == {pair: stages for pair in PAIRS}  # reused, not re-planned
             assert torch.equal(again[0], planned[0]) and torch.equal(again[1], planned[1])
-        model._knn_plan_steps = KNN_REPLAN_STEPS  # the plan's time is up: made afresh
+        model.net._knn_plan_steps = KNN_REPLAN_STEPS  # the plan's time is up: made afresh
         model(positions, quats, ids)
-    assert model._knn_stages == first
+    assert model.net._knn_stages == first
+
+
+def test_a_network_registered_here_is_built_and_run_by_the_model(tmp_path):
+    from warpgs.model.networks import NETWORKS, DynamicsNetwork, register_network
+
+    class ScaledVelocity(DynamicsNetwork):
+        """Moves every Gaussian on by its last velocity times one learned gain, without rotating it."""
+
+        def __init__(self, config):
+            super().__init__()
+            self.gain = torch.nn.Parameter(torch.full((), 0.5))
+
+        def forward(self, positions, object_ids, membership, offsets, plan=None):
+            rotation = torch.eye(3, dtype=positions.dtype).expand(positions.shape[1], 3, 3)
+            return positions[2] + self.gain * (positions[2] - positions[1]), rotation
+
+    with pytest.raises(ValueError, match="architecture: expected one of"):
+        wg.ModelConfig(architecture="scaled_velocity")
+    register_network("scaled_velocity")(ScaledVelocity)
+    try:
+        with pytest.raises(ValueError, match="already names ScaledVelocity"):
+            register_network("scaled_velocity")(ScaledVelocity)
+        model = wg.DynamicsModel(wg.ModelConfig(architecture="scaled_velocity"))
+        assert isinstance(model.net, ScaledVelocity) and list(model.state_dict()) == ["net.gain"]
+        positions, quats, ids = touching_objects(20)
+        x, q = model(positions, quats, ids)
+        assert torch.allclose(x, positions[2] + 0.5 * (positions[2] - positions[1]))
+        assert torch.allclose(q, quats / quats.norm(dim=1, keepdim=True))
+        with pytest.raises(ValueError, match="plan: fixed-shape steps need architecture 'warpgs', not 'scaled_vel"):
+            model.plan(positions, quats, ids)
+        model.save(tmp_path / "model.pt")
+        assert isinstance(wg.DynamicsModel.load(tmp_path / "model.pt").net, ScaledVelocity)
+    finally:
+        del NETWORKS["scaled_velocity"]

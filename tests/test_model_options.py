@@ -9,6 +9,7 @@ from warpgs.model.bottleneck import ObjectBottleneck, RelationalBottleneck, Upsa
 from warpgs.model.config import ModelConfig
 from warpgs.model.hierarchy import PAIRS, Neighbours, build_hierarchy
 from warpgs.model.layers import InteractionBlock, masked_sum
+from warpgs.model.networks.object_centric import ObjectCentricNetwork
 
 
 def _hierarchy(positions, ids, config, training=False):
@@ -219,16 +220,16 @@ def test_rigid_fit_ids(monkeypatch, rule, hard):
     positions, quats, ids = touching_objects(40)
     soft = torch.softmax(3 * torch.eye(3)[ids] + torch.rand(len(ids), 3), 1)
     seen = []
-    fit = model._fit_objects
-    monkeypatch.setattr(model, "_fit_objects", lambda *a: seen.append(a[-1]) or fit(*a))
+    fit = model.net._fit_objects
+    monkeypatch.setattr(model.net, "_fit_objects", lambda *a: seen.append(a[-1]) or fit(*a))
     with torch.no_grad():
         model(positions, quats, soft)
     assert seen == [hard]
     # The argmax fit of soft ids is the hard-id fit of their argmax.
     x, target = positions[2], positions[2] + torch.randn(len(ids), 3) * 0.001
     offsets = torch.tensor([0, len(ids)])
-    a = wg.DynamicsModel._fit_objects(x, target, soft, offsets, hard=True)
-    b = wg.DynamicsModel._fit_objects(x, target, torch.eye(3)[soft.argmax(1)], offsets, hard=True)
+    a = ObjectCentricNetwork._fit_objects(x, target, soft, offsets, hard=True)
+    b = ObjectCentricNetwork._fit_objects(x, target, torch.eye(3)[soft.argmax(1)], offsets, hard=True)
     assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])
 
 

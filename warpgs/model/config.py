@@ -41,9 +41,10 @@ class ModelConfig:
     from", says which value comes from where).
 
     Attributes:
-        architecture: "warpgs" (the paper's object-centric U-Net on the dense Gaussians) or
-            "gs_dynamics" (the GS-Dynamics* baseline, warpgs.baselines.gs_dynamics; its settings in
-            ``gs_dynamics``, a dict of GSDynamicsConfig fields).
+        architecture: the network, a name in ``warpgs.model.networks.NETWORKS``: "warpgs" (the
+            paper's object-centric U-Net on the dense Gaussians) or "gs_dynamics" (the GS-Dynamics*
+            baseline, warpgs.model.networks.gs_dynamics; its settings in ``gs_dynamics``, a dict of
+            GSDynamicsConfig fields).
         parameterisation: "velocity" (x_{t+1} = x_t + v) or "acceleration" (x_{t+1} = x_t + v_t + a).
         object_centric: Object / Relational PointConv split by object IDs; False = one conv
             over all neighbours, every Gaussian one object (the ablation), which also
@@ -106,8 +107,10 @@ class ModelConfig:
     extra: dict = field(default_factory=dict)  # free-form notes kept with checkpoints
 
     def __post_init__(self) -> None:
-        if self.architecture not in ("warpgs", "gs_dynamics"):
-            raise ValueError(f"architecture: expected 'warpgs' or 'gs_dynamics', got {self.architecture!r}")
+        from .networks import NETWORKS  # here, not at the top: the networks import this module
+
+        if self.architecture not in NETWORKS:
+            raise ValueError(f"architecture: expected one of {sorted(NETWORKS)}, got {self.architecture!r}")
         if self.parameterisation not in ("velocity", "acceleration"):
             raise ValueError(f"parameterisation: expected 'velocity' or 'acceleration', got {self.parameterisation!r}")
         for name, choices in (("block", BLOCKS), ("pooling", POOLINGS), ("id_similarity", ID_SIMILARITIES),

@@ -1,11 +1,10 @@
-"""The dynamics model: features, the U-Net, integration and per-object pose fitting.
+"""The dynamics model: input checks, the network of ``ModelConfig.architecture``, rotations, plans.
 
-The network knows no physics: it maps normalised per-Gaussian features
-[v_{t-1}, v_t, z_{t-1}, z_t] to a normalised velocity (or acceleration). This
-wrapper builds the features, integrates, and (with pose fitting) replaces each
-object's predicted motion by its best rigid motion, which also rotates the
-Gaussians. Training, ``rollout`` and ``warpgs.step`` all go through
-:meth:`DynamicsModel.forward`.
+The network (``warpgs.model.networks``) knows no physics: it maps normalised per-Gaussian
+features [v_{t-1}, v_t, z_{t-1}, z_t] to a normalised velocity (or acceleration), integrates it
+and returns next positions and rotation increments. This wrapper checks the inputs, builds the ID
+vectors and applies the rotations to the Gaussians. Training, ``rollout`` and ``warpgs.step`` all
+go through :meth:`DynamicsModel.forward`.
 """
 
 from __future__ import annotations
@@ -20,7 +19,6 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from .. import ops
 from ..atomic import atomic_write
 from ..checkpoint import check_model_checkpoint
 from ..checks import (
@@ -32,12 +30,10 @@ from ..checks import (
     trusted_values,
     value_range,
 )
-from ..gaussians import scene_index
 from ..kernels.voxel import CELL_BITS
 from .config import ModelConfig
-from .hierarchy import PAIRS, build_hierarchy
-from .rotations import matrix_to_quat, quat_multiply, rotation_6d_to_matrix
-from .unet import UNet
+from .networks import NETWORKS
+from .rotations import matrix_to_quat, quat_multiply
 
 __all__ = ["DynamicsModel", "StepPlan", "rollout", "membership", "PRETRAINED", "bundled_checkpoints",
            "resolve_checkpoint"]
@@ -68,7 +64,6 @@ def membership(object_ids: torch.Tensor, num_gaussians: int, object_centric: boo
     return object_ids.float()
 
 
-KNN_REPLAN_STEPS = 64  # steps a knn search plan is reused before it is made afresh
 PLAN_HEADROOM = 2.0  # a planned coarse level holds this many times the clusters it had when planned
 PLAN_MIN_SPARE = 64  # ... and at least this many more
 
@@ -118,22 +113,7 @@ class DynamicsModel(nn.Module):
     def __init__(self, config: ModelConfig | None = None):
         super().__init__()
         self.config = ModelConfig() if config is None else config
-        if self.config.architecture == "gs_dynamics":
-            from ..baselines.gs_dynamics import GSDynamicsConfig, GSDynamicsNet
-
-            self.rotation_head = False  # rotations come from each object's rigid fit
-            self.net = GSDynamicsNet(GSDynamicsConfig(**self.config.gs_dynamics))
-            return
-        # Rotation from a per-Gaussian 6D head wherever it is not given by pose fitting.
-        self.rotation_head = not self.config.pose_fitting
-        self.net = UNet(self.config, 3 + (6 if self.rotation_head else 0))
-        # The 6D rotation head predicts an offset from the identity; a buffer, so a step makes no
-        # host-to-device copy (not saved: checkpoints are unchanged).
-        self.register_buffer("_identity_6d", torch.tensor([1.0, 0, 0, 0, 1.0, 0]), persistent=False)
-        # knn search stages per level pair, reused for KNN_REPLAN_STEPS steps: each plan costs a
-        # host read, and any plan gives the same neighbours (only speed depends on it).
-        self._knn_stages: dict = {}
-        self._knn_plan_steps = 0
+        self.net = NETWORKS[self.config.architecture](self.config)
 
     def forward(self, positions: torch.Tensor, quats: torch.Tensor, object_ids: torch.Tensor,
                 offsets: torch.Tensor | None = None, plan: StepPlan | None = None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -169,8 +149,9 @@ class DynamicsModel(nn.Module):
         return positions, quats, ids, offsets
 
     def _check_fixed_shapes(self) -> None:
-        if self.config.architecture != "warpgs":
-            raise ValueError(f"plan: fixed-shape steps need architecture 'warpgs', not {self.config.architecture!r}")
+        if not self.net.plans_fixed_shapes:
+            planning = " or ".join(repr(name) for name, cls in NETWORKS.items() if cls.plans_fixed_shapes)
+            raise ValueError(f"plan: fixed-shape steps need architecture {planning}, not {self.config.architecture!r}")
 
     def plan(self, positions: torch.Tensor, quats: torch.Tensor, object_ids: torch.Tensor,
              offsets: torch.Tensor | None = None) -> StepPlan:
@@ -182,15 +163,14 @@ class DynamicsModel(nn.Module):
         """
         self._check_fixed_shapes()
         positions, quats, ids, offsets = self._checked_inputs(positions, quats, object_ids, offsets)
-        stages: dict = {}
         with trusted_values(), torch.no_grad():
-            hierarchy = build_hierarchy(positions[2], ids, offsets, self.config, stages)
+            counts, knn_stages = self.net.plan_levels(positions[2], ids, offsets)
         capacities, rows = [], positions.shape[1]
-        for count in hierarchy.counts:
+        for count in counts:
             rows = min(rows, max(math.ceil(PLAN_HEADROOM * count), count + PLAN_MIN_SPARE))
             capacities.append(rows)
         flags = torch.zeros((), dtype=torch.int32, device=positions.device)
-        return StepPlan(ids.shape[1], tuple(capacities), {pair: stages[pair] for pair in PAIRS}, offsets, flags)
+        return StepPlan(ids.shape[1], tuple(capacities), knn_stages, offsets, flags)
 
     def _planned_forward(self, positions, quats, object_ids, offsets, plan: StepPlan):
         self._check_fixed_shapes()
@@ -233,63 +213,9 @@ class DynamicsModel(nn.Module):
         return (~(torch.isfinite(object_ids).all() & (object_ids >= 0).all())).int()
 
     def _step(self, positions, quats, object_ids, ids, offsets, plan: StepPlan | None = None):
-        cfg = self.config
         q_t = quats / quats.norm(dim=1, keepdim=True)
-        if cfg.architecture == "gs_dynamics":
-            next_x, delta = self.net(positions, ids, offsets, self._features, self._predict)
-            return next_x, quat_multiply(matrix_to_quat(delta), q_t)
-        x_t, v_t = positions[2], positions[2] - positions[1]
-        if plan is None:
-            if self._knn_plan_steps % KNN_REPLAN_STEPS == 0:
-                self._knn_stages.clear()
-            self._knn_plan_steps += 1
-            hierarchy = build_hierarchy(x_t, ids, offsets, cfg, self._knn_stages, training=self.training)
-        else:
-            hierarchy = build_hierarchy(x_t, ids, offsets, cfg, plan.knn_stages, plan.capacities, self.training)
-            overflow = torch.stack([count > cap for count, cap in zip(hierarchy.counts, plan.capacities)]).any()
-            plan.flags.bitwise_or_(overflow.int() * StepPlan.FLAG_OVERFLOW)
-        out = self.net(self._features(positions), hierarchy)
-        predicted = self._predict(x_t, v_t, out[:, :3])
-        if cfg.pose_fitting:
-            hard = object_ids.ndim == 1 or cfg.rigid_fit_ids == "argmax"
-            next_x, delta = self._fit_objects(x_t, predicted, ids, offsets, hard)
-        else:
-            next_x = predicted
-            delta = rotation_6d_to_matrix(out[:, 3:] + self._identity_6d.to(out.dtype))
+        next_x, delta = self.net(positions, object_ids, ids, offsets, plan)
         return next_x, quat_multiply(matrix_to_quat(delta), q_t)
-
-    def _features(self, positions: torch.Tensor) -> torch.Tensor:
-        """Per-point inputs [v_{t-1}, v_t, z_{t-1}, z_t] (normalised) from (3, P, 3) positions."""
-        cfg = self.config
-        x_prev2, x_prev, x_t = positions
-        return torch.cat([(x_prev - x_prev2) / cfg.velocity_scale, (x_t - x_prev) / cfg.velocity_scale,
-                          x_prev[:, 2:] / cfg.height_scale, x_t[:, 2:] / cfg.height_scale], dim=1)
-
-    def _predict(self, x_t: torch.Tensor, v_t: torch.Tensor, output: torch.Tensor) -> torch.Tensor:
-        """Predicted positions from the network's normalised output (the parameterisation's decoder)."""
-        motion = output * self.config.velocity_scale
-        return x_t + motion if self.config.parameterisation == "velocity" else x_t + v_t + motion
-
-    @staticmethod
-    def _fit_objects(x_t, predicted, ids, offsets, hard: bool):
-        """Best rigid motion of every (scene, object) from the predicted one, weighted by membership.
-
-        Each Gaussian then moves with the rigid motion of its most likely object. ``hard`` fits
-        each Gaussian into that object only (for hard ids the same sums, without the zero
-        weights; for soft ids ``ModelConfig.rigid_fit_ids="argmax"``).
-        """
-        num_scenes, m = len(offsets) - 1, ids.shape[1]
-        scene = scene_index(offsets, len(x_t))
-        own = scene * m + ids.argmax(1)
-        if hard:
-            R, t = ops.fit_rigid(x_t, predicted, own, num_scenes * m)
-        else:
-            # Every Gaussian enters the fit of each object with its membership as weight.
-            segments = (scene[:, None] * m + torch.arange(m, device=x_t.device)).reshape(-1)
-            src = x_t[:, None, :].expand(-1, m, -1).reshape(-1, 3)
-            dst = predicted[:, None, :].expand(-1, m, -1).reshape(-1, 3)
-            R, t = ops.fit_rigid(src, dst, segments, num_scenes * m, weights=ids.reshape(-1))
-        return torch.einsum("nij,nj->ni", R[own], x_t) + t[own], R[own]
 
     # -- checkpoints ---------------------------------------------------------------------------
     def save(self, path: str | os.PathLike) -> None:

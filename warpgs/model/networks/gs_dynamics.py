@@ -11,8 +11,9 @@ As the paper's supplementary describes it:
 - the GS-Dynamics densification carries the control particles' motions back to every dense
   Gaussian by linear-blend skinning from its nearest control particles of the same object.
 
-It has the interface of the warpgs network (``DynamicsModel`` with ``ModelConfig(architecture=
-"gs_dynamics")``), so it trains with the same losses, sampler and schedule and is evaluated the same way.
+It implements the network interface (``DynamicsModel`` with ``ModelConfig(architecture="gs_dynamics")``,
+its settings in ``ModelConfig.gs_dynamics``), so it trains with the same losses, sampler and schedule
+and is evaluated the same way.
 """
 
 from __future__ import annotations
@@ -22,9 +23,11 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from .. import ops
-from ..gaussians import scene_index
-from ..kernels.neighbors import KNN_MAX_K
+from ... import ops
+from ...gaussians import scene_index
+from ...kernels.neighbors import KNN_MAX_K
+from ..config import ModelConfig
+from . import DynamicsNetwork, input_features, predicted_positions, register_network
 
 __all__ = ["GSDynamicsConfig", "GSDynamicsNet"]
 
@@ -56,31 +59,24 @@ def _mlp(c_in: int, hidden: int, c_out: int) -> nn.Sequential:
                          nn.Linear(hidden, c_out))
 
 
-class GSDynamicsNet(nn.Module):
+@register_network("gs_dynamics")
+class GSDynamicsNet(DynamicsNetwork):
     """Control-particle graph network; ``forward`` maps dense features to dense motions (see module docs)."""
 
-    def __init__(self, config: GSDynamicsConfig):
+    def __init__(self, config: ModelConfig):
         super().__init__()
-        self.config = config
-        h = config.hidden
+        self.model_config = config
+        self.config = GSDynamicsConfig(**config.gs_dynamics)
+        h = self.config.hidden
         self.node_encoder = _mlp(8, h, h)
         self.edge_encoder = _mlp(3 + 1 + 1 + 3, h, h)  # offset / radius, distance, same object, relative velocity
-        self.message = nn.ModuleList(_mlp(3 * h, h, h) for _ in range(config.steps))
-        self.update = nn.ModuleList(_mlp(2 * h, h, h) for _ in range(config.steps))
-        self.root = nn.ModuleList(_mlp(h, h, h) for _ in range(config.steps))
+        self.message = nn.ModuleList(_mlp(3 * h, h, h) for _ in range(self.config.steps))
+        self.update = nn.ModuleList(_mlp(2 * h, h, h) for _ in range(self.config.steps))
+        self.root = nn.ModuleList(_mlp(h, h, h) for _ in range(self.config.steps))
         self.decoder = _mlp(h, h, 3)
 
-    def forward(self, positions: torch.Tensor, membership: torch.Tensor, offsets: torch.Tensor, features_of,
-                predict_from) -> tuple[torch.Tensor, torch.Tensor]:
-        """Next dense positions (N, 3) and each Gaussian's rotation increment (N, 3, 3).
-
-        Args:
-            positions: (3, N, 3) dense positions at t-2, t-1, t.
-            membership: (N, M) object membership (its argmax is the object).
-            offsets: (B+1,) packed-scene boundaries.
-            features_of: the warpgs feature map ``(3, P, 3) -> (P, 8)`` (shared with the main model).
-            predict_from: ``(x_t, v_t, network output) -> predicted positions`` (the parameterisation).
-        """
+    def forward(self, positions, object_ids, membership, offsets, plan=None):
+        """Each object is the argmax of ``membership``; ``object_ids`` and ``plan`` are not used."""
         cfg = self.config
         n, m = positions.shape[1], membership.shape[1]
         scene = scene_index(offsets, n)
@@ -100,7 +96,7 @@ class GSDynamicsNet(nn.Module):
         same = (control_group[sender] == control_group[receiver]).to(x_t.dtype)[:, None]
         edge = self.edge_encoder(torch.cat([offset, offset.norm(dim=1, keepdim=True), same,
                                             (v_t[sender] - v_t[receiver]) / cfg.radius], 1))
-        h = self.node_encoder(features_of(control))
+        h = self.node_encoder(input_features(control, self.model_config))
         counts = torch.bincount(control_group, minlength=int(control_group.max()) + 1).clamp_min(1).to(h.dtype)
         for message, update, root in zip(self.message, self.update, self.root):
             effect = message(torch.cat([h[receiver], h[sender], edge], 1))
@@ -109,7 +105,7 @@ class GSDynamicsNet(nn.Module):
             # Object root node: mean of its particles, broadcast back (leaf -> root -> leaf).
             pooled = torch.zeros(len(counts), h.shape[1], dtype=h.dtype, device=h.device).index_add(0, control_group, h)
             h = h + root(pooled / counts[:, None])[control_group]
-        predicted = predict_from(x_t, v_t, self.decoder(h))
+        predicted = predicted_positions(x_t, v_t, self.decoder(h), self.model_config)
         R, t = ops.fit_rigid(x_t, predicted, control_group, len(counts))
         fitted = torch.einsum("pij,pj->pi", R[control_group], x_t) + t[control_group]
         return self._skin(positions[2], group, x_t, fitted, control_group, R), R[group]

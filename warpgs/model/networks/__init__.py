@@ -1,0 +1,83 @@
+"""The dynamics networks, by ``ModelConfig.architecture``: the interface every one implements.
+
+A network is a :class:`DynamicsNetwork` built from the :class:`ModelConfig` alone and registered
+under its architecture name with :func:`register_network`. :class:`DynamicsModel` checks the
+inputs, calls :meth:`DynamicsNetwork.forward` the same way for every network and turns the
+rotations it returns into quaternions; it never asks which network it holds. Every module in this
+folder is imported below, so adding a network is adding one file here (or registering a class
+anywhere before its config is made).
+"""
+
+from __future__ import annotations
+
+import importlib
+import pkgutil
+from typing import TYPE_CHECKING
+
+import torch
+from torch import nn
+
+if TYPE_CHECKING:
+    from ..config import ModelConfig
+    from ..dynamics import StepPlan
+
+__all__ = ["NETWORKS", "DynamicsNetwork", "input_features", "predicted_positions", "register_network"]
+
+NETWORKS: dict[str, type[DynamicsNetwork]] = {}
+
+
+def register_network(architecture: str):
+    """Class decorator: ``ModelConfig(architecture=architecture)`` builds this network."""
+    def register(cls: type[DynamicsNetwork]) -> type[DynamicsNetwork]:
+        if architecture in NETWORKS:
+            raise ValueError(f"architecture {architecture!r}: already names {NETWORKS[architecture].__name__}")
+        NETWORKS[architecture] = cls
+        return cls
+    return register
+
+
+class DynamicsNetwork(nn.Module):
+    """What :class:`DynamicsModel` runs: ``cls(config)`` builds it; its weights are the model's ``net.*``.
+
+    ``plans_fixed_shapes``: whether :meth:`plan_levels` is implemented, i.e. whether
+    ``DynamicsModel.plan`` can make a :class:`StepPlan` (a step that reads nothing back to the host).
+    """
+
+    plans_fixed_shapes = False
+
+    def forward(self, positions: torch.Tensor, object_ids: torch.Tensor, membership: torch.Tensor,
+                offsets: torch.Tensor, plan: StepPlan | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Next positions (N, 3) and each Gaussian's rotation increment (N, 3, 3) over the step.
+
+        Args:
+            positions: (3, N, 3) [m] checked positions at t-2, t-1, t.
+            object_ids: the ids as given, (N,) hard or (N, M) soft.
+            membership: (N, M) ID vectors of the positions' dtype (``membership()``).
+            offsets: (B+1,) packed-scene boundaries.
+            plan: given only to a network with ``plans_fixed_shapes``; it then keeps to the
+                plan's shapes, reads nothing back to the host and ORs its ``FLAG_*`` into ``plan.flags``.
+        """
+        raise NotImplementedError
+
+    def plan_levels(self, x_t: torch.Tensor, membership: torch.Tensor,
+                    offsets: torch.Tensor) -> tuple[list[int], dict]:
+        """(rows of every coarse level, knn search stages of every level pair) for positions ``x_t`` (N, 3)."""
+        raise NotImplementedError
+
+
+def input_features(positions: torch.Tensor, config: ModelConfig) -> torch.Tensor:
+    """Per-point inputs [v_{t-1}, v_t, z_{t-1}, z_t] (normalised) from (3, P, 3) positions."""
+    x_prev2, x_prev, x_t = positions
+    return torch.cat([(x_prev - x_prev2) / config.velocity_scale, (x_t - x_prev) / config.velocity_scale,
+                      x_prev[:, 2:] / config.height_scale, x_t[:, 2:] / config.height_scale], dim=1)
+
+
+def predicted_positions(x_t: torch.Tensor, v_t: torch.Tensor, output: torch.Tensor,
+                        config: ModelConfig) -> torch.Tensor:
+    """Predicted positions from a network's normalised output (the parameterisation's decoder)."""
+    motion = output * config.velocity_scale
+    return x_t + motion if config.parameterisation == "velocity" else x_t + v_t + motion
+
+
+for _module in pkgutil.iter_modules(__path__):
+    importlib.import_module(f"{__name__}.{_module.name}")
