@@ -1,4 +1,4 @@
-"""The browser rollout viewer: python -m warpgs.view RUN_DIR."""
+"""The browser rollout viewer: python -m warpgs.view --run RUN_DIR."""
 
 from .frames import decode_rollout, encode_rollout
 from .server import RunData, make_server

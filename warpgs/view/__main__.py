@@ -1,4 +1,4 @@
-"""python -m warpgs.view RUN_DIR [--scene NAME] [--port N]: watch a run's test rollouts in the browser.
+"""python -m warpgs.view --run RUN_DIR [--scene NAME] [--port N]: watch a run's test rollouts in the browser.
 
 Serves a local page (127.0.0.1 only) that plays each test scene's predicted rollout
 beside its ground truth (the pseudo-label trajectories) as 3D Gaussian splats
@@ -19,7 +19,7 @@ from .server import RunData, make_server
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(prog="python -m warpgs.view", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("run", type=Path, help="a run folder written by python -m warpgs.train")
+    p.add_argument("--run", type=Path, required=True, help="a run folder written by python -m warpgs.train")
     p.add_argument("--scene", default=None, help="test scene to open first (default: the first)")
     p.add_argument("--data", type=Path, default=None, help="dataset root (default: the run's)")
     p.add_argument("--port", type=int, default=8765)
