@@ -307,7 +307,7 @@ def _datasets(root: Path, cfg: TrainConfig, verbose: bool) -> tuple[list[SceneDa
         if v and len(ds.scenes) <= v:
             raise ValueError(f"validation_scenes: {root / scenario / 'train'} has {len(ds.scenes)} usable scenes; "
                              f"holding back {v} would leave none to train on")
-        n = len(ds.scenes)
+        n, val = len(ds.scenes), None
         if v:
             val = ds.subset(range(n - v, n), min_gs_frames=EVAL_MIN_GS_FRAMES)
             n -= v
@@ -319,19 +319,20 @@ def _datasets(root: Path, cfg: TrainConfig, verbose: bool) -> tuple[list[SceneDa
         if n < len(ds.scenes):
             ds = ds.subset(range(n))
         train_sets.append(ds)
-        val_sets.append(val if v else None)
+        val_sets.append(val)
     return train_sets, val_sets
 
 
 RUN_OUTPUTS = ("checkpoint.pt", "metrics.jsonl", "model.pt", "eval.md", "eval.json", "learning_curve.png")
 
 
-def _claim_run_folder(run_dir: Path, resume: bool, overwrite: bool) -> None:
-    """Refuse to start a new run over a run folder's checkpoint unless told to resume or overwrite."""
+def _claim_run_folder(run_dir: Path, resume: bool, overwrite: bool, writer: bool) -> None:
+    """Refuse to start a new run over a run folder's checkpoint unless told to resume or overwrite; with
+    ``overwrite``, the ``writer`` (rank 0) removes the earlier run's outputs."""
     if (run_dir / "checkpoint.pt").exists() and not (resume or overwrite):
         raise ValueError(f"--run: {run_dir} holds a checkpoint; pass --resume to continue it or --overwrite to "
                          f"start again in this folder (its checkpoint, model, metrics and evaluation are replaced)")
-    if overwrite:
+    if overwrite and writer:
         for name in RUN_OUTPUTS:
             (run_dir / name).unlink(missing_ok=True)
         shutil.rmtree(run_dir / "tensorboard", ignore_errors=True)
@@ -346,27 +347,30 @@ def _metrics_up_to(log: Path, step: int) -> None:
         tmp.write_text("".join(line + "\n" for line in kept))
 
 
-def _validate(model: DynamicsModel, val_sets: list, cfg: TrainConfig, device) -> dict:
-    """CD and delta_avg of the model's rollouts on every held-back scene, per scenario."""
-    model.eval()
+def _validation_scores(predict, val_sets: list, cfg: TrainConfig, device) -> dict:
+    """{scenario: {"CD", "delta_avg"}} of ``predict`` on the held-back scenes of every scenario that has them."""
     out = {}
     for scenario, ds in zip(cfg.scenarios, val_sets):
         if ds is not None:
-            m = evaluate_predictor(lambda x, q, i, k: rollout(model, x, q, i, k), ds, device=device, images=False)
+            m = evaluate_predictor(predict, ds, device=device, images=False)
             out[scenario] = {"CD": m["CD"], "delta_avg": m["delta_avg"]}
+    return out
+
+
+def _validate(model: DynamicsModel, val_sets: list, cfg: TrainConfig, device) -> dict:
+    """The model's validation scores (its rollouts in eval mode)."""
+    model.eval()
+    out = _validation_scores(lambda x, q, i, k: rollout(model, x, q, i, k), val_sets, cfg, device)
     model.train()
     return out
 
 
 def _reference_validation(val_sets: list, cfg: TrainConfig, device) -> dict:
-    """The reference predictors' CD and delta_avg on the held-back scenes (horizontal lines of the plot)."""
-    out = {}
-    for scenario, ds in zip(cfg.scenarios, val_sets):
-        if ds is not None:
-            out[scenario] = {}
-            for name, fn in REFERENCE_PREDICTORS.items():
-                m = evaluate_predictor(fn, ds, device=device, images=False)
-                out[scenario][name] = {"CD": m["CD"], "delta_avg": m["delta_avg"]}
+    """{scenario: {predictor: scores}} of the reference predictors (horizontal lines of the plot)."""
+    out: dict[str, dict] = {}
+    for name, fn in REFERENCE_PREDICTORS.items():
+        for scenario, scores in _validation_scores(fn, val_sets, cfg, device).items():
+            out.setdefault(scenario, {})[name] = scores
     return out
 
 
@@ -441,8 +445,9 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, stop_after_step
         if differing:
             raise ValueError(f"--resume: {run_dir / 'config.json'} differs from this run's configuration "
                              f"in {differing}")
-    _claim_run_folder(run_dir, resume, overwrite and main_rank)
+    _claim_run_folder(run_dir, resume, overwrite, writer=main_rank)
     datasets, val_sets = _datasets(root, cfg, verbose=main_rank)
+    validating = any(v is not None for v in val_sets)
     max_cameras = [max(len(scene.cameras) for scene in ds.scenes) for ds in datasets]
     fewest_cameras = min(min(len(sc.cameras) for sc in ds.scenes) for ds in datasets)
     if cfg.views_per_step is not None and cfg.views_per_step > fewest_cameras:
@@ -479,7 +484,7 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, stop_after_step
             with open(log, "a") as f:
                 f.write(json.dumps(record) + "\n")
 
-    if main_rank and any(v is not None for v in val_sets) and step == 0:
+    if main_rank and validating and step == 0:
         write_log({"step": 0, "event": "reference_validation",
                    "references": _reference_validation(val_sets, cfg, device)})
     board = None
@@ -551,7 +556,7 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, stop_after_step
         write_log({"epoch": epoch, "step": step, "event": "epoch_end", "rank_parameter_digests": digests,
                    "skipped_steps": skipped})
         if main_rank:
-            if any(v is not None for v in val_sets):
+            if validating:
                 scores = _validate(model, val_sets, cfg, device)
                 write_log({"epoch": epoch, "step": step, "event": "validation", "scenarios": scores})
                 if progress:

@@ -409,19 +409,23 @@ class SceneDataset(torch.utils.data.Dataset):
         if not self.scenes:
             raise ValueError(f"root: no usable scene in {folder} ({len(paths)} found; skipped: {self.skipped})")
         self.future, self.id_mode, self.with_images, self.with_labels = future, id_mode, images, labels
-        self.window_counts = [scene.num_gs_frames - future + 1 for scene in self.scenes]
-        self.windows = [(i, s) for i, n in enumerate(self.window_counts) for s in range(n)]  # (scene, start offset)
+        self._index(self.scenes)
+
+    def _index(self, scenes: list[Scene]) -> None:
+        """Use ``scenes``: their window counts and the (scene, start offset) of every window."""
+        self.scenes = scenes
+        self.window_counts = [scene.num_gs_frames - self.future + 1 for scene in scenes]
+        self.windows = [(i, s) for i, n in enumerate(self.window_counts) for s in range(n)]
 
     def subset(self, scene_indices, min_gs_frames: int | None = None) -> "SceneDataset":
         """The same dataset over some of its scenes (e.g. scenes held back for validation); scenes with
         fewer than ``min_gs_frames`` gs/ frames are left out."""
-        out = copy.copy(self)
-        out.scenes = [self.scenes[i] for i in scene_indices
-                      if min_gs_frames is None or self.scenes[i].num_gs_frames >= min_gs_frames]
-        if not out.scenes:
+        scenes = [self.scenes[i] for i in scene_indices
+                  if min_gs_frames is None or self.scenes[i].num_gs_frames >= min_gs_frames]
+        if not scenes:
             raise ValueError(f"scene_indices: no scene of {[self.scenes[i].name for i in scene_indices]} is usable")
-        out.window_counts = [scene.num_gs_frames - self.future + 1 for scene in out.scenes]
-        out.windows = [(i, s) for i, n in enumerate(out.window_counts) for s in range(n)]
+        out = copy.copy(self)
+        out._index(scenes)
         return out
 
     def __len__(self) -> int:
