@@ -50,13 +50,8 @@ def test_frame_format_round_trip():
 @contextlib.contextmanager
 def serving(run):
     """The viewer's server for ``run`` on a free loopback port, in a background thread."""
-    server = make_server(RunData(run), port=0)
-    threading.Thread(target=server.serve_forever, daemon=True).start()
-    try:
+    with _serving_data(RunData(run)) as server:
         yield server
-    finally:
-        server.shutdown()
-        server.server_close()
 
 
 @pytest.fixture(scope="module")
@@ -154,6 +149,7 @@ class _FailingData:
 
 @contextlib.contextmanager
 def _serving_data(data, **options):
+    """The viewer's server for ``data`` (a RunData or a stand-in) on a free loopback port, in a background thread."""
     server = make_server(data, port=0, **options)
     threading.Thread(target=server.serve_forever, daemon=True).start()
     try:
