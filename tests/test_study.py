@@ -1,12 +1,13 @@
 """The study runner: rows x seeds trained and evaluated once, t-test bolding, the report."""
 
+import dataclasses
 import json
 
 import numpy as np
 import pytest
 from test_train import tiny_root  # noqa: F401  (the module-scoped dataset fixture)
 
-from warpgs.study import _welch_worse, run_study, study_report
+from warpgs.study import _row_config, _train_and_evaluate, _welch_worse, run_study, study_report
 from warpgs.train import TrainConfig
 
 
@@ -61,3 +62,30 @@ def test_scaling_rows_train_on_the_first_n_scenes(tmp_path, tiny_root):  # noqa:
     with pytest.raises(ValueError, match="train_scenes: .* has 2 training scenes after holding back 1, fewer than 3"):
         _datasets(root, build(TrainConfig, {"scenarios": ["bowling"], "validation_scenes": 1, "train_scenes": 3}),
                   False)
+
+
+def test_a_parallel_study_matches_one_run_after_another_and_a_budget_stops_and_resumes(tiny_root, tmp_path):  # noqa: F811
+    base = dict(batch_size=2, epochs=2, samples_per_scene=4, hard_example_mining=False, evaluate=False,
+                device="cpu", model={"widths": [8, 16, 16], "k": 8})
+    rows = {"a": {}, "b": {"optimizer": {"lr": 3e-3}}}
+    runs = tmp_path / "runs"
+    assert run_study(rows, base, ["bowling"], [0], runs, data=str(tiny_root), progress=False, parallel=2,
+                     stop_after_minutes=1e-9) == {}  # the budget is spent before any run starts
+    assert not runs.exists()
+    # One run, stopped by its budget after its first step (mid-epoch), then finished by a second call.
+    values = dataclasses.asdict(_row_config(base, rows["b"], "bowling", 0, str(tiny_root)))
+    run, log = tmp_path / "job", tmp_path / "job.log"
+    _train_and_evaluate(values, str(run), False, 1e-9, str(log), True)
+    assert "stopped after" in log.read_text() and not (run / "eval.json").exists()
+    _train_and_evaluate(values, str(run), False, None, str(log), True)
+    assert (run / "eval.json").is_file()
+    results = run_study(rows, base, ["bowling"], [0], runs, data=str(tiny_root), progress=False, parallel=2)
+    assert set(results["bowling"]) == {"a", "b"} and (runs / "bowling" / "a" / "seed0" / "train.log").is_file()
+    assert "stay still" in results["bowling"]["a"][0] and "stay still" not in results["bowling"]["b"][0]
+    # The same runs in one process give the same models; so does the stopped and resumed one.
+    alone = run_study(rows, base, ["bowling"], [0], tmp_path / "alone", data=str(tiny_root), progress=False)
+    trained = results["bowling"]["b"][0]["warpgs (trained)"]
+    assert alone["bowling"]["b"][0]["warpgs (trained)"] == trained
+    assert json.loads((run / "eval.json").read_text())["bowling"]["warpgs (trained)"] == trained
+    with pytest.raises(ValueError, match="parallel"):
+        run_study(rows, base, ["bowling"], [0], runs, data=str(tiny_root), parallel=0)

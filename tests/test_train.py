@@ -59,6 +59,28 @@ def test_resume_after_interruption_matches_an_uninterrupted_run(tiny_root, tmp_p
     wg.DynamicsModel.load(interrupted / "model.pt")
 
 
+def test_a_run_stopped_by_its_time_budget_resumes_mid_epoch_as_if_never_stopped(tiny_root, tmp_path):
+    # samples_per_scene=6, batch 2: 3 batches an epoch, so a stop after any step but an epoch's last is mid-epoch.
+    cfg = tiny_config(tiny_root, samples_per_scene=6, views_per_step=2)
+    full = train(cfg, tmp_path / "full", progress=False)
+    split = tmp_path / "split"
+    stops = 0
+    train(cfg, split, progress=False, stop_after_minutes=1e-9)  # past the budget after the first step
+    while not (split / "model.pt").exists():
+        stops += 1
+        assert stops < 10
+        train(cfg, split, resume=True, progress=False, stop_after_minutes=1e-9)
+    resumed = wg.DynamicsModel.load(split / "model.pt")
+    for (name, a), b in zip(full.state_dict().items(), resumed.state_dict().values()):
+        assert torch.equal(a, b), name
+    records = [json.loads(line) for line in (split / "metrics.jsonl").read_text().splitlines()]
+    stopped = [r for r in records if r.get("event") == "stopped"]
+    assert len(stopped) == stops and all(0 < r["batch"] < 3 for r in stopped)
+    assert [r["step"] for r in records if "loss" in r] == list(range(1, 7))  # each step logged once
+    with pytest.raises(ValueError, match="stop_after_minutes"):
+        train(cfg, tmp_path / "bad", progress=False, stop_after_minutes=0)
+
+
 def test_training_reduces_the_loss_and_evaluates(tiny_root, tmp_path):
     cfg = tiny_config(tiny_root, evaluate=True, epochs=4, samples_per_scene=8, hard_example_mining=False,
                       optimizer={"lr": 3e-3, "warmup_epochs": 0.0}, rotation_augmentation=False)

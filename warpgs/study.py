@@ -12,12 +12,17 @@ table.
 
     python -m warpgs.study                                  # CPU-sized: the default data, 3 seeds
     python -m warpgs.study --scale paper --data /data/gs_physics --runs runs/study-paper --out docs/study-paper
+    python -m warpgs.study --rows results --scale paper --data D --parallel 4 --stop-after-minutes 8   # in parts
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import dataclasses
 import json
+import multiprocessing as mp
+import time
 import warnings
 from pathlib import Path
 
@@ -72,27 +77,100 @@ def _row_config(base: dict, row: dict, scenario: str, seed: int, data: str | Non
     return build(TrainConfig, {**values, "scenarios": (scenario,), "seed": seed, "data": data})
 
 
+def _train_and_evaluate(values: dict, run: str, references: bool, minutes: float | None, log: str | None,
+                        progress: bool) -> None:
+    """One study run: train (resuming what is there) and, once its last epoch is done, evaluate it.
+    ``log``: a file that takes the run's output (a run in a process of its own)."""
+    with contextlib.ExitStack() as stack:
+        if log is not None:
+            out = stack.enter_context(open(log, "a"))
+            stack.enter_context(contextlib.redirect_stdout(out))
+            stack.enter_context(contextlib.redirect_stderr(out))
+        cfg = build(TrainConfig, values)
+        run = Path(run)
+        train(cfg, run, resume=(run / "config.json").is_file(), progress=progress, stop_after_minutes=minutes)
+        if (run / "model.pt").is_file():  # the last epoch is done (a stopped run has none yet)
+            # The reference predictors are deterministic: evaluated by one run a scenario.
+            evaluate_run(run, progress=False, device=resolve_device(cfg.device), videos=False, references=references)
+
+
 def run_study(rows: dict[str, dict], base: dict, scenarios: list[str], seeds: list[int], runs: Path,
-              data: str | None = None, progress: bool = True) -> dict:
-    """Train and evaluate every (scenario, row, seed) not finished yet; returns {scenario: {row: [eval, ...]}}."""
+              data: str | None = None, progress: bool = True, parallel: int = 1,
+              stop_after_minutes: float | None = None) -> dict:
+    """Train and evaluate every (scenario, row, seed) not finished yet; returns {scenario: {row: [eval, ...]}}
+    of the finished runs (all of them unless the time budget ran out first).
+
+    ``parallel``: runs trained at once, each in a process of its own (its output in ``<run>/train.log``);
+    runs of small batches can share one GPU (docs/results.md has the measured throughput). ``stop_after_minutes``:
+    the budget of this call; runs still training when it ends checkpoint and stop, runs not started wait,
+    and calling again with the same arguments goes on from there.
+    """
+    if isinstance(parallel, bool) or not isinstance(parallel, int) or parallel < 1:
+        raise ValueError(f"parallel: expected an int >= 1, got {parallel!r}")
+    if stop_after_minutes is not None and not stop_after_minutes > 0:
+        raise ValueError(f"stop_after_minutes: expected a number of minutes > 0, got {stop_after_minutes!r}")
+    deadline = None if stop_after_minutes is None else time.monotonic() + 60.0 * stop_after_minutes
+    jobs = [(scenario, name, seed, runs / scenario / _slug(name) / f"seed{seed}")
+            for scenario in scenarios for name in rows for seed in seeds]
+    pending = []
+    for scenario, name, seed, run in jobs:
+        if not (run / "eval.json").is_file():
+            references = name == next(iter(rows)) and seed == seeds[0]  # the run the report reads them from
+            values = dataclasses.asdict(_row_config(base, rows[name], scenario, seed, data))
+            pending.append((f"{scenario} / {name} / seed {seed}", values, run, references))
+
+    def minutes_left() -> float | None:
+        return None if deadline is None else (deadline - time.monotonic()) / 60.0
+
+    def out_of_time() -> bool:
+        return deadline is not None and minutes_left() <= 0
+
+    if parallel == 1:
+        for k, (label, values, run, references) in enumerate(pending):
+            if out_of_time():
+                break
+            if progress:
+                print(f"[{k + 1}/{len(pending)} to do] {label} -> {run}", flush=True)
+            _train_and_evaluate(values, str(run), references, minutes_left(), None, progress)
+    else:
+        context = mp.get_context("spawn")  # each run's own CUDA context and Warp state
+        running: list = []
+        queue = list(pending)
+        while queue or running:
+            while queue and len(running) < parallel and not out_of_time():
+                label, values, run, references = queue.pop(0)
+                run.mkdir(parents=True, exist_ok=True)
+                log = str(run / "train.log")
+                process = context.Process(target=_train_and_evaluate,
+                                          args=(values, str(run), references, minutes_left(), log, True))
+                process.start()
+                running.append((label, run, process))
+                if progress:
+                    print(f"started {label} -> {run} (output in {run / 'train.log'})", flush=True)
+            if out_of_time():
+                queue = []
+            for entry in list(running):
+                label, run, process = entry
+                if process.exitcode is None:
+                    continue
+                running.remove(entry)
+                if progress or process.exitcode:
+                    state = "finished" if (run / "eval.json").is_file() else \
+                        "stopped by the time budget" if process.exitcode == 0 else \
+                        f"FAILED (exit code {process.exitcode}, see {run / 'train.log'})"
+                    print(f"{state}: {label}", flush=True)
+            time.sleep(0.5)
     results: dict = {}
-    total = len(scenarios) * len(rows) * len(seeds)
-    done = 0
-    for scenario in scenarios:
-        for name, row in rows.items():
-            for seed in seeds:
-                done += 1
-                run = runs / scenario / _slug(name) / f"seed{seed}"
-                if not (run / "eval.json").is_file():
-                    cfg = _row_config(base, row, scenario, seed, data)
-                    if progress:
-                        print(f"[{done}/{total}] {scenario} / {name} / seed {seed} -> {run}", flush=True)
-                    train(cfg, run, resume=(run / "config.json").is_file(), progress=progress)
-                    # The reference predictors are deterministic: evaluated once per scenario (first run).
-                    evaluate_run(run, progress=False, device=resolve_device(cfg.device), videos=False,
-                                 references=not results.get(scenario))
-                evaluation = json.loads((run / "eval.json").read_text())[scenario]
-                results.setdefault(scenario, {}).setdefault(name, []).append(evaluation)
+    unfinished = []
+    for scenario, name, seed, run in jobs:
+        if (run / "eval.json").is_file():
+            evaluation = json.loads((run / "eval.json").read_text())[scenario]
+            results.setdefault(scenario, {}).setdefault(name, []).append(evaluation)
+        else:
+            unfinished.append(str(run))
+    if unfinished and progress:
+        print(f"{len(unfinished)} of {len(jobs)} runs not finished (run the same command again to go on): "
+              + ", ".join(unfinished), flush=True)
     return results
 
 
@@ -225,6 +303,10 @@ def main(argv=None) -> None:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a base TrainConfig field")
     p.add_argument("--runs", type=Path, default=Path("runs") / "study", help="one run folder per (scenario, row, seed)")
     p.add_argument("--out", type=Path, default=Path("docs") / "study", help="report folder (README.md + plots)")
+    p.add_argument("--parallel", type=int, default=1, metavar="N",
+                   help="train N runs at once, each in its own process (its output in <run>/train.log)")
+    p.add_argument("--stop-after-minutes", type=float, default=None, metavar="M",
+                   help="budget of this call: running runs checkpoint and stop, the rest wait; rerun to go on")
     a = p.parse_args(argv)
     if a.scaling:
         rows = scaling_rows(a.scaling)
@@ -241,7 +323,15 @@ def main(argv=None) -> None:
             base = merge(base, parse_override(TrainConfig, pair))
     except ValueError as e:
         p.error(str(e))
-    results = run_study(rows, base, a.scenarios, a.seeds, a.runs, a.data)
+    try:
+        results = run_study(rows, base, a.scenarios, a.seeds, a.runs, a.data, parallel=a.parallel,
+                            stop_after_minutes=a.stop_after_minutes)
+    except ValueError as e:
+        p.exit(2, f"{p.prog}: error: {e}\n")
+    if sum(len(evals) for per_row in results.values() for evals in per_row.values()) < \
+            len(a.scenarios) * len(rows) * len(a.seeds):
+        print("the report is written once every run has finished")
+        return
     if a.scaling:
         _scaling_plot(a.out / "scaling.png", results, a.scaling)
     report = study_report(results, a.out, f"warpgs study ({a.scale} scale, seeds {a.seeds})")

@@ -3,6 +3,7 @@
     python -m warpgs.train                                   # quick preset on the embedded default data
     python -m warpgs.train --preset paper --data /data/gs_physics --run runs/paper
     python -m warpgs.train --set epochs=10 --set batch_size=2 --resume --run runs/quick
+    python -m warpgs.train --preset paper --scenario bowling --run runs/b --resume --stop-after-minutes 8
     torchrun --nproc_per_node=2 -m warpgs.train --preset paper --data /data/gs_physics --run-dir runs/paper
 
 From three input frames the model predicts K frames autoregressively; the loss
@@ -11,7 +12,8 @@ rendered over every camera of the frame. Adam with two x0.1 steps; an epoch
 samples each scene ``samples_per_scene`` times, uniformly or by hard-example
 mining (after each epoch every window is scored and sampled in proportion to
 its loss). The run folder holds the resolved config, a checkpoint written
-atomically after every epoch (``--resume`` continues from it exactly), a
+atomically after every epoch and at a ``--stop-after-minutes`` stop
+(``--resume`` continues from it exactly, mid-epoch too), a
 metrics log (metrics.jsonl and TensorBoard), the final model and its evaluation.
 """
 
@@ -265,6 +267,15 @@ def _epoch_plan(ds: SceneDataset, weights: list[np.ndarray], cfg: TrainConfig, r
     return plan
 
 
+def _batch_draws(epoch_rng: np.random.Generator, batch: tuple, cfg: TrainConfig, max_cameras: list[int]):
+    """A batch's augmentation draws from the epoch's generator: rotation angles and view keys (None when off),
+    drawn for every window of the global batch, so that all ranks (and a resumed run) draw alike."""
+    d, windows = batch
+    angles = epoch_rng.uniform(0, 2 * math.pi, len(windows)) if cfg.rotation_augmentation else None
+    keys = epoch_rng.random((len(windows), max_cameras[d])) if cfg.views_per_step is not None else None
+    return angles, keys
+
+
 def _finite_gradients(model: torch.nn.Module) -> bool:
     grads = [p.grad for p in model.parameters() if p.grad is not None]
     return bool(torch.stack([torch.isfinite(g).all() for g in grads]).all()) if grads else True
@@ -415,13 +426,21 @@ def plot_learning_curve(run_dir: Path) -> Path | None:
 
 
 def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, stop_after_steps: int | None = None,
-          progress: bool = True, overwrite: bool = False) -> DynamicsModel:
+          progress: bool = True, overwrite: bool = False, stop_after_minutes: float | None = None) -> DynamicsModel:
     """Train (or resume) into ``run_dir``; returns the model. ``stop_after_steps`` interrupts (for tests).
+
+    ``stop_after_minutes``: after the first optimizer step past this wall-clock budget, write a checkpoint
+    in the middle of the epoch and return (``resume=True`` goes on from the next batch, as if never
+    stopped): a run split over time-limited jobs. The final model and evaluation come only with the
+    last epoch.
 
     Everything is checked (configuration, data, the run folder) before anything is written. Under
     torchrun every rank trains on its share of each global batch of ``batch_size`` windows
     (gradients averaged by DDP), and only rank 0 writes into ``run_dir``.
     """
+    if stop_after_minutes is not None and not stop_after_minutes > 0:
+        raise ValueError(f"stop_after_minutes: expected a number of minutes > 0, got {stop_after_minutes!r}")
+    deadline = None if stop_after_minutes is None else time.monotonic() + 60.0 * stop_after_minutes
     world = init_world(cfg.device)
     device = world.device
     main_rank = world.is_main
@@ -463,7 +482,7 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, stop_after_step
         loss_module = DistributedDataParallel(loss_module, device_ids=[device.index] if device.type == "cuda" else None)
     opt, sched = _optimizer(model, cfg, _steps_per_epoch(datasets, cfg))
     weights = [[np.ones(n) for n in ds.window_counts] for ds in datasets]
-    start_epoch, step, bad_in_a_row, skipped = 0, 0, 0, 0
+    start_epoch, start_batch, step, bad_in_a_row, skipped = 0, 0, 0, 0, 0
     if resume and ckpt_path.exists():
         ckpt = load_checkpoint(ckpt_path, config_digest)
         model.load_state_dict(ckpt["model"])
@@ -471,7 +490,17 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, stop_after_step
         sched.load_state_dict(ckpt["scheduler"])
         weights = [[np.asarray(w) for w in per_ds] for per_ds in ckpt["weights"]]
         start_epoch, step, skipped = ckpt["epoch"], ckpt["step"], ckpt.get("skipped_steps", 0)
+        start_batch = ckpt.get("batch", 0)  # > 0: the checkpoint was written in the middle of epoch start_epoch
         _set_rng_state(ckpt["rng"])
+
+    def write_checkpoint(epoch: int, batch: int) -> None:
+        """Everything the run needs to go on from batch ``batch`` of epoch ``epoch`` (0: its start)."""
+        save_checkpoint(ckpt_path, {"model": model.state_dict(), "optimizer": opt.state_dict(),
+                                    "scheduler": sched.state_dict(),
+                                    "weights": [[w.tolist() for w in per_ds] for per_ds in weights],
+                                    "epoch": epoch, "batch": batch, "step": step, "skipped_steps": skipped,
+                                    "rng": _rng_state()}, config_digest)
+
     log = run_dir / "metrics.jsonl"
     if main_rank:  # everything checked: now the run folder is written
         run_dir.mkdir(parents=True, exist_ok=True)
@@ -499,23 +528,24 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, stop_after_step
             plan = _epoch_plan(ds, weights[d], cfg, epoch_rng)
             batches += [(d, plan[i:i + cfg.batch_size]) for i in range(0, len(plan), cfg.batch_size)]
         order = epoch_rng.permutation(len(batches))
+        first = start_batch if epoch == start_epoch else 0
+        for b in order[:first]:  # batches done before the checkpoint: replay their draws, read nothing
+            _batch_draws(epoch_rng, batches[b], cfg, max_cameras)
         shards = [world.shard(list(range(len(batches[b][1])))) for b in order]
-        loader = _epoch_loader(datasets, [batches[b] for b in order], shards, cfg.loader_workers)
-        bar = tqdm(zip(order, shards, loader), total=len(order), desc=f"epoch {epoch + 1}/{cfg.epochs}",
-                   disable=not progress)
+        loader = _epoch_loader(datasets, [batches[b] for b in order[first:]], shards[first:], cfg.loader_workers)
+        bar = tqdm(zip(range(first, len(order)), order[first:], shards[first:], loader), total=len(order),
+                   initial=first, desc=f"epoch {epoch + 1}/{cfg.epochs}", disable=not progress)
         model.train()
-        for b, mine, samples in bar:
-            d, windows = batches[b]
-            angles = epoch_rng.uniform(0, 2 * math.pi, len(windows)) if cfg.rotation_augmentation else None
+        for k, b, mine, samples in bar:
+            angles, keys = _batch_draws(epoch_rng, batches[b], cfg, max_cameras)
             if angles is not None:
                 samples = [_rotate_sample(s, float(angles[i])) for s, i in zip(samples, mine)]
-            if cfg.views_per_step is not None:  # drawn for every window, so that all ranks draw alike
-                keys = epoch_rng.random((len(windows), max_cameras[d]))
+            if keys is not None:
                 samples = [_some_views(s, sorted(np.argsort(keys[i][:len(s.cameras)])[:cfg.views_per_step].tolist()))
                            for s, i in zip(samples, mine)]
             samples = [_sample_to(s, device) for s in samples]
             # Each rank's sum over its windows, scaled so DDP's average over ranks is the global mean.
-            loss = loss_module(samples) * (world.size / len(windows))
+            loss = loss_module(samples) * (world.size / len(batches[b][1]))
             opt.zero_grad()
             loss.backward()
             global_loss = float(world.all_reduce_sum(loss.detach()) / world.size)
@@ -548,6 +578,21 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, stop_after_step
                 if board is not None:
                     board.close()
                 return model
+            # Every rank stops after the same step: the first at which any rank is past the deadline.
+            if deadline is not None and k + 1 < len(order) and \
+                    float(world.all_reduce_sum(torch.tensor(float(time.monotonic() > deadline)))) > 0:
+                if main_rank:
+                    write_checkpoint(epoch, k + 1)
+                    write_log({"epoch": epoch, "step": step, "event": "stopped", "batch": k + 1,
+                               "reason": f"stop_after_minutes={stop_after_minutes}"})
+                if progress:
+                    bar.close()
+                    print(f"stopped after {stop_after_minutes} minutes at step {step} (epoch {epoch + 1}, "
+                          f"batch {k + 1}/{len(order)}); resume continues from {ckpt_path}")
+                if board is not None:
+                    board.close()
+                world.barrier()
+                return model
         if cfg.hard_example_mining:
             weights = _score_windows(model, datasets, cfg, world)
         digests = world.gather(digest(model.state_dict()))
@@ -566,11 +611,7 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, stop_after_step
                     board.add_scalar(f"validation/{s}/CD", m["CD"], epoch + 1)
                     board.add_scalar(f"validation/{s}/delta_avg", m["delta_avg"], epoch + 1)
                 plot_learning_curve(run_dir)
-            save_checkpoint(ckpt_path, {"model": model.state_dict(), "optimizer": opt.state_dict(),
-                                        "scheduler": sched.state_dict(),
-                                        "weights": [[w.tolist() for w in per_ds] for per_ds in weights],
-                                        "epoch": epoch + 1, "step": step, "skipped_steps": skipped,
-                                        "rng": _rng_state()}, config_digest)
+            write_checkpoint(epoch + 1, 0)
     if board is not None:
         board.close()
     if main_rank:
@@ -672,11 +713,13 @@ def main(argv=None) -> None:
     group = p.add_mutually_exclusive_group()
     group.add_argument("--resume", action="store_true", help="continue the run folder's checkpoint")
     group.add_argument("--overwrite", action="store_true", help="start again in a run folder that holds a checkpoint")
+    p.add_argument("--stop-after-minutes", type=float, default=None, metavar="M",
+                   help="checkpoint and stop after the first step past M minutes (--resume goes on from there)")
     p.add_argument("--debug", action="store_true", help="show the traceback of a configuration or data error")
     a = p.parse_args(argv)
     try:
         cfg = config_from_args(a.preset, a.config, a.set, a.data, a.scenario)
-        train(cfg, a.run, resume=a.resume, overwrite=a.overwrite)
+        train(cfg, a.run, resume=a.resume, overwrite=a.overwrite, stop_after_minutes=a.stop_after_minutes)
     except (ValueError, OSError) as e:  # bad configuration or data, a full disk: one line, not a traceback
         if a.debug:
             raise
