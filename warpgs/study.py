@@ -34,7 +34,8 @@ from .evaluate import evaluate_run
 from .train import PRESETS, TrainConfig, train
 from .typed_config import build, merge, parse_override
 
-__all__ = ["ABLATION_ROWS", "RESULT_ROWS", "ROW_SETS", "SCALES", "run_study", "scaling_rows", "study_report"]
+__all__ = ["ABLATION_ROWS", "RESULT_ROWS", "ROW_SETS", "SCALES", "finished_runs", "run_study", "scaling_rows",
+           "study_report"]
 
 # The paper's ablation table, top to bottom (Pos. loss, Rend. loss, O-centric, Disc. ID, P. fit, HEM),
 # then GS-Dynamics*. Per-scenario overrides: {"scenario": {...}}.
@@ -160,17 +161,24 @@ def run_study(rows: dict[str, dict], base: dict, scenarios: list[str], seeds: li
                         f"FAILED (exit code {process.exitcode}, see {run / 'train.log'})"
                     print(f"{state}: {label}", flush=True)
             time.sleep(0.5)
-    results: dict = {}
-    unfinished = []
-    for scenario, name, seed, run in jobs:
-        if (run / "eval.json").is_file():
-            evaluation = json.loads((run / "eval.json").read_text())[scenario]
-            results.setdefault(scenario, {}).setdefault(name, []).append(evaluation)
-        else:
-            unfinished.append(str(run))
+    results = finished_runs(rows, scenarios, seeds, runs)
+    unfinished = [str(run) for _, _, _, run in jobs if not (run / "eval.json").is_file()]
     if unfinished and progress:
         print(f"{len(unfinished)} of {len(jobs)} runs not finished (run the same command again to go on): "
               + ", ".join(unfinished), flush=True)
+    return results
+
+
+def finished_runs(rows: dict[str, dict], scenarios: list[str], seeds: list[int], runs: Path) -> dict:
+    """{scenario: {row: [eval, ...]}} of the runs under ``runs`` that have been evaluated."""
+    results: dict = {}
+    for scenario in scenarios:
+        for name in rows:
+            for seed in seeds:
+                path = Path(runs) / scenario / _slug(name) / f"seed{seed}" / "eval.json"
+                if path.is_file():
+                    results.setdefault(scenario, {}).setdefault(name, []).append(
+                        json.loads(path.read_text())[scenario])
     return results
 
 
@@ -210,7 +218,8 @@ def study_report(results: dict, out: Path, title: str) -> str:
         for name, evals in rows.items():
             table[name] = {k: np.array([e[trained][k] for e in evals if e[trained].get(k) is not None])
                            for k, _ in METRICS}
-        first = next(iter(rows.values()))[0]  # the scenario's first run also holds the reference predictors
+        # The reference predictors: in the evaluation of one run a scenario (the first that holds them).
+        first = next((e for evals in rows.values() for e in evals if len(e) > 1), next(iter(rows.values()))[0])
         for ref in (n for n in first if n != trained):
             table[ref] = {k: np.array([first[ref][k]]) if first[ref].get(k) is not None else np.array([])
                           for k, _ in METRICS}
@@ -227,6 +236,8 @@ def study_report(results: dict, out: Path, title: str) -> str:
             for n, values in filled.items():
                 bold[(n, key)] = n == best or not _welch_worse(filled[best], values, higher)
         for name, values in table.items():
+            label = name if name not in rows or len(rows[name]) == seeds else \
+                f"{name} ({len(rows[name])} seed{'s' if len(rows[name]) > 1 else ''})"
             cells = []
             for key, _ in METRICS:
                 v = values[key] * (100 if key == "outcome_accuracy" else 1)
@@ -236,7 +247,7 @@ def study_report(results: dict, out: Path, title: str) -> str:
                 digits = 3 if key == "SSIM" else 2
                 text = f"{v.mean():.{digits}f} ± {v.std(ddof=1) if len(v) > 1 else 0.0:.{digits}f}"
                 cells.append(f"**{text}**" if bold.get((name, key)) else text)
-            lines.append(f"| {name} | " + " | ".join(cells) + " |")
+            lines.append(f"| {label} | " + " | ".join(cells) + " |")
         lines.append("")
         _bar_plot(out / f"{scenario}_cd_delta.png", table, scenario)
         lines += [f"![{scenario}]({scenario}_cd_delta.png)", ""]
@@ -307,6 +318,8 @@ def main(argv=None) -> None:
                    help="train N runs at once, each in its own process (its output in <run>/train.log)")
     p.add_argument("--stop-after-minutes", type=float, default=None, metavar="M",
                    help="budget of this call: running runs checkpoint and stop, the rest wait; rerun to go on")
+    p.add_argument("--report", action="store_true",
+                   help="train nothing: report the finished runs under --runs (rows may have fewer seeds)")
     a = p.parse_args(argv)
     if a.scaling:
         rows = scaling_rows(a.scaling)
@@ -323,15 +336,20 @@ def main(argv=None) -> None:
             base = merge(base, parse_override(TrainConfig, pair))
     except ValueError as e:
         p.error(str(e))
-    try:
-        results = run_study(rows, base, a.scenarios, a.seeds, a.runs, a.data, parallel=a.parallel,
-                            stop_after_minutes=a.stop_after_minutes)
-    except ValueError as e:
-        p.exit(2, f"{p.prog}: error: {e}\n")
-    if sum(len(evals) for per_row in results.values() for evals in per_row.values()) < \
-            len(a.scenarios) * len(rows) * len(a.seeds):
-        print("the report is written once every run has finished")
-        return
+    if a.report:
+        results = finished_runs(rows, a.scenarios, a.seeds, a.runs)
+        if not results:
+            p.exit(2, f"{p.prog}: error: --report: no finished run under {a.runs}\n")
+    else:
+        try:
+            results = run_study(rows, base, a.scenarios, a.seeds, a.runs, a.data, parallel=a.parallel,
+                                stop_after_minutes=a.stop_after_minutes)
+        except ValueError as e:
+            p.exit(2, f"{p.prog}: error: {e}\n")
+        if sum(len(evals) for per_row in results.values() for evals in per_row.values()) < \
+                len(a.scenarios) * len(rows) * len(a.seeds):
+            print("the report is written once every run has finished (or pass --report)")
+            return
     if a.scaling:
         _scaling_plot(a.out / "scaling.png", results, a.scaling)
     report = study_report(results, a.out, f"warpgs study ({a.scale} scale, seeds {a.seeds})")

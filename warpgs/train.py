@@ -587,7 +587,7 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, stop_after_step
                                "reason": f"stop_after_minutes={stop_after_minutes}"})
                 if progress:
                     bar.close()
-                    print(f"stopped after {stop_after_minutes} minutes at step {step} (epoch {epoch + 1}, "
+                    print(f"stopped after {stop_after_minutes:g} minutes at step {step} (epoch {epoch + 1}, "
                           f"batch {k + 1}/{len(order)}); resume continues from {ckpt_path}")
                 if board is not None:
                     board.close()
