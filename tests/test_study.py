@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from test_train import tiny_root  # noqa: F401  (the module-scoped dataset fixture)
 
-from warpgs.study import _row_config, _train_and_evaluate, _welch_worse, run_study, study_report
+from warpgs.study import _row_config, _train_and_evaluate, _welch_worse, main, run_study, study_report
 from warpgs.train import TrainConfig
 
 
@@ -89,3 +89,14 @@ def test_a_parallel_study_matches_one_run_after_another_and_a_budget_stops_and_r
     assert json.loads((run / "eval.json").read_text())["bowling"]["warpgs (trained)"] == trained
     with pytest.raises(ValueError, match="parallel"):
         run_study(rows, base, ["bowling"], [0], runs, data=str(tiny_root), parallel=0)
+    # --report: the finished runs' tables and learning curves, a row with fewer seeds labelled so.
+    rows_file = tmp_path / "rows.json"
+    rows_file.write_text(json.dumps(rows))
+    out = tmp_path / "report"
+    main(["--rows", str(rows_file), "--seeds", "0", "1", "--scenarios", "bowling", "--runs", str(runs), "--report",
+          "--out", str(out)])
+    report = (out / "README.md").read_text()
+    assert "| a (1 seed) |" in report and "| stay still |" in report
+    assert (out / "bowling_learning_curves.png").stat().st_size > 0
+    with pytest.raises(SystemExit):
+        main(["--rows", str(rows_file), "--runs", str(tmp_path / "none"), "--report", "--out", str(out)])

@@ -34,8 +34,8 @@ from .evaluate import evaluate_run
 from .train import PRESETS, TrainConfig, train
 from .typed_config import build, merge, parse_override
 
-__all__ = ["ABLATION_ROWS", "RESULT_ROWS", "ROW_SETS", "SCALES", "finished_runs", "run_study", "scaling_rows",
-           "study_report"]
+__all__ = ["ABLATION_ROWS", "RESULT_ROWS", "ROW_SETS", "SCALES", "finished_runs", "learning_curves_plot", "run_study",
+           "scaling_rows", "study_report"]
 
 # The paper's ablation table, top to bottom (Pos. loss, Rend. loss, O-centric, Disc. ID, P. fit, HEM),
 # then GS-Dynamics*. Per-scenario overrides: {"scenario": {...}}.
@@ -209,8 +209,9 @@ def _welch_worse(best: np.ndarray, other: np.ndarray, higher_is_better: bool) ->
     return bool(np.isfinite(p) and p < 0.05)
 
 
-def study_report(results: dict, out: Path, title: str) -> str:
-    """Markdown tables (mean +- std over seeds, bold: best or not significantly worse) and plots under ``out``."""
+def study_report(results: dict, out: Path, title: str, seeds: int | None = None) -> str:
+    """Markdown tables (mean +- std over seeds, bold: best or not significantly worse) and plots under ``out``.
+    ``seeds``: the seeds each row was meant to have (default: the most any row has); a row with fewer says so."""
     lines = [f"# {title}", ""]
     for scenario, rows in results.items():
         table: dict[str, dict[str, np.ndarray]] = {}
@@ -223,8 +224,8 @@ def study_report(results: dict, out: Path, title: str) -> str:
         for ref in (n for n in first if n != trained):
             table[ref] = {k: np.array([first[ref][k]]) if first[ref].get(k) is not None else np.array([])
                           for k, _ in METRICS}
-        seeds = max(len(v) for v in rows.values())
-        lines += [f"## {scenario} (mean ± std over {seeds} seeds; reference predictors are deterministic)", "",
+        meant = seeds or max(len(v) for v in rows.values())
+        lines += [f"## {scenario} (mean ± std over {meant} seeds; reference predictors are deterministic)", "",
                   "| Method | PSNR ↑ | SSIM ↑ | CD [cm] ↓ | δ_avg [%] ↑ | outcome accuracy [%] ↑ |",
                   "|---|---|---|---|---|---|"]
         bold = {}
@@ -236,7 +237,7 @@ def study_report(results: dict, out: Path, title: str) -> str:
             for n, values in filled.items():
                 bold[(n, key)] = n == best or not _welch_worse(filled[best], values, higher)
         for name, values in table.items():
-            label = name if name not in rows or len(rows[name]) == seeds else \
+            label = name if name not in rows or len(rows[name]) == meant else \
                 f"{name} ({len(rows[name])} seed{'s' if len(rows[name]) > 1 else ''})"
             cells = []
             for key, _ in METRICS:
@@ -276,6 +277,57 @@ def _bar_plot(path: Path, table: dict, scenario: str) -> None:
     with atomic_write(path) as tmp:
         fig.savefig(tmp, dpi=110)
     plt.close(fig)
+
+
+def learning_curves_plot(path: Path, runs: dict[str, list[Path]], scenario: str) -> Path | None:
+    """Train loss and validation CD / delta_avg per epoch of every run (``{row: [run folder, ...]}``) of one
+    scenario, one colour a row, one line a seed; the reference predictors' validation scores dashed."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
+    references: dict = {}
+    drawn = False
+    for i, (name, folders) in enumerate(runs.items()):
+        for j, folder in enumerate(folders):
+            log = Path(folder) / "metrics.jsonl"
+            if not log.is_file():
+                continue
+            records = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
+            losses: dict[int, list] = {}
+            for r in records:
+                if r.get("loss") is not None and "event" not in r:
+                    losses.setdefault(r["epoch"], []).append(r["loss"])
+            label = name if j == 0 else None
+            epochs = sorted(losses)
+            axes[0].plot([e + 1 for e in epochs], [float(np.mean(losses[e])) for e in epochs], color=f"C{i}",
+                         marker=".", label=label)
+            validation = [r for r in records if r.get("event") == "validation" and scenario in r["scenarios"]]
+            for ax, key in ((axes[1], "CD"), (axes[2], "delta_avg")):
+                ax.plot([r["epoch"] + 1 for r in validation], [r["scenarios"][scenario][key] for r in validation],
+                        color=f"C{i}", marker=".", label=label)
+            references = references or next((r["references"].get(scenario, {}) for r in records
+                                             if r.get("event") == "reference_validation"), {})
+            drawn = drawn or bool(epochs)
+    if not drawn:
+        plt.close(fig)
+        return None
+    for ax, key in ((axes[1], "CD"), (axes[2], "delta_avg")):
+        for j, (name, m) in enumerate(references.items()):
+            ax.axhline(m[key], color="grey", linestyle=("--", ":", "-.")[j % 3], linewidth=1, label=name)
+    axes[0].set(xlabel="epoch", ylabel="train loss (epoch mean)", yscale="log")
+    axes[1].set(xlabel="epoch", ylabel="validation CD [cm] ↓")
+    axes[2].set(xlabel="epoch", ylabel="validation δ_avg [%] ↑")
+    axes[2].legend(fontsize=6, loc="best")
+    fig.suptitle(scenario)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_write(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=110)
+    plt.close(fig)
+    return path
 
 
 def _scaling_plot(path: Path, results: dict, counts: list[int]) -> None:
@@ -352,7 +404,11 @@ def main(argv=None) -> None:
             return
     if a.scaling:
         _scaling_plot(a.out / "scaling.png", results, a.scaling)
-    report = study_report(results, a.out, f"warpgs study ({a.scale} scale, seeds {a.seeds})")
+    report = study_report(results, a.out, f"warpgs study ({a.scale} scale, seeds {a.seeds})", len(a.seeds))
+    for scenario in a.scenarios:
+        folders = {name: [a.runs / scenario / _slug(name) / f"seed{seed}" for seed in a.seeds] for name in rows}
+        if learning_curves_plot(a.out / f"{scenario}_learning_curves.png", folders, scenario) is not None:
+            report += f"\n\n![{scenario}: learning curves]({scenario}_learning_curves.png)"
     report += "\n\nBase configuration of every row:\n\n```json\n" + json.dumps(base, indent=1) + "\n```\n"
     a.out.mkdir(parents=True, exist_ok=True)
     with atomic_write(a.out / "README.md") as tmp:
