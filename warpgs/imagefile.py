@@ -1,9 +1,10 @@
-"""PNG reading that checks an image's dimensions before decoding it.
+"""PNG reading that checks an image's dimensions before decoding it, and PNG writing.
 
 A PNG of 30000 x 30000 pixels compresses to under 1 MB and decodes to gigabytes.
 :func:`png_size` reads the width and height from the file's IHDR chunk (its first
 33 bytes) and :func:`read_png` decodes only an image of the size the caller
 expects (the cameras' resolution), at most ``MAX_IMAGE_PIXELS`` pixels.
+:func:`write_png` writes one, making its folder.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-__all__ = ["png_size", "read_png", "MAX_IMAGE_PIXELS"]
+__all__ = ["png_size", "read_png", "write_png", "MAX_IMAGE_PIXELS"]
 
 MAX_IMAGE_PIXELS = 1 << 26  # width x height of any image read (8192 x 8192; the cameras are far smaller)
 _SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -67,3 +68,12 @@ def read_png(path: str | os.PathLike, size: tuple[int, int], flags: int = cv2.IM
     if dtype is not None and image.dtype != dtype:
         raise ValueError(f"{path}: image has dtype {image.dtype}, expected {np.dtype(dtype)}")
     return image
+
+
+def write_png(path: str | os.PathLike, image: np.ndarray) -> None:
+    """Write ``image`` (cv2's channel order: BGR, or one channel; uint8 or uint16) as a PNG at ``path``,
+    making its folder; OSError naming the file where cv2 cannot write it."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(path), image):
+        raise OSError(f"{path}: could not write image")

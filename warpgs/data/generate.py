@@ -7,9 +7,9 @@
 640x480 or, ``paper-320``, 320x240) over processes, with one progress bar over all scenes.
 
 Per scene: newton (SolverXPBD) simulates the objects, newton's SensorCamera
-renders RGB, depth and per-shape masks in the calibrated rig, and the writer
-produces the released layout (see ``warpgs.data.scene``) plus ``depth/`` and
-``gt/``. The data carries the paper's noise (ARCHITECTURE.md): every gs/ frame
+renders RGB, depth and per-shape masks in the calibrated rig, and the scene is
+written through ``warpgs.data.layout`` (the released layout plus ``depth/`` and
+``gt/``). The data carries the paper's noise (ARCHITECTURE.md): every gs/ frame
 is an independent surface sample, obj_poses/ are per-camera estimates with
 mm / degree errors, and Gamma scores come from rendering contributions to the
 masks. ``--clean`` turns the pose noise off. Each scene is written to a
@@ -40,16 +40,13 @@ from ..conventions import FPS, SH_C0
 from ..gaussians import Gaussians
 from ..model.rotations import matrix_to_quat
 from ..render import rendering_contributions
-from .scene import RELEASE_EXCLUDED_SCENES, colour_key
+from .layout import EXTRA_IMAGE_FRAMES, SEG_PALETTE, SceneFiles
+from .scene import RELEASE_EXCLUDED_SCENES
 from .simulate import SUBSTEPS, SimScene, body_poses, sample_scene, simulate
 
 __all__ = ["generate_scene", "generate_dataset", "generate_benchmark", "BENCHMARKS", "object_mesh", "surface_gaussians",
-           "first_video_frame",
-           "scene_numbers", "SEG_PALETTE"]
+           "first_video_frame", "scene_numbers"]
 
-# Seg colours of objects 1..M (distinct, as the paper's colour-coded masks).
-SEG_PALETTE = np.array([[255, 0, 255], [0, 255, 255], [255, 0, 128], [0, 255, 0], [0, 0, 255], [255, 255, 0],
-                        [255, 128, 0], [128, 0, 255], [0, 128, 255], [255, 0, 0], [128, 255, 0]], dtype=np.uint8)
 MIN_MASK_FRACTION = 30 / (640 * 480)  # a pose is estimated only where the mask has >= 30 px at 640x480
 FIRST_FRAME_RANGE = (10, 61)  # a scene's first video frame is drawn from [10, 61), as the release's start mid-video
 
@@ -118,12 +115,6 @@ def _camera_transforms(cams: Cameras, device: str) -> wp.array:
                     device=device)
 
 
-def _write_png(path: Path, image: np.ndarray) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(path), image):
-        raise OSError(f"{path}: could not write image")
-
-
 def _noisy_pose(pose: np.ndarray, sigma_t: float, sigma_r_deg: float, rng) -> np.ndarray:
     axis_angle = rng.normal(0, np.radians(sigma_r_deg), 3)
     R_noise, _ = cv2.Rodrigues(axis_angle)
@@ -175,11 +166,11 @@ def generate_scene(out_dir: Path, scenario: str, seed: int, cams: Cameras, num_f
     first = first_video_frame(seed)
     m = len(scene.objects)
     w, h, c = cams.width, cams.height, len(cams)
-    total = num_frames + 3
+    total = num_frames + EXTRA_IMAGE_FRAMES
     meshes = [object_mesh(o) for o in scene.objects]
-    seg_colours = SEG_PALETTE[:m]
     tmp = out_dir.with_name(out_dir.name + f".tmp-{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
+    files = SceneFiles(tmp)
     poses = np.zeros((total, m, 4, 4))
     velocities = np.zeros((total, m, 3))
     labels_all = np.zeros((total, c, h, w), dtype=np.int64)
@@ -208,27 +199,17 @@ def generate_scene(out_dir: Path, scenario: str, seed: int, cams: Cameras, num_f
             # Gaussian colours as a GS fit would see them: each object's mean shaded colour in the masks.
             seen = [rgb[label == i + 1] for i in range(m)]
             observed = [px.mean(0) / 255.0 if len(px) else np.asarray(o.colour) for px, o in zip(seen, scene.objects)]
-        z_mm = np.clip(np.round(depth.numpy() * 1000.0), 0, 65535).astype(np.uint16) * (label > 0)
+        depth_m = depth.numpy()
         for v, name in enumerate(cams.names):
-            file = f"{first + frame:05d}.png"
-            _write_png(tmp / "rgb" / name / file, cv2.cvtColor(rgb[v].astype(np.uint8), cv2.COLOR_RGB2BGR))
-            seg = np.zeros((h, w, 3), np.uint8)
-            seg[label[v] > 0] = seg_colours[label[v][label[v] > 0] - 1]
-            _write_png(tmp / "seg" / name / file, cv2.cvtColor(seg, cv2.COLOR_RGB2BGR))
-            _write_png(tmp / "depth" / name / file, z_mm[v].astype(np.uint16))
-    cams.to_json(tmp / "camera_meta.json")
+            files.write_images(name, first + frame, rgb[v], label[v], depth_m[v])
+    files.write_cameras(cams)
     # Per-frame independent Gaussians, with Gamma from their rendering contributions to the masks.
-    id_table = {name: [(i + 1, [int(x) for x in seg_colours[i]]) for i in range(m)] for name in cams.names}
     cams_on_device = cams.to(device)
     for frame in range(num_frames):
         g = surface_gaussians(meshes, observed, poses[frame], gaussians_per_object, rng)
         gamma = rendering_contributions(g.to(device), cams_on_device, torch.from_numpy(labels_all[frame]).to(device),
                                         m).cpu()
-        folder = tmp / "gs" / str(first + frame)
-        folder.mkdir(parents=True, exist_ok=True)
-        g.replace(object_ids=None).save(folder / "params_coarse.npz")
-        np.savez(folder / "gs_soft_ids_coarse.npz", gaussian_ids_to_object_ids=gamma.numpy(),
-                 obj_id_to_color=np.array(id_table, dtype=object))
+        files.write_gaussians(first + frame, g, gamma.numpy(), cams.names)
     # Per-camera pose estimates: a few mm and a degree or two of error, differing per camera.
     noise = {}
     for v, name in enumerate(cams.names):
@@ -236,24 +217,18 @@ def generate_scene(out_dir: Path, scenario: str, seed: int, cams: Cameras, num_f
         noise[name] = {"sigma_t_m": sigma_t, "sigma_r_deg": sigma_r}
         table, errors = {}, {}
         for i in range(m):
-            key = colour_key(seg_colours[i])
-            table[key], errors[key] = {}, {}
+            table[i], errors[i] = {}, {}
             for f in range(total):
                 if (labels_all[f, v] == i + 1).mean() >= MIN_MASK_FRACTION:
                     noisy = _noisy_pose(poses[f, i], sigma_t, sigma_r, rng)
-                    table[key][first + f] = noisy
-                    errors[key][first + f] = float(np.linalg.norm(noisy[:3, 3] - poses[f, i, :3, 3]))
-        (tmp / "obj_poses" / name).mkdir(parents=True, exist_ok=True)
-        np.savez(tmp / "obj_poses" / name / "obj_poses.npz", obj_poses=np.array(table, dtype=object),
-                 obj_poses_error=np.array(errors, dtype=object))
+                    table[i][first + f] = noisy
+                    errors[i][first + f] = float(np.linalg.norm(noisy[:3, 3] - poses[f, i, :3, 3]))
+        files.write_object_poses(name, table, errors)
     # Ground truth, read only by evaluation.
-    (tmp / "gt" / "meshes").mkdir(parents=True, exist_ok=True)
-    for i, mesh in enumerate(meshes):
-        mesh.export(tmp / "gt" / "meshes" / f"obj_{i:02d}_{'_'.join(map(str, seg_colours[i]))}.obj")
-    np.savez(tmp / "gt" / "poses.npz", poses=poses, velocities=velocities,
-             kinds=np.array([o.kind for o in scene.objects]), extents=np.array([o.extents for o in scene.objects]),
-             masses=np.array([o.mass for o in scene.objects]), frictions=np.array([o.friction for o in scene.objects]),
-             seg_colors=seg_colours, times=np.arange(total) / FPS)
+    arrays = dict(poses=poses, velocities=velocities, kinds=np.array([o.kind for o in scene.objects]),
+                  extents=np.array([o.extents for o in scene.objects]), masses=np.array([o.mass for o in scene.objects]),
+                  frictions=np.array([o.friction for o in scene.objects]), seg_colors=SEG_PALETTE[:m],
+                  times=np.arange(total) / FPS)
     params = {"scenario": scenario, "seed": seed, "first_video_frame": first, "simulator": "newton SolverXPBD",
               "fps": FPS,
               "substeps_per_frame": SUBSTEPS, "n_frames_gs": num_frames, "n_frames_rgb": total,
@@ -263,7 +238,7 @@ def generate_scene(out_dir: Path, scenario: str, seed: int, cams: Cameras, num_f
               "conventions": {"pose": "4x4 world-from-object", "depth_png": "uint16 z-depth in mm, 0 = background",
                               "frames": "files are numbered by video frame from first_video_frame (the push); "
                                         "gt/ rows are offsets 0.. from it; gs/ has 3 frames fewer than rgb/"}}
-    (tmp / "gt" / "sim_params.json").write_text(json.dumps(params, indent=1))
+    files.write_ground_truth(arrays, meshes, params)
     if compress:
         for path in sorted(tmp.rglob("*.npz")):
             _deflate_npz(path)
@@ -295,7 +270,7 @@ def _scene_jobs(root: Path, scenario: str, split: str, scenes: int, seed: int) -
 
 
 def _is_finished(scene: Path) -> bool:
-    return (scene / "gt" / "sim_params.json").exists()  # written last, before the rename
+    return SceneFiles(scene).sim_params.exists()  # written last, before the rename
 
 
 def _generate_job(job: tuple[Path, str, int], settings: dict) -> Path:
