@@ -123,7 +123,7 @@ def evaluate_predictor(predict, dataset: SceneDataset, progress: bool = False, v
         curves.append(per_frame)
         if video_dir is not None and images:
             _video(Path(video_dir) / f"{scene.name}.mp4", video)
-        last = Gaussians.load(scene.gs_folder(last_gs) / "params_coarse.npz").means.float()
+        last = Gaussians.load(scene.files.gaussians(scene.video_frame(last_gs))).means.float()
         chamfers.append(chamfer_cm(pred_x[-1], last.to(pred_x.device)))
         pred_dev, pred_x = pred_x, pred_x.cpu()
         scene_counts = delta_counts(pred_x[-1], x[-1])

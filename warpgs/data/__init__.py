@@ -1,7 +1,8 @@
-"""Data: the paper's scene layout (reader), the restricted unpickler, the simulated dataset generator."""
+"""Data: the paper's scene layout (reader and writer), the restricted unpickler, the simulated dataset generator."""
 
 from ..npzfile import load_npz
 from .default import default_dataset_root
-from .scene import Sample, Scene, SceneDataset, colour_key
+from .layout import SceneFiles, colour_key
+from .scene import Sample, Scene, SceneDataset
 
-__all__ = ["default_dataset_root", "Sample", "Scene", "SceneDataset", "colour_key", "load_npz"]
+__all__ = ["default_dataset_root", "Sample", "Scene", "SceneDataset", "SceneFiles", "colour_key", "load_npz"]

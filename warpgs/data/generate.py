@@ -225,9 +225,10 @@ def generate_scene(out_dir: Path, scenario: str, seed: int, cams: Cameras, num_f
                     errors[i][first + f] = float(np.linalg.norm(noisy[:3, 3] - poses[f, i, :3, 3]))
         files.write_object_poses(name, table, errors)
     # Ground truth, read only by evaluation.
-    arrays = dict(poses=poses, velocities=velocities, kinds=np.array([o.kind for o in scene.objects]),
-                  extents=np.array([o.extents for o in scene.objects]), masses=np.array([o.mass for o in scene.objects]),
-                  frictions=np.array([o.friction for o in scene.objects]), seg_colors=SEG_PALETTE[:m],
+    objects = scene.objects
+    arrays = dict(poses=poses, velocities=velocities, kinds=np.array([o.kind for o in objects]),
+                  extents=np.array([o.extents for o in objects]), masses=np.array([o.mass for o in objects]),
+                  frictions=np.array([o.friction for o in objects]), seg_colors=SEG_PALETTE[:m],
                   times=np.arange(total) / FPS)
     params = {"scenario": scenario, "seed": seed, "first_video_frame": first, "simulator": "newton SolverXPBD",
               "fps": FPS,

@@ -21,7 +21,7 @@ outputs of the learned front ends (a raw scene, see :mod:`warpgs.data.raw`):
    that cloud is its pose error; the scene reader takes the lowest-error camera per frame and
    moves the reference frame's Gaussians by it.
 
-The output is the scene layout (``warpgs.data.scene``) plus ``depth/`` and
+The output is the scene layout, written through ``warpgs.data.layout``, plus ``depth/`` and
 ``prepare_report.json`` (timings, PSNR per view, warnings). It is written to a temporary
 folder and renamed when complete.
 """
@@ -37,7 +37,6 @@ import warnings
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
 from scipy.optimize import linear_sum_assignment
@@ -48,9 +47,8 @@ from ..cameras import Cameras
 from ..conventions import SH_C0
 from ..gaussians import Gaussians
 from ..render import render, rendering_contributions
-from .generate import SEG_PALETTE, _write_png
+from .layout import EXTRA_IMAGE_FRAMES, SEG_PALETTE, SceneFiles
 from .raw import RawScene
-from .scene import colour_key
 
 __all__ = ["PrepareConfig", "prepare_scene", "associate_masks"]
 
@@ -307,7 +305,7 @@ def _rotation_angle(R: np.ndarray) -> float:
 
 def _estimate_poses(raw: RawScene, frames: _Frames, labels, m: int, cfg: PrepareConfig, min_pixels: int,
                     report: _Report, progress: bool):
-    """Per camera {colour key: {frame: 4x4}} poses and errors; object frames at their frame-0 centroids.
+    """Per camera {object index: {frame: 4x4}} poses and errors; object frames at their frame-0 centroids.
 
     Frame f's pose: one robust fit over every camera's track correspondences between frame 0
     and f. Where too few tracks reach back to frame 0, the fit from f-1 to f is chained on and
@@ -321,12 +319,12 @@ def _estimate_poses(raw: RawScene, frames: _Frames, labels, m: int, cfg: Prepare
 
     cams, total = raw.cameras, raw.num_frames
     c = len(cams)
-    tables = [{colour_key(SEG_PALETTE[o]): {} for o in range(m)} for _ in range(c)]
-    errors = [{colour_key(SEG_PALETTE[o]): {} for o in range(m)} for _ in range(c)]
+    tables = [{o: {} for o in range(m)} for _ in range(c)]
+    errors = [{o: {} for o in range(m)} for _ in range(c)]
     icp = o3d.pipelines.registration
     device = _resolve_device(cfg.device)
     for o in tqdm(range(m), desc="object poses", disable=not progress):
-        key, obj = colour_key(SEG_PALETTE[o]), o + 1
+        obj = o + 1
         seen0 = _seeing(frames, labels, 0, obj, min_pixels)
         if not seen0:
             _warn(report, f"object {obj}: not seen at frame 0; it keeps one pose throughout")
@@ -337,7 +335,7 @@ def _estimate_poses(raw: RawScene, frames: _Frames, labels, m: int, cfg: Prepare
         P0 = np.eye(4)
         P0[:3, 3] = model.mean(0)
         for v in seen0:
-            tables[v][key][0], errors[v][key][0] = P0, 0.0
+            tables[v][o][0], errors[v][o][0] = P0, 0.0
         rel = np.eye(4)  # frame 0 -> the latest frame with a pose
         lost = []
         for f in range(1, total):
@@ -370,7 +368,7 @@ def _estimate_poses(raw: RawScene, frames: _Frames, labels, m: int, cfg: Prepare
             for v in views:
                 pts = _object_clouds(cams, frames, labels, f, obj, [v], limit=2000)
                 residual, _ = tree.query(pts @ back[:3, :3].T + back[:3, 3])
-                tables[v][key][f], errors[v][key][f] = rel @ P0, float(np.sqrt(np.mean(residual ** 2)))
+                tables[v][o][f], errors[v][o][f] = rel @ P0, float(np.sqrt(np.mean(residual ** 2)))
         if lost:
             _warn(report, f"object {obj}: no camera sees it at frames {lost}; the nearest pose holds there")
     return tables, errors
@@ -398,8 +396,9 @@ def prepare_scene(raw_dir: str | os.PathLike, out_dir: str | os.PathLike, config
 
     raw = RawScene(raw_dir)
     cams, total = raw.cameras, raw.num_frames
-    if total < 4:
-        raise ValueError(f"{raw_dir}: {total} frames; the scene layout needs at least 4 (gs/ has 3 fewer)")
+    if total <= EXTRA_IMAGE_FRAMES:
+        raise ValueError(f"{raw_dir}: {total} frames; the scene layout needs at least {EXTRA_IMAGE_FRAMES + 1} "
+                         f"(gs/ has {EXTRA_IMAGE_FRAMES} fewer)")
     c = len(cams)
     frames = _Frames(raw, report)
     min_pixels = max(5, int(round(cfg.min_mask_fraction * cams.width * cams.height)))
@@ -419,36 +418,24 @@ def prepare_scene(raw_dir: str | os.PathLike, out_dir: str | os.PathLike, config
     out = Path(out_dir)
     tmp = out.with_name(out.name + f".tmp-{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
+    files = SceneFiles(tmp)
     try:  # an interrupted or failed run leaves neither a partial scene nor its temporary folder
         for v, cam in enumerate(cams.names):
             for f in range(total):
                 lab = labels[f][v]
                 rgb = frames.rgb[f][v] if frames.rgb[f][v] is not None else np.zeros((*lab.shape, 3), np.uint8)
                 depth = frames.depth[f][v] if frames.depth[f][v] is not None else np.zeros(lab.shape, np.float32)
-                seg = np.zeros((*lab.shape, 3), np.uint8)
-                seg[lab > 0] = SEG_PALETTE[lab[lab > 0] - 1]
-                name = f"{raw.first_frame + f:05d}.png"
-                _write_png(tmp / "rgb" / cam / name, cv2.cvtColor(rgb * (lab > 0)[..., None].astype(np.uint8),
-                                                                  cv2.COLOR_RGB2BGR))
-                _write_png(tmp / "seg" / cam / name, cv2.cvtColor(seg, cv2.COLOR_RGB2BGR))
-                _write_png(tmp / "depth" / cam / name,
-                           np.clip(np.round(depth * 1000.0), 0, 65535).astype(np.uint16) * (lab > 0))
-        cams.to_json(tmp / "camera_meta.json")
+                files.write_images(cam, raw.first_frame + f, rgb, lab, depth)
+        files.write_cameras(cams)
         lap("write images")
 
-        id_table = {name: [(i + 1, [int(x) for x in SEG_PALETTE[i]]) for i in range(m)] for name in cams.names}
-        previous = None
-        for f in tqdm(range(total - 3), desc="Gaussian Splatting per frame", disable=not progress):
-            folder = tmp / "gs" / str(raw.first_frame + f)
-            folder.mkdir(parents=True)
+        for f in tqdm(range(total - EXTRA_IMAGE_FRAMES), desc="Gaussian Splatting per frame", disable=not progress):
             views = [v for v in range(c) if frames.available[f, v] and (labels[f][v] > 0).any()]
             if not views:
-                if previous is None:
+                if f == 0:
                     raise ValueError(f"{raw_dir}: frame {f} has no camera with an object in view, nor an earlier frame")
                 _warn(report, f"frame {f}: no camera sees an object; its Gaussians repeat frame {f - 1}'s")
-                for name in ("params_coarse.npz", "gs_soft_ids_coarse.npz"):
-                    shutil.copyfile(previous / name, folder / name)
-                previous = folder
+                files.copy_gaussians(raw.first_frame + f, raw.first_frame + f - 1)
                 continue
             sub = cams[views].to(device)
             images = torch.from_numpy(np.stack([frames.rgb[f][v] * (labels[f][v] > 0)[..., None] for v in views]))
@@ -471,19 +458,14 @@ def prepare_scene(raw_dir: str | os.PathLike, out_dir: str | os.PathLike, config
             report.gaussians[str(f)] = {"fitted": int(keep.numel()), "kept": int(keep.sum())}
             full = torch.zeros(len(g), c, m)
             full[:, views] = gamma.cpu()
-            g.to("cpu").save(folder / "params_coarse.npz")
-            np.savez(folder / "gs_soft_ids_coarse.npz", gaussian_ids_to_object_ids=full.numpy(),
-                     obj_id_to_color=np.array(id_table, dtype=object))
-            previous = folder
+            files.write_gaussians(raw.first_frame + f, g, full.numpy(), cams.names)
         lap("gaussian splatting + object ids")
 
         tables, errors = _estimate_poses(raw, frames, labels, m, cfg, min_pixels, report, progress)
         for v, cam in enumerate(cams.names):
-            (tmp / "obj_poses" / cam).mkdir(parents=True)
-            by_video_frame = [{key: {raw.first_frame + f: value for f, value in per_frame.items()}
-                               for key, per_frame in table[v].items()} for table in (tables, errors)]
-            np.savez(tmp / "obj_poses" / cam / "obj_poses.npz", obj_poses=np.array(by_video_frame[0], dtype=object),
-                     obj_poses_error=np.array(by_video_frame[1], dtype=object))
+            by_video_frame = [{o: {raw.first_frame + f: value for f, value in per_frame.items()}
+                               for o, per_frame in table[v].items()} for table in (tables, errors)]
+            files.write_object_poses(cam, *by_video_frame)
         lap("object poses")
 
         result = {"raw_scene": str(raw_dir), "objects": m, "frames": total, "cameras": cams.names,

@@ -31,9 +31,8 @@ import torch
 
 from ..atomic import atomic_write
 from ..cameras import Cameras
-from ..imagefile import read_png
+from ..imagefile import read_png, write_png
 from ..npzfile import load_npz
-from .generate import _write_png
 from .scene import Scene
 
 __all__ = ["RawScene", "simulate_raw_scene"]
@@ -155,7 +154,7 @@ def simulate_raw_scene(scene_dir: str | os.PathLike, out_dir: str | os.PathLike,
             (tmp / "rgb" / cam).mkdir(parents=True, exist_ok=True)
             shutil.copyfile(scene.rgb_files[v][f], tmp / "rgb" / cam / name)
             (tmp / "depth" / cam).mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(scene.path / "depth" / cam / name, tmp / "depth" / cam / name)
+            shutil.copyfile(scene.files.image("depth", cam, scene.video_frame(f)), tmp / "depth" / cam / name)
             lab = labels[f][v]
             if v in colour_masks:
                 mask = np.zeros((*lab.shape, 3), np.uint8)
@@ -163,13 +162,13 @@ def simulate_raw_scene(scene_dir: str | os.PathLike, out_dir: str | os.PathLike,
                 mask = cv2.cvtColor(mask, cv2.COLOR_RGB2BGR)
             else:
                 mask = np.where(lab > 0, ids[np.maximum(lab, 1) - 1], 0).astype(np.uint8)
-            _write_png(tmp / "masks" / cam / name, mask)
+            write_png(tmp / "masks" / cam / name, mask)
         xy, visible = _simulate_tracks(cams[v], labels, depths, poses, v, tracks_per_camera, rng,
                                        track_noise_px, track_drift_px, track_outliers)
         (tmp / "tracks").mkdir(parents=True, exist_ok=True)
         with atomic_write(tmp / "tracks" / f"{cam}.npz") as t:
             np.savez(t, xy=xy.astype(np.float32), visible=visible)
-    shutil.copyfile(scene.path / "camera_meta.json", tmp / "camera_meta.json")
+    shutil.copyfile(scene.files.camera_meta, tmp / "camera_meta.json")
     shutil.rmtree(out, ignore_errors=True)
     os.replace(tmp, out)
     return out

@@ -1,27 +1,16 @@
 """Reader of the paper's released scene layout (and warpgs's simulated scenes, which use it too).
 
-```
-<root>/<scenario>/<split>/scene_XXXXX/
-  camera_meta.json                 calibration (warpgs.Cameras.from_json)
-  rgb/<cam_id>/{v:05d}.png         foreground-masked RGB, video frames v = first .. last + 3
-  seg/<cam_id>/{v:05d}.png         object masks, colour coded (obj_id_to_color) or single-channel labels
-  obj_poses/<cam_id>/obj_poses.npz per-camera object pose estimates and their errors (pickled dicts)
-  gs/<v>/params_coarse.npz         Gaussians of video frame v = first .. last (warpgs.Gaussians.load)
-  gs/<v>/gs_soft_ids_coarse.npz    rendering-contribution scores Gamma (N, C, M), obj_id_to_color
-  depth/<cam_id>/{v:05d}.png, gt/  optional (uint16 mm depth; simulation ground truth)
-```
-The layout facts this reader relies on, as the authors' loader reads the release:
-files are named by **video frame index**; a scene's first frame is its smallest
-gs/ folder name, its gs/ frames are consecutive, and rgb/ and seg/ hold the same
-frames plus three appended at the end. Arrays in params_coarse.npz carry a
-leading time axis of 1; Gaussians whose Gamma is all zero are background and
-dropped; the colour map is the union of obj_id_to_color over all cameras (one id
-per colour); obj_poses keys are the object's colour as floats in [0, 1] joined by
-'_' (read as int(float * 255)), each a dict video frame -> pose; per frame the
-pose comes from the camera with the lowest obj_poses_error; inputs and pseudo
-labels are the reference frame's Gaussians moved by those poses. The scene
-numbers the paper excluded are skipped by default. Pickles are read with the
-restricted unpickler only.
+``warpgs.data.layout`` shows the layout, names its files (:class:`~warpgs.data.layout.SceneFiles`,
+which this reader reads through) and writes them. The layout facts this reader relies on, as the
+authors' loader reads the release: files are named by **video frame index**; a scene's first
+frame is its smallest gs/ folder name, its gs/ frames are consecutive, and rgb/ and seg/ hold
+the same frames plus three appended at the end. Arrays in params_coarse.npz carry a leading time
+axis of 1; Gaussians whose Gamma is all zero are background and dropped; the colour map is the
+union of obj_id_to_color over all cameras (one id per colour); obj_poses keys are the object's
+colour as floats in [0, 1] joined by '_' (read as int(float * 255)), each a dict video frame ->
+pose; per frame the pose comes from the camera with the lowest obj_poses_error; inputs and pseudo
+labels are the reference frame's Gaussians moved by those poses. The scene numbers the paper
+excluded are skipped by default. Pickles are read with the restricted unpickler only.
 
 In code, frames are addressed by their offset from the scene's first frame
 (``Scene.first_frame`` gives its video index): offset t is video frame first + t.
@@ -45,13 +34,18 @@ from ..imagefile import read_png
 from ..model.rotations import matrix_to_quat, quat_multiply
 from ..npzfile import load_npz
 from ..render import assign_object_ids
+from .layout import (
+    COLOUR_TABLE_KEY,
+    EXTRA_IMAGE_FRAMES,
+    GAMMA_KEY,
+    GT_REQUIRED_KEYS,
+    POSE_ERRORS_KEY,
+    POSES_KEY,
+    SceneFiles,
+    colour_key,
+)
 
-__all__ = ["Scene", "Sample", "SceneDataset", "colour_key", "scene_number", "RELEASE_EXCLUDED_SCENES"]
-
-
-def colour_key(rgb) -> str:
-    """The obj_poses key of a seg colour: each channel as str(c / 255), joined by '_'."""
-    return "_".join(str(int(c) / 255) for c in rgb)
+__all__ = ["Scene", "Sample", "SceneDataset", "scene_number", "RELEASE_EXCLUDED_SCENES"]
 
 
 def _is_rigid(pose: np.ndarray, tol: float = 1e-3) -> bool:
@@ -95,7 +89,7 @@ class Scene:
     Frames are addressed by their **offset** t = 0 .. num_frames - 1 from the scene's first
     frame; ``first_frame`` is that frame's video index, the number its files carry on disk
     (``gs/<first_frame + t>/``, ``rgb/<cam>/<first_frame + t:05d>.png``, ``obj_poses[key][first_frame + t]``).
-    gs/ holds frames 0 .. num_gs_frames - 1, rgb/ and seg/ three more.
+    gs/ holds frames 0 .. num_gs_frames - 1, rgb/ and seg/ three more. ``files`` names the folder's files.
     """
 
     def __init__(self, path: str | Path):
@@ -103,9 +97,10 @@ class Scene:
         if not self.path.is_dir():
             raise ValueError(f"path: {self.path} is not a scene folder")
         self.name = self.path.name
-        self.cameras = Cameras.from_json(self.path / "camera_meta.json")
+        self.files = SceneFiles(self.path)
+        self.cameras = Cameras.from_json(self.files.camera_meta)
         self._size = (self.cameras.width, self.cameras.height)
-        gs = sorted(int(p.name) for p in (self.path / "gs").glob("*") if p.is_dir() and p.name.isdigit())
+        gs = self.files.gs_frames()
         if not gs:
             raise ValueError(f"{self.path / 'gs'}: no frame folders (expected gs/<video frame index>/)")
         missing = sorted(set(range(gs[0], gs[-1] + 1)) - set(gs))
@@ -114,7 +109,7 @@ class Scene:
                              f"({len(missing)} missing in all); a scene's frames must be consecutive")
         self.first_frame = gs[0]
         self.num_gs_frames = len(gs)
-        self.num_frames = self.num_gs_frames + 3
+        self.num_frames = self.num_gs_frames + EXTRA_IMAGE_FRAMES
         self.rgb_files = self._frame_files("rgb")
         self.seg_files = self._frame_files("seg")
         self.object_colours = self._colours()
@@ -125,31 +120,34 @@ class Scene:
         return self.first_frame + t
 
     def gs_folder(self, t: int) -> Path:
+        return self.files.gs_folder(self._gs_frame(t))
+
+    def _gs_frame(self, t: int) -> int:
+        """The video frame of gs/ offset ``t``, checked."""
         if not 0 <= t < self.num_gs_frames:
             raise ValueError(f"t: {self.path} has gs/ frames at offsets 0..{self.num_gs_frames - 1}, got {t}")
-        return self.path / "gs" / str(self.video_frame(t))
+        return self.video_frame(t)
 
     # -- structure ----------------------------------------------------------------------
     def _frame_files(self, kind: str) -> list[list[Path]]:
         """Per camera, the files of video frames first_frame .. first_frame + num_frames - 1: exactly those."""
         files, expected = [], range(self.first_frame, self.first_frame + self.num_frames)
         for cam in self.cameras.names:
-            folder = self.path / kind / cam
-            found = {int(p.stem) for p in folder.glob("*.png") if p.stem.isdigit()}
+            found = self.files.image_frames(kind, cam)
             missing, extra = sorted(set(expected) - found), sorted(found - set(expected))
             if missing or extra:
                 what = f"misses video frame {missing[0]} ({len(missing)} missing)" if missing else \
                     f"holds video frame {extra[0]} ({len(extra)} beyond the range)"
                 raise ValueError(f"{self.path}: {kind}/{cam} {what}; expected frames {expected[0]}..{expected[-1]}: "
-                                 f"the gs/ frames {expected[0]}..{expected[-1] - 3} and three more")
-            files.append([folder / f"{v:05d}.png" for v in expected])
+                                 f"the gs/ frames {expected[0]}..{expected[-1] - EXTRA_IMAGE_FRAMES} and three more")
+            files.append([self.files.image(kind, cam, v) for v in expected])
         return files
 
     def _colours(self) -> np.ndarray:
         """(M, 3) uint8 seg colour of object index m (the object with id m + 1): the union of
         ``obj_id_to_color`` over every camera of the first gs/ frame."""
-        path = self.gs_folder(0) / "gs_soft_ids_coarse.npz"
-        table = load_npz(path).get("obj_id_to_color")
+        path = self.files.object_ids(self.first_frame)
+        table = load_npz(path).get(COLOUR_TABLE_KEY)
         if not isinstance(table, dict) or not table:
             raise ValueError(f"{path}: no obj_id_to_color dict (camera -> [(object id, [r, g, b]), ...])")
         by_colour: dict[tuple, int] = {}
@@ -197,11 +195,11 @@ class Scene:
         best = np.full((f, m), np.inf)
         poses = np.tile(np.eye(4), (f, m, 1, 1))
         for cam in self.cameras.names:
-            path = self.path / "obj_poses" / cam / "obj_poses.npz"
+            path = self.files.object_poses(cam)
             if not path.exists():
                 continue
             data = load_npz(path)
-            table, errors = data.get("obj_poses"), data.get("obj_poses_error")
+            table, errors = data.get(POSES_KEY), data.get(POSE_ERRORS_KEY)
             if not isinstance(table, dict) or not isinstance(errors, dict):
                 raise ValueError(f"{path}: obj_poses and obj_poses_error must be dicts keyed by colour")
             for key, per_frame in table.items():
@@ -241,10 +239,10 @@ class Scene:
         Gamma may have more object columns than obj_id_to_color has objects (zero padded, as the
         release pads to its largest object count), never fewer.
         """
-        folder = self.gs_folder(t)
-        g = Gaussians.load(folder / "params_coarse.npz").to(dtype=torch.float32)
-        path = folder / "gs_soft_ids_coarse.npz"
-        gamma = load_npz(path).get("gaussian_ids_to_object_ids")
+        video_frame = self._gs_frame(t)
+        g = Gaussians.load(self.files.gaussians(video_frame)).to(dtype=torch.float32)
+        path = self.files.object_ids(video_frame)
+        gamma = load_npz(path).get(GAMMA_KEY)
         if not isinstance(gamma, np.ndarray) or gamma.ndim != 3 or gamma.shape[0] != len(g):
             raise ValueError(f"{path}: gaussian_ids_to_object_ids must be (N={len(g)}, C, M)")
         m = self.num_objects
@@ -296,7 +294,7 @@ class Scene:
             return None
         ims = []
         for cam in self.cameras.names:
-            path = self.path / "depth" / cam / self.rgb_files[0][t].name
+            path = self.files.image("depth", cam, self.video_frame(t))
             im = read_png(path, self._size, dtype=np.uint16)
             if im.ndim != 2:
                 raise ValueError(f"{path}: depth PNGs must be single-channel uint16 [mm], got {im.shape[2]} channels")
@@ -310,20 +308,21 @@ class Scene:
         ``extents`` (M, 3) full sizes [m], ``velocities`` (F, M, 3) [m/s] when present; other
         generators' names for them (object_kinds, sizes, lin_vel) are accepted.
         """
-        if not (self.path / "gt" / "poses.npz").exists():
+        path = self.files.gt_poses
+        if not path.exists():
             return None
-        gt = load_npz(self.path / "gt" / "poses.npz")
+        gt = load_npz(path)
         for name, alias in _GT_ALIASES.items():
             if name not in gt and alias in gt:
                 gt[name] = gt[alias]
-        missing = [k for k in ("poses", "kinds", "extents") if k not in gt]
+        missing = [k for k in GT_REQUIRED_KEYS if k not in gt]
         if missing:
-            raise ValueError(f"{self.path / 'gt' / 'poses.npz'}: missing keys {missing}")
+            raise ValueError(f"{path}: missing keys {missing}")
         poses = gt["poses"]
         if not isinstance(poses, np.ndarray) or poses.shape != (self.num_frames, self.num_objects, 4, 4):
-            raise ValueError(f"{self.path / 'gt' / 'poses.npz'}: poses has shape {getattr(poses, 'shape', None)}, "
+            raise ValueError(f"{path}: poses has shape {getattr(poses, 'shape', None)}, "
                              f"expected ({self.num_frames}, {self.num_objects}, 4, 4)")
-        params = self.path / "gt" / "sim_params.json"
+        params = self.files.sim_params
         gt["sim_params"] = json.loads(params.read_text()) if params.exists() else {}
         return gt
 
