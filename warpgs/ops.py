@@ -23,6 +23,7 @@ from .bridge import kernel_arg, torch_stream, typed_kernel
 from .checks import check_offsets, check_tensor, checked_range, values_trusted
 from .gaussians import scene_index
 from .kernels import collectives, neighbors, pointconv, umeyama, voxel
+from .kernels.launch import launch
 
 __all__ = ["knn", "knn_stages", "radius_neighbors", "voxel_clusters", "voxel_pool", "voxel_unpool",
            "masked_pointconv_aggregate", "fit_rigid"]
@@ -58,17 +59,19 @@ class _CellGrid:
     inv_cell: float
     dim: int
 
-    def args(self) -> list:
-        return [kernel_arg(self.points, wp.vec4), kernel_arg(self.order),
-                kernel_arg(self.cell_starts, wp.int32), kernel_arg(self.cell_ends, wp.int32), self.inv_cell,
-                self.dim]
+    def args(self) -> dict:
+        """The search kernels' grid parameters."""
+        return {"points": kernel_arg(self.points, wp.vec4), "order": kernel_arg(self.order),
+                "cell_starts": kernel_arg(self.cell_starts, wp.int32),
+                "cell_ends": kernel_arg(self.cell_ends, wp.int32), "inv_cell": self.inv_cell, "dim": self.dim}
 
 
 def _cell_order(points: torch.Tensor, inv_cell: float, dim: int, wd):
     """Bucket keys of ``points`` (N, 4) (x, y, z, group), sorted, and the sort order."""
     keys = torch.empty(len(points), dtype=torch.int32, device=points.device)
-    wp.launch(neighbors.grid_keys_kernel, dim=len(points), inputs=[kernel_arg(points, wp.vec4), inv_cell, dim],
-              outputs=[kernel_arg(keys, wp.int32)], device=wd)
+    launch(neighbors.grid_keys_kernel, dim=len(points),
+           inputs={"points": kernel_arg(points, wp.vec4), "inv_cell": inv_cell, "dim": dim},
+           outputs={"keys": kernel_arg(keys, wp.int32)}, device=wd)
     return torch.sort(keys)
 
 
@@ -80,10 +83,11 @@ def _cell_grid(points: torch.Tensor, cell_size: float, wd) -> _CellGrid:
     starts = torch.zeros(dim ** 3, dtype=torch.int32, device=points.device)
     ends = torch.zeros(dim ** 3, dtype=torch.int32, device=points.device)
     sorted_points = torch.empty_like(points)
-    wp.launch(neighbors.grid_ranges_kernel, dim=len(points),
-              inputs=[kernel_arg(keys, wp.int32), kernel_arg(order), kernel_arg(points, wp.vec4)],
-              outputs=[kernel_arg(sorted_points, wp.vec4), kernel_arg(starts, wp.int32), kernel_arg(ends, wp.int32)],
-              device=wd)
+    launch(neighbors.grid_ranges_kernel, dim=len(points),
+           inputs={"sorted_keys": kernel_arg(keys, wp.int32), "order": kernel_arg(order),
+                   "points": kernel_arg(points, wp.vec4)},
+           outputs={"sorted_points": kernel_arg(sorted_points, wp.vec4), "cell_starts": kernel_arg(starts, wp.int32),
+                    "cell_ends": kernel_arg(ends, wp.int32)}, device=wd)
     return _CellGrid(sorted_points, order, starts, ends, inv_cell, dim)
 
 
@@ -174,11 +178,11 @@ KNN_WARP_QUERIES = 65536  # below this many queries a CUDA search gives each que
 def _radius_search(grid: _CellGrid, qs, radius: float, wd, row_splits=None, counts=None, out_idx=None):
     """One pass of ``neighbors.radius_search_kernel``: counts (no ``out_idx``) or the CSR fill."""
     empty = torch.empty(0, dtype=torch.int64, device=qs.device)
-    wp.launch(neighbors.radius_search_kernel, dim=len(qs),
-              inputs=[*grid.args(), kernel_arg(qs, wp.vec4), float(radius),
-                      kernel_arg(empty if row_splits is None else row_splits)],
-              outputs=[kernel_arg(empty if counts is None else counts),
-                       kernel_arg(empty if out_idx is None else out_idx)], device=wd)
+    launch(neighbors.radius_search_kernel, dim=len(qs),
+           inputs={**grid.args(), "queries": kernel_arg(qs, wp.vec4), "radius": float(radius),
+                   "row_splits": kernel_arg(empty if row_splits is None else row_splits)},
+           outputs={"counts": kernel_arg(empty if counts is None else counts),
+                    "out_idx": kernel_arg(empty if out_idx is None else out_idx)}, device=wd)
 
 
 def _knn_stages(grid: _CellGrid, qs, radius: float, k: int, wd) -> int:
@@ -252,10 +256,10 @@ def knn(points, k: int, radius: float, offsets=None, queries=None, query_offsets
             sorted_queries = qs[rows]
         # A warp per query where a thread per query would leave most of the GPU idle.
         lanes = collectives.WARP_LANES if wd.is_cuda and len(qs) < KNN_WARP_QUERIES else 1
-        wp.launch(neighbors.knn_kernel, dim=(len(qs), lanes),
-                  inputs=[*grid.args(), kernel_arg(sorted_queries, wp.vec4), kernel_arg(rows), float(radius),
-                          stages, k, lanes],
-                  outputs=[kernel_arg(idx), kernel_arg(d2)], device=wd)
+        launch(neighbors.knn_kernel, dim=(len(qs), lanes),
+               inputs={**grid.args(), "queries": kernel_arg(sorted_queries, wp.vec4), "query_rows": kernel_arg(rows),
+                       "radius": float(radius), "num_stages": stages, "k": k, "lanes": lanes},
+               outputs={"out_idx": kernel_arg(idx), "out_d2": kernel_arg(d2)}, device=wd)
     return idx, d2
 
 
@@ -328,9 +332,10 @@ def voxel_clusters(points, cell_size: float, groups=None, capacity: int | None =
     pts = points.detach().contiguous()
     bounds = None if capacity is not None else torch.stack(torch.aminmax(pts))
     with torch_stream(points.device) as wd:
-        wp.launch(typed_kernel(voxel.voxel_keys_kernel, pts.dtype), dim=n,
-                  inputs=[kernel_arg(pts), kernel_arg(groups.contiguous()), float(cell_size)],
-                  outputs=[kernel_arg(keys)], device=wd)
+        launch(typed_kernel(voxel.voxel_keys_kernel, pts.dtype), dim=n,
+               inputs={"points": kernel_arg(pts), "groups": kernel_arg(groups.contiguous()),
+                       "cell_size": float(cell_size)},
+               outputs={"keys": kernel_arg(keys)}, device=wd)
     # Clusters from one sort: a new cluster starts wherever the sorted key changes.
     sorted_keys, order = torch.sort(keys)
     starts = torch.ones(n, dtype=torch.int64, device=points.device)
@@ -351,22 +356,25 @@ def voxel_clusters(points, cell_size: float, groups=None, capacity: int | None =
     return cluster, int(last) + 1
 
 
+def _segment_rows(kernel: wp.Kernel, values: torch.Tensor, segment: torch.Tensor, out: torch.Tensor,
+                  dim: torch.Size) -> torch.Tensor:
+    """``out`` after ``kernel``, one of voxel's row kernels (values, segment -> out), over ``dim``."""
+    if math.prod(dim):
+        with torch_stream(values.device) as wd:
+            launch(typed_kernel(kernel, values.dtype), dim=dim,
+                   inputs={"values": kernel_arg(values), "segment": kernel_arg(segment)},
+                   outputs={"out": kernel_arg(out)}, device=wd)
+    return out
+
+
 def _scatter_add(values: torch.Tensor, segment: torch.Tensor, num_segments: int) -> torch.Tensor:
     out = torch.zeros(num_segments, values.shape[1], dtype=values.dtype, device=values.device)
-    if values.numel():
-        with torch_stream(values.device) as wd:
-            wp.launch(typed_kernel(voxel.scatter_add_kernel, values.dtype), dim=values.shape,
-                      inputs=[kernel_arg(values), kernel_arg(segment)], outputs=[kernel_arg(out)], device=wd)
-    return out
+    return _segment_rows(voxel.scatter_add_kernel, values, segment, out, values.shape)
 
 
 def _gather_rows(values: torch.Tensor, segment: torch.Tensor) -> torch.Tensor:
     out = torch.empty(len(segment), values.shape[1], dtype=values.dtype, device=values.device)
-    if out.numel():
-        with torch_stream(values.device) as wd:
-            wp.launch(typed_kernel(voxel.gather_rows_kernel, values.dtype), dim=out.shape,
-                      inputs=[kernel_arg(values), kernel_arg(segment)], outputs=[kernel_arg(out)], device=wd)
-    return out
+    return _segment_rows(voxel.gather_rows_kernel, values, segment, out, out.shape)
 
 
 class _VoxelPool(torch.autograd.Function):
@@ -429,9 +437,10 @@ class _MaskedAggregate(torch.autograd.Function):
         denom = torch.empty(n, dtype=x.dtype, device=x.device)
         if n:
             with torch_stream(x.device) as wd:
-                wp.launch(typed_kernel(pointconv.aggregate_forward_kernel, x.dtype), dim=(n, x.shape[1]),
-                          inputs=[kernel_arg(x), kernel_arg(w), kernel_arg(idx), kernel_arg(m), eps],
-                          outputs=[kernel_arg(out), kernel_arg(denom)], device=wd)
+                launch(typed_kernel(pointconv.aggregate_forward_kernel, x.dtype), dim=(n, x.shape[1]),
+                       inputs={"x": kernel_arg(x), "w": kernel_arg(w), "idx": kernel_arg(idx), "m": kernel_arg(m),
+                               "eps": eps},
+                       outputs={"out": kernel_arg(out), "denom": kernel_arg(denom)}, device=wd)
         ctx.save_for_backward(x, w, idx, m, out, denom)
         ctx.eps = eps
         return out
@@ -448,18 +457,19 @@ class _MaskedAggregate(torch.autograd.Function):
             # Row dot products by bmm: (grad_out * out).sum(1) would allocate another (N, Cin*Cmid).
             grad_dot_out = torch.bmm(grad_out.unsqueeze(1), out.unsqueeze(2)).view(n)
             with torch_stream(x.device) as wd:
-                wp.launch(typed_kernel(pointconv.aggregate_backward_x_kernel, x.dtype), dim=(n, x.shape[1]),
-                          inputs=[kernel_arg(grad_out), kernel_arg(w), kernel_arg(idx), kernel_arg(m),
-                                  kernel_arg(denom)],
-                          outputs=[kernel_arg(grad_x)], device=wd)
+                neighbour_args = {"w": kernel_arg(w), "idx": kernel_arg(idx), "m": kernel_arg(m),
+                                  "denom": kernel_arg(denom)}
+                launch(typed_kernel(pointconv.aggregate_backward_x_kernel, x.dtype), dim=(n, x.shape[1]),
+                       inputs={"grad_out": kernel_arg(grad_out), **neighbour_args},
+                       outputs={"grad_x": kernel_arg(grad_x)}, device=wd)
                 # CUDA: one lane per four j of a neighbour (they must fit a warp's aligned lanes).
                 quads = cmid // 4
                 lanes = quads if (wd.is_cuda and cmid % 4 == 0 and quads <= collectives.WARP_LANES
                                   and quads & (quads - 1) == 0) else 1
-                wp.launch(typed_kernel(pointconv.aggregate_backward_wm_kernel, x.dtype), dim=(n, k, lanes),
-                          inputs=[kernel_arg(grad_out), kernel_arg(grad_dot_out), kernel_arg(x), kernel_arg(w),
-                                  kernel_arg(idx), kernel_arg(m), kernel_arg(denom), ctx.eps, lanes],
-                          outputs=[kernel_arg(grad_w), kernel_arg(grad_m)], device=wd)
+                launch(typed_kernel(pointconv.aggregate_backward_wm_kernel, x.dtype), dim=(n, k, lanes),
+                       inputs={"grad_out": kernel_arg(grad_out), "grad_dot_out": kernel_arg(grad_dot_out),
+                               "x": kernel_arg(x), **neighbour_args, "eps": ctx.eps, "lanes": lanes},
+                       outputs={"grad_w": kernel_arg(grad_w), "grad_m": kernel_arg(grad_m)}, device=wd)
         return grad_x, grad_w, None, grad_m, None
 
 
@@ -493,6 +503,24 @@ def masked_pointconv_aggregate(x, w, idx, m, eps: float = 1e-6) -> torch.Tensor:
 
 
 # -- rigid fitting ---------------------------------------------------------------------------
+def _point_args(src, dst, weights, segment_ids) -> dict:
+    """The rigid-fit kernels' point parameters."""
+    return {"src": kernel_arg(src), "dst": kernel_arg(dst), "weights": kernel_arg(weights),
+            "segment": kernel_arg(segment_ids)}
+
+
+def _sum_args(wsum, src_sum, dst_sum) -> dict:
+    """The rigid-fit kernels' per-segment weight and weighted point sums."""
+    return {"wsum": kernel_arg(wsum), "src_sum": kernel_arg(src_sum, wp.vec3d),
+            "dst_sum": kernel_arg(dst_sum, wp.vec3d)}
+
+
+def _svd_args(svd_u, svd_s, svd_v, valid) -> dict:
+    """The rigid solve's SVD factors and validity, which its adjoint reads."""
+    return {"svd_u": kernel_arg(svd_u, wp.mat33d), "svd_s": kernel_arg(svd_s, wp.vec3d),
+            "svd_v": kernel_arg(svd_v, wp.mat33d), "valid": kernel_arg(valid)}
+
+
 class _FitRigid(torch.autograd.Function):
     @staticmethod
     def forward(ctx, src, dst, weights, segment_ids, num_segments):
@@ -508,19 +536,19 @@ class _FitRigid(torch.autograd.Function):
         svd_u, svd_v = torch.empty(num_segments, 3, 3, **f64), torch.empty(num_segments, 3, 3, **f64)
         svd_s = torch.empty(num_segments, 3, **f64)
         valid = torch.empty(num_segments, dtype=torch.int32, device=dev)
-        point_args = [kernel_arg(src), kernel_arg(dst), kernel_arg(weights), kernel_arg(segment_ids)]
-        sums = [kernel_arg(wsum), kernel_arg(src_sum, wp.vec3d), kernel_arg(dst_sum, wp.vec3d)]
+        point_args = _point_args(src, dst, weights, segment_ids)
+        sums = _sum_args(wsum, src_sum, dst_sum)
         with torch_stream(dev) as wd:
             if len(src):
                 threads = -(-len(src) // umeyama.ROWS_PER_THREAD)
-                wp.launch(typed_kernel(umeyama.rigid_moments_kernel, src.dtype), dim=threads, inputs=point_args,
-                          outputs=[*sums, kernel_arg(count)], device=wd)
-                wp.launch(typed_kernel(umeyama.rigid_covariance_kernel, src.dtype), dim=threads,
-                          inputs=[*point_args, *sums], outputs=[kernel_arg(cov, wp.mat33d)], device=wd)
-            wp.launch(typed_kernel(umeyama.rigid_solve_kernel, src.dtype), dim=num_segments,
-                      inputs=[kernel_arg(cov, wp.mat33d), *sums, kernel_arg(count)],
-                      outputs=[kernel_arg(R), kernel_arg(t), kernel_arg(svd_u, wp.mat33d), kernel_arg(svd_s, wp.vec3d),
-                               kernel_arg(svd_v, wp.mat33d), kernel_arg(valid)], device=wd)
+                launch(typed_kernel(umeyama.rigid_moments_kernel, src.dtype), dim=threads, inputs=point_args,
+                       outputs={**sums, "count": kernel_arg(count)}, device=wd)
+                launch(typed_kernel(umeyama.rigid_covariance_kernel, src.dtype), dim=threads,
+                       inputs={**point_args, **sums}, outputs={"cov": kernel_arg(cov, wp.mat33d)}, device=wd)
+            svd = _svd_args(svd_u, svd_s, svd_v, valid)
+            launch(typed_kernel(umeyama.rigid_solve_kernel, src.dtype), dim=num_segments,
+                   inputs={"cov": kernel_arg(cov, wp.mat33d), **sums, "count": kernel_arg(count)},
+                   outputs={"rot": kernel_arg(R), "trans": kernel_arg(t), **svd}, device=wd)
         ctx.save_for_backward(src, dst, weights, segment_ids, wsum, src_sum, dst_sum, svd_u, svd_s, svd_v, valid)
         return R, t
 
@@ -533,19 +561,19 @@ class _FitRigid(torch.autograd.Function):
         f64 = dict(dtype=torch.float64, device=src.device)
         grad_cov, grad_cs, grad_cd = torch.empty(s, 3, 3, **f64), torch.empty(s, 3, **f64), torch.empty(s, 3, **f64)
         grad_src, grad_dst, grad_w = torch.empty_like(src), torch.empty_like(dst), torch.empty_like(weights)
-        seg_grads = [kernel_arg(grad_cov, wp.mat33d), kernel_arg(grad_cs, wp.vec3d), kernel_arg(grad_cd, wp.vec3d)]
+        seg_grads = {"grad_cov": kernel_arg(grad_cov, wp.mat33d), "grad_cs": kernel_arg(grad_cs, wp.vec3d),
+                     "grad_cd": kernel_arg(grad_cd, wp.vec3d)}
+        sums = _sum_args(wsum, src_sum, dst_sum)
         with torch_stream(src.device) as wd:
-            wp.launch(typed_kernel(umeyama.rigid_backward_segment_kernel, src.dtype), dim=s,
-                      inputs=[kernel_arg(grad_R), kernel_arg(grad_t), kernel_arg(wsum), kernel_arg(src_sum, wp.vec3d),
-                              kernel_arg(svd_u, wp.mat33d), kernel_arg(svd_s, wp.vec3d), kernel_arg(svd_v, wp.mat33d),
-                              kernel_arg(valid)],
-                      outputs=seg_grads, device=wd)
+            launch(typed_kernel(umeyama.rigid_backward_segment_kernel, src.dtype), dim=s,
+                   inputs={"grad_rot": kernel_arg(grad_R), "grad_trans": kernel_arg(grad_t), "wsum": sums["wsum"],
+                           "src_sum": sums["src_sum"], **_svd_args(svd_u, svd_s, svd_v, valid)},
+                   outputs=seg_grads, device=wd)
             if len(src):
-                wp.launch(typed_kernel(umeyama.rigid_backward_point_kernel, src.dtype), dim=len(src),
-                          inputs=[kernel_arg(src), kernel_arg(dst), kernel_arg(weights), kernel_arg(segment_ids),
-                                  kernel_arg(wsum), kernel_arg(src_sum, wp.vec3d), kernel_arg(dst_sum, wp.vec3d),
-                                  *seg_grads],
-                          outputs=[kernel_arg(grad_src), kernel_arg(grad_dst), kernel_arg(grad_w)], device=wd)
+                launch(typed_kernel(umeyama.rigid_backward_point_kernel, src.dtype), dim=len(src),
+                       inputs={**_point_args(src, dst, weights, segment_ids), **sums, **seg_grads},
+                       outputs={"grad_src": kernel_arg(grad_src), "grad_dst": kernel_arg(grad_dst),
+                                "grad_weights": kernel_arg(grad_w)}, device=wd)
         return grad_src, grad_dst, grad_w, None, None
 
 

@@ -20,6 +20,7 @@ from .cameras import Cameras
 from .checks import check_tensor, checked_range, values_trusted
 from .gaussians import Gaussians
 from .kernels import raster
+from .kernels.launch import launch
 
 __all__ = ["RenderOutput", "render", "rendering_contributions", "assign_object_ids"]
 
@@ -63,21 +64,27 @@ class _Setup:
         return len(self.cams) * self.pairs_per_camera
 
 
-def _camera_args(cams: Cameras) -> list:
+def _camera_args(cams: Cameras) -> dict:
     """The projection's camera arrays (w2c, fx fy cx cy, centres), built once per Cameras: the
     training loop renders the same cameras K times, and at 100k Gaussians the host is the bottleneck."""
     def build(cams):
         K = cams.K.float()
         intr = torch.stack([K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2]], dim=1).contiguous()
-        return [kernel_arg(cams.w2c.float().contiguous(), wp.mat44), kernel_arg(intr, wp.vec4),
-                kernel_arg(cams.centers.float().contiguous(), wp.vec3)]
+        return {"w2c": kernel_arg(cams.w2c.float().contiguous(), wp.mat44), "intrinsics": kernel_arg(intr, wp.vec4),
+                "centers": kernel_arg(cams.centers.float().contiguous(), wp.vec3)}
     return cams.derived("raster_camera_args", build)
 
 
-# The Warp dtypes of the fields the projection reads (means, quats, log_scales, logit_opacities, sh).
-_FIELD_DTYPES = (wp.vec3, wp.vec4, wp.vec3, None, wp.vec3)
-# The per-pair arrays the projection writes and the compositing reads, flat over (camera, Gaussian).
+# The fields the projection reads (its parameters, in the order of ``_fields``), with their Warp dtypes.
+_FIELD_DTYPES = {"means": wp.vec3, "quats": wp.vec4, "log_scales": wp.vec3, "logit_opacities": None, "sh": wp.vec3}
+# The per-pair arrays the projection writes and the compositing reads, flat over (camera, Gaussian);
+# their gradients are the compositing adjoint's parameters grad_<name>.
 _PAIR_FIELDS = {"mean2d": wp.vec2, "conic": wp.vec3, "color": wp.vec3, "opacity": None, "depth": None}
+
+
+def _field_args(tensors, dtypes: dict) -> dict:
+    """Launch arguments by parameter name: ``tensors`` in the order of ``dtypes``' names, as their dtypes."""
+    return {name: kernel_arg(t, dtype) for (name, dtype), t in zip(dtypes.items(), tensors)}
 
 
 def _views_of_one_buffer(shapes, device, zero: bool, dtype=torch.float32) -> list[torch.Tensor]:
@@ -98,24 +105,16 @@ def _pair_shapes(rows: int) -> list[tuple]:
 
 @dataclass
 class _Projection:
-    """The projection's launch arguments (kept for its adjoint) and its per-pair outputs."""
+    """The projection's launch arguments by parameter name (kept for its adjoint) and its per-pair outputs."""
 
-    inputs: list
-    outputs: list  # the pair arrays (in _PAIR_FIELDS' order), tile rectangles, tile counts
+    inputs: dict
+    outputs: dict  # the pair arrays (_PAIR_FIELDS), tile_rect, tile_count
     pairs: dict[str, torch.Tensor]  # _PAIR_FIELDS' tensors
     tile_count: torch.Tensor
 
     @property
-    def pair_args(self) -> list:
-        return self.outputs[:len(_PAIR_FIELDS)]
-
-    @property
-    def tile_rect_arg(self):
-        return self.outputs[-2]
-
-    @property
-    def tile_count_arg(self):
-        return self.outputs[-1]
+    def pair_args(self) -> dict:
+        return {name: self.outputs[name] for name in _PAIR_FIELDS}
 
 
 def _project(setup: _Setup, fields, wd) -> _Projection:
@@ -126,12 +125,13 @@ def _project(setup: _Setup, fields, wd) -> _Projection:
     # later stage reads it (pairs that touch a tile).
     pairs = dict(zip(_PAIR_FIELDS, _views_of_one_buffer(_pair_shapes(m), dev, zero=False)))
     rect, count = _views_of_one_buffer([(m, 4), (m,)], dev, zero=False, dtype=torch.int32)
-    inputs = [kernel_arg(t, v) for t, v in zip(fields, _FIELD_DTYPES)]
-    inputs += [*_camera_args(setup.cams), _optional_arg(setup.scene_start), _optional_arg(setup.scene_count),
-               setup.sh_degree, setup.cams.width, setup.cams.height, setup.pairs_per_camera]
-    outputs = [kernel_arg(pairs[k], v) for k, v in _PAIR_FIELDS.items()]
-    outputs += [kernel_arg(rect, wp.vec4i), kernel_arg(count)]
-    wp.launch(raster.project_kernel, dim=m, inputs=inputs, outputs=outputs, device=wd)
+    inputs = {**_field_args(fields, _FIELD_DTYPES), **_camera_args(setup.cams),
+              "scene_start": _optional_arg(setup.scene_start), "scene_count": _optional_arg(setup.scene_count),
+              "sh_degree": setup.sh_degree, "width": setup.cams.width, "height": setup.cams.height,
+              "pairs_per_camera": setup.pairs_per_camera}
+    outputs = {**_field_args(pairs.values(), _PAIR_FIELDS), "tile_rect": kernel_arg(rect, wp.vec4i),
+               "tile_count": kernel_arg(count)}
+    launch(raster.project_kernel, dim=m, inputs=inputs, outputs=outputs, device=wd)
     return _Projection(inputs, outputs, pairs, count)
 
 
@@ -145,15 +145,17 @@ def _bin_and_sort(setup: _Setup, proj: _Projection, wd):
     values = torch.empty(max(2 * total, 2), dtype=torch.int32, device=dev)
     if total:
         depth_bits = proj.pairs["depth"].view(torch.int32)  # positive floats sort like their bit patterns
-        wp.launch(raster.tile_keys_kernel, dim=setup.num_pairs,
-                  inputs=[proj.tile_rect_arg, kernel_arg(tile_end), proj.tile_count_arg, kernel_arg(depth_bits),
-                          setup.pairs_per_camera, setup.tiles_x, setup.tiles_per_image],
-                  outputs=[kernel_arg(keys), kernel_arg(values)], device=wd)
+        launch(raster.tile_keys_kernel, dim=setup.num_pairs,
+               inputs={"tile_rect": proj.outputs["tile_rect"], "tile_end": kernel_arg(tile_end),
+                       "tile_count": proj.outputs["tile_count"], "depth_bits": kernel_arg(depth_bits),
+                       "pairs_per_camera": setup.pairs_per_camera, "tiles_x": setup.tiles_x,
+                       "tiles_per_image": setup.tiles_per_image},
+               outputs={"keys": kernel_arg(keys), "values": kernel_arg(values)}, device=wd)
         # The sort passes cover the depth bits and the tile id's bits only (8 bits a pass).
         tile_bits = (len(setup.cams) * setup.tiles_per_image - 1).bit_length()
         wp.utils.radix_sort_pairs(to_warp(keys), to_warp(values), total, end_bit=32 + tile_bits)
-        wp.launch(raster.tile_ranges_kernel, dim=total, inputs=[kernel_arg(keys), total],
-                  outputs=[kernel_arg(ranges, wp.vec2i)], device=wd)
+        launch(raster.tile_ranges_kernel, dim=total, inputs={"keys": kernel_arg(keys), "count": total},
+               outputs={"ranges": kernel_arg(ranges, wp.vec2i)}, device=wd)
     return ranges, values[:max(total, 1)]
 
 
@@ -164,7 +166,7 @@ class _Images:
     rgb: torch.Tensor
     alpha: torch.Tensor
     depth: torch.Tensor
-    list_args: list  # tile ranges, sorted pair ids, then the pair arrays
+    list_args: dict  # tile ranges, sorted pair ids and the pair arrays, by parameter name
     final_t_arg: object  # final transmittance (C, H, W)
     last_arg: object  # one past the last contributor (C, H, W)
 
@@ -175,15 +177,20 @@ def _composite(setup: _Setup, proj: _Projection, ranges, values, wd, labels=None
     dev = ranges.device
     rgb, alpha, depth, final_t = _views_of_one_buffer([(c, h, w, 3), (c, h, w), (c, h, w), (c, h, w)], dev, zero=False)
     last = torch.empty(c, h, w, dtype=torch.int32, device=dev)
-    list_args = [kernel_arg(ranges, wp.vec2i), kernel_arg(values), *proj.pair_args]
+    list_args = {"ranges": kernel_arg(ranges, wp.vec2i), "values": kernel_arg(values), **proj.pair_args}
     final_t_arg, last_arg = kernel_arg(final_t), kernel_arg(last)
-    wp.launch(raster.rasterize_forward_kernel, dim=(c * setup.tiles_per_image, raster.TILE_PIXELS),
-              inputs=[*list_args, setup.background, setup.tiles_x, setup.tiles_per_image,
-                      _optional_arg(labels), setup.pairs_per_camera, _optional_arg(setup.scene_start)],
-              outputs=[kernel_arg(rgb, wp.vec3), kernel_arg(alpha), kernel_arg(depth), final_t_arg, last_arg,
-                       _optional_arg(gamma)],
-              block_dim=raster.TILE_PIXELS, device=wd)
+    launch(raster.rasterize_forward_kernel, dim=(c * setup.tiles_per_image, raster.TILE_PIXELS),
+           inputs={**list_args, **_tile_args(setup), "labels": _optional_arg(labels),
+                   "pairs_per_camera": setup.pairs_per_camera, "scene_start": _optional_arg(setup.scene_start)},
+           outputs={"rgb": kernel_arg(rgb, wp.vec3), "alpha": kernel_arg(alpha), "depth_out": kernel_arg(depth),
+                    "final_t": final_t_arg, "last": last_arg, "gamma": _optional_arg(gamma)},
+           block_dim=raster.TILE_PIXELS, device=wd)
     return _Images(rgb, alpha, depth, list_args, final_t_arg, last_arg)
+
+
+def _tile_args(setup: _Setup) -> dict:
+    """The compositing's (and its adjoint's) background and image tiling arguments."""
+    return {"background": setup.background, "tiles_x": setup.tiles_x, "tiles_per_image": setup.tiles_per_image}
 
 
 class _Rasterize(torch.autograd.Function):
@@ -211,19 +218,20 @@ class _Rasterize(torch.autograd.Function):
         # The pair gradients and the input gradients: one zeroed allocation.
         grads = _views_of_one_buffer(_pair_shapes(setup.num_pairs) + [t.shape for t in fields], fields[0].device,
                                      zero=True)
-        pair_grads = [kernel_arg(t, v) for t, v in zip(grads, _PAIR_FIELDS.values())]
+        pair_grads = _field_args(grads, _PAIR_FIELDS)
         input_grads = grads[len(_PAIR_FIELDS):]
         with torch_stream(fields[0].device) as wd:
-            wp.launch(raster.rasterize_backward_kernel, dim=(c * setup.tiles_per_image, raster.TILE_PIXELS),
-                      inputs=[*ctx.list_args, setup.background, setup.tiles_x, setup.tiles_per_image,
-                              ctx.final_t_arg, kernel_arg(depth), ctx.last_arg, _optional_arg(grad_rgb),
-                              _optional_arg(grad_alpha), _optional_arg(grad_depth)],
-                      outputs=pair_grads, block_dim=raster.TILE_PIXELS, device=wd)
-            # The projection's adjoint replays the forward into the forward's own outputs.
-            adj_inputs = [kernel_arg(t, v) for t, v in zip(input_grads, _FIELD_DTYPES)]
-            wp.launch(raster.project_kernel, dim=setup.num_pairs, inputs=proj.inputs, outputs=proj.outputs,
-                      adj_inputs=adj_inputs + [None] * (len(proj.inputs) - len(adj_inputs)),
-                      adj_outputs=pair_grads + [None, None], adjoint=True, device=wd)
+            launch(raster.rasterize_backward_kernel, dim=(c * setup.tiles_per_image, raster.TILE_PIXELS),
+                   inputs={**ctx.list_args, **_tile_args(setup), "final_t": ctx.final_t_arg,
+                           "depth_out": kernel_arg(depth), "last": ctx.last_arg, "grad_rgb": _optional_arg(grad_rgb),
+                           "grad_alpha": _optional_arg(grad_alpha), "grad_depth_out": _optional_arg(grad_depth)},
+                   outputs={f"grad_{name}": arg for name, arg in pair_grads.items()},
+                   block_dim=raster.TILE_PIXELS, device=wd)
+            # The projection's adjoint replays the forward into the forward's own outputs; the
+            # Gaussians' fields get gradients, the cameras and tile outputs none.
+            launch(raster.project_kernel, dim=setup.num_pairs, inputs=proj.inputs, outputs=proj.outputs,
+                   adj_inputs=_field_args(input_grads, _FIELD_DTYPES), adj_outputs=pair_grads, adjoint=True,
+                   device=wd)
         return (None, *input_grads)
 
 
