@@ -34,7 +34,7 @@ if (( left < 60 )); then
 fi
 minutes=$(python -c "print(round($left / 60, 2))")
 common=(--scale paper --data "$DATA" --runs "$RUNS" --stop-after-minutes "$minutes"
-        --set device=cuda --set epochs=6 --set samples_per_scene=4 --set loader_workers=2
+        --set device=cuda --set epochs=5 --set samples_per_scene=4 --set loader_workers=2
         --set hard_example_mining=false)
 python -m warpgs.study --rows benchmarks/campaign/warpgs.json --seeds 0 1 2 --parallel 6 \
     --out "$LOGS/report-warpgs" "${common[@]}" > "$LOGS/study-warpgs.log" 2>&1 &
