@@ -88,7 +88,7 @@ def test_subsets_cat_and_transformed():
 
 @pytest.mark.parametrize("kwargs,err,match", [
     (dict(K=torch.eye(3)[None], w2c=torch.eye(4)[None], width=0, height=4), ValueError, "width"),
-    (dict(K=torch.eye(3)[None], w2c=torch.eye(4)[None], width=4, height=2.5), ValueError, "height"),
+    (dict(K=torch.eye(3)[None], w2c=torch.eye(4)[None], width=4, height=2.5), TypeError, "height: expected an int"),
     (dict(K=torch.eye(3), w2c=torch.eye(4)[None], width=4, height=4), ValueError, "K: expected shape"),
     (dict(K=torch.eye(3)[None], w2c=torch.eye(4).expand(2, 4, 4), width=4, height=4),
      ValueError, "w2c: expected shape"),

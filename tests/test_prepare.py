@@ -221,11 +221,12 @@ def test_bad_raw_scenes_get_clear_errors(simulated, tmp_path, damage, message):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["raw"]  # no output, no temporary folder
 
 
-@pytest.mark.parametrize("field, value", [("iterations", -1), ("max_gaussians", 0), ("min_track_points", 2.5),
-                                          ("icp_distance", 0.0), ("association_radius", float("nan")),
-                                          ("device", "tpu")])
-def test_bad_settings_get_clear_errors(field, value):
-    with pytest.raises(ValueError, match=field):
+@pytest.mark.parametrize("field, value, err", [("iterations", -1, ValueError), ("max_gaussians", 0, ValueError),
+                                               ("min_track_points", 2.5, TypeError), ("icp_distance", 0.0, ValueError),
+                                               ("association_radius", float("nan"), ValueError),
+                                               ("device", "tpu", ValueError)])
+def test_bad_settings_get_clear_errors(field, value, err):
+    with pytest.raises(err, match=field):
         PrepareConfig(**{field: value})
 
 

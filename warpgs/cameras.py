@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from .atomic import atomic_write
-from .checks import as_tensor
+from .checks import as_tensor, check_int
 
 __all__ = ["Cameras"]
 
@@ -37,11 +37,7 @@ class Cameras:
     def __init__(self, K, w2c, width: int, height: int, names: Sequence[str] | None = None):
         self.K = as_tensor("K", K)
         self.w2c = as_tensor("w2c", w2c)
-        if isinstance(width, bool) or not isinstance(width, (int, np.integer)) or width <= 0:
-            raise ValueError(f"width: expected a positive int, got {width!r}")
-        if isinstance(height, bool) or not isinstance(height, (int, np.integer)) or height <= 0:
-            raise ValueError(f"height: expected a positive int, got {height!r}")
-        self.width, self.height = int(width), int(height)
+        self.width, self.height = check_int("width", width), check_int("height", height)
         c = self.K.shape[0] if self.K.ndim == 3 else -1
         self.names = [f"cam{i}" for i in range(max(c, 0))] if names is None else [str(n) for n in names]
         self._validate()

@@ -9,8 +9,8 @@ from collections.abc import Iterator
 import numpy as np
 import torch
 
-__all__ = ["as_tensor", "check_tensor", "check_offsets", "check_quats", "check_object_count", "trusted_values",
-           "values_trusted", "value_range", "checked_range", "MAX_OBJECTS", "MIN_QUAT_NORM"]
+__all__ = ["as_tensor", "check_int", "check_tensor", "check_offsets", "check_quats", "check_object_count",
+           "trusted_values", "values_trusted", "value_range", "checked_range", "MAX_OBJECTS", "MIN_QUAT_NORM"]
 
 MAX_OBJECTS = 4096  # hard object ids per scene (0 .. MAX_OBJECTS-1): each id is a column of an (N, M) membership
 MIN_QUAT_NORM = 1e-12  # a rotation quaternion's smallest norm: below it, normalising gives NaN or noise
@@ -59,6 +59,28 @@ def as_tensor(name: str, value) -> torch.Tensor:
             raise TypeError(f"{name}: object arrays are not accepted")
         return torch.from_numpy(np.ascontiguousarray(value))
     raise TypeError(f"{name}: expected a torch.Tensor or numpy.ndarray, got {type(value).__name__}")
+
+
+def check_int(name: str, value, low: int | None = 1, high: int | None = None, *, allow_none: bool = False,
+              why: str = "") -> int | None:
+    """``value`` as a Python int in ``low..high`` (a None bound: open on that side); None passes where
+    ``allow_none``. bool is refused (``True`` is an int to Python, never a count); numpy integers pass.
+
+    TypeError for a value that is no int, ValueError for one out of range; either says
+    ``{name}: expected {what} ({why}), got {value!r}``.
+    """
+    if value is None and allow_none:
+        return None
+    if high is None:
+        want = "an int" if low is None else f"an int >= {low}"
+    else:
+        want = f"an int <= {high}" if low is None else f"an int in {low}..{high}"
+    want = ("None or " if allow_none else "") + want + (f" ({why})" if why else "")
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
+        raise TypeError(f"{name}: expected {want}, got {value!r} ({type(value).__name__})")
+    if (low is not None and value < low) or (high is not None and value > high):
+        raise ValueError(f"{name}: expected {want}, got {value!r}")
+    return int(value)
 
 
 def check_tensor(name: str, value, shape: tuple, dtypes: tuple = (torch.float32, torch.float64),

@@ -20,7 +20,7 @@ import torch
 import warp as wp
 
 from .bridge import kernel_arg, torch_stream, typed_kernel
-from .checks import check_offsets, check_tensor, checked_range, values_trusted
+from .checks import check_int, check_offsets, check_tensor, checked_range, values_trusted
 from .gaussians import scene_index
 from .kernels import collectives, neighbors, pointconv, umeyama, voxel
 from .kernels.launch import launch
@@ -201,10 +201,8 @@ def _knn_stages(grid: _CellGrid, qs, radius: float, k: int, wd) -> int:
     return 1 if ratio < 1 else min(KNN_MAX_STAGES, 2 + int(math.log(ratio, 4)))
 
 
-def _check_k(k) -> None:
-    if isinstance(k, bool) or not isinstance(k, int) or not 1 <= k <= neighbors.KNN_MAX_K:
-        raise ValueError(f"k: expected an int in 1..{neighbors.KNN_MAX_K} (lists live in the thread's "
-                         f"local arrays), got {k!r}")
+def _check_k(k) -> int:
+    return check_int("k", k, 1, neighbors.KNN_MAX_K, why="lists live in the thread's local arrays")
 
 
 def knn(points, k: int, radius: float, offsets=None, queries=None, query_offsets=None, stages: int | None = None):
@@ -233,10 +231,8 @@ def knn(points, k: int, radius: float, offsets=None, queries=None, query_offsets
     float64). With ``stages`` given, and inside ``trusted_values()`` (which skips that check),
     the search reads nothing back to the host, so it can be captured in a CUDA graph.
     """
-    _check_k(k)
-    if stages is not None and (isinstance(stages, bool) or not isinstance(stages, int)
-                               or not 1 <= stages <= KNN_MAX_STAGES):
-        raise ValueError(f"stages: expected None or an int in 1..{KNN_MAX_STAGES}, got {stages!r}")
+    k = _check_k(k)
+    stages = check_int("stages", stages, 1, KNN_MAX_STAGES, allow_none=True)
     pts, qs = _prepare_search(points, radius, offsets, queries, query_offsets)
     idx = torch.empty(len(qs), k, dtype=torch.int64, device=pts.device)
     d2 = torch.empty(len(qs), k, dtype=torch.float32, device=pts.device)
@@ -265,7 +261,7 @@ def knn(points, k: int, radius: float, offsets=None, queries=None, query_offsets
 
 def knn_stages(points, k: int, radius: float, offsets=None, queries=None, query_offsets=None) -> int:
     """The search stages :func:`knn` would pick for these arguments (one host read)."""
-    _check_k(k)
+    k = _check_k(k)
     pts, qs = _prepare_search(points, radius, offsets, queries, query_offsets)
     with torch_stream(pts.device) as wd:
         return _knn_stages(_cell_grid(pts, radius, wd), qs, radius, k, wd)
@@ -314,8 +310,7 @@ def voxel_clusters(points, cell_size: float, groups=None, capacity: int | None =
     points = check_tensor("points", points, (None, 3), dtypes=_FLOATS)
     if not (isinstance(cell_size, (int, float)) and math.isfinite(cell_size) and cell_size > 0):
         raise ValueError(f"cell_size: expected a finite number > 0, got {cell_size!r}")
-    if capacity is not None and (isinstance(capacity, bool) or not isinstance(capacity, int) or capacity < 1):
-        raise ValueError(f"capacity: expected None or an int >= 1, got {capacity!r}")
+    capacity = check_int("capacity", capacity, allow_none=True)
     n = len(points)
     if groups is None:
         groups = torch.zeros(n, dtype=torch.int64, device=points.device)
@@ -596,8 +591,7 @@ def fit_rigid(src, dst, segment_ids, num_segments: int, weights=None):
     n = len(src)
     dst = check_tensor("dst", dst, (n, 3), dtypes=(src.dtype,), device=src.device)
     segment_ids = check_tensor("segment_ids", segment_ids, (n,), dtypes=(torch.int64,), device=src.device)
-    if isinstance(num_segments, bool) or not isinstance(num_segments, int) or num_segments < 1:
-        raise ValueError(f"num_segments: expected an int >= 1, got {num_segments!r}")
+    num_segments = check_int("num_segments", num_segments)
     span = checked_range(segment_ids)
     if span and (span[0] < 0 or span[1] >= num_segments):
         raise ValueError(f"segment_ids: values must lie in [0, num_segments={num_segments})")

@@ -17,7 +17,7 @@ import warp as wp
 
 from .bridge import kernel_arg, to_warp, torch_stream
 from .cameras import Cameras
-from .checks import check_tensor, checked_range, values_trusted
+from .checks import check_int, check_tensor, checked_range, values_trusted
 from .gaussians import Gaussians
 from .kernels import raster
 from .kernels.launch import launch
@@ -247,9 +247,7 @@ def _setup(gaussians, cameras, background, sh_degree, camera_scenes) -> tuple[_S
         background = wp.vec3(*check_tensor("background", background, (3,)).detach().float().cpu().tolist())
     if sh_degree is None:
         sh_degree = gaussians.sh_degree
-    if not isinstance(sh_degree, int) or not 0 <= sh_degree <= gaussians.sh_degree:
-        raise ValueError(f"sh_degree: expected an int in 0..{gaussians.sh_degree} (the Gaussians' degree), "
-                         f"got {sh_degree!r}")
+    sh_degree = check_int("sh_degree", sh_degree, 0, gaussians.sh_degree, why="the Gaussians' degree")
     b, c, n = gaussians.num_scenes, len(cameras), len(gaussians)
     # What the launches need on the host, read in one go (each read waits for the device): the
     # range of given camera_scenes (a value check) and the largest packed scene.
@@ -315,8 +313,7 @@ def rendering_contributions(gaussians: Gaussians, cameras: Cameras, labels, num_
         num_objects: M.
     Rows of Gaussians a camera does not render (other packed scenes) stay 0.
     """
-    if isinstance(num_objects, bool) or not isinstance(num_objects, int) or num_objects < 1:
-        raise ValueError(f"num_objects: expected an int >= 1, got {num_objects!r}")
+    num_objects = check_int("num_objects", num_objects)
     setup, g = _setup(gaussians, cameras, None, None, camera_scenes)
     c, h, w = len(cameras), cameras.height, cameras.width
     labels = check_tensor("labels", labels, (c, h, w), dtypes=(torch.int32, torch.int64, torch.uint8, torch.int16),

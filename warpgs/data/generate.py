@@ -36,6 +36,7 @@ from tqdm import tqdm
 
 from ..bridge import wxyz_to_xyzw
 from ..cameras import Cameras
+from ..checks import check_int
 from ..conventions import FPS, SH_C0
 from ..gaussians import Gaussians
 from ..model.rotations import matrix_to_quat
@@ -296,8 +297,7 @@ def _one_thread() -> tuple[int, int]:
 
 def _run_jobs(jobs: list, settings: dict, workers: int, progress: bool, desc: str) -> None:
     """Generate the unfinished scenes of ``jobs``, over ``workers`` processes, with one progress bar."""
-    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-        raise ValueError(f"workers: expected an int >= 1, got {workers!r}")
+    workers = check_int("workers", workers)
     _check_device(settings["device"])
     pending = [job for job in jobs if not _is_finished(job[0])]
     processes = min(workers, len(pending))

@@ -44,8 +44,11 @@ from tqdm import tqdm
 
 from .. import ops
 from ..cameras import Cameras
+from ..checks import check_int
 from ..conventions import SH_C0
+from ..distributed import resolve_device
 from ..gaussians import Gaussians
+from ..metrics import psnr
 from ..render import render, rendering_contributions
 from .layout import EXTRA_IMAGE_FRAMES, SEG_PALETTE, SceneFiles
 from .raw import RawScene
@@ -80,9 +83,7 @@ class PrepareConfig:
 
     def __post_init__(self) -> None:
         for name, low in (("max_gaussians", 1), ("iterations", 0), ("min_views", 1), ("min_track_points", 3)):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < low:
-                raise ValueError(f"{name}: expected an int >= {low}, got {v!r}")
+            setattr(self, name, check_int(name, getattr(self, name), low))
         for name in ("min_mask_fraction", "association_radius", "icp_distance"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
@@ -210,11 +211,6 @@ def _initial_gaussians(frames: _Frames, cameras: Cameras, labels, frame: int, vi
                      torch.full((n,), 2.0), f32(sh))
 
 
-def _psnr(a: torch.Tensor, b: torch.Tensor) -> float:
-    mse = float(((a - b) ** 2).mean())
-    return 10 * math.log10(1.0 / max(mse, 1e-12))
-
-
 def _fit_frame(g: Gaussians, cams: Cameras, images: torch.Tensor, masks: torch.Tensor, iterations: int) -> Gaussians:
     """Adam on every Gaussian parameter against masked images (L1) and masks (alpha L1)."""
     params = {name: getattr(g, name).clone().requires_grad_() for name in
@@ -235,7 +231,7 @@ def _fit_frame(g: Gaussians, cams: Cameras, images: torch.Tensor, masks: torch.T
     return Gaussians(**{k: v.detach() for k, v in params.items()})
 
 
-def _robust_fit(src: np.ndarray, dst: np.ndarray, device: str) -> np.ndarray:
+def _robust_fit(src: np.ndarray, dst: np.ndarray, device: torch.device) -> np.ndarray:
     """4x4 rigid motion src -> dst, refit twice without correspondences > 3 median residuals."""
     keep = np.ones(len(src), bool)
     T = np.eye(4)
@@ -271,7 +267,7 @@ def _track_correspondences(raw: RawScene, frames: _Frames, labels, view: int, ob
     return _lift(cam, da, a[on, 0], a[on, 1], ua[on]), _lift(cam, db, b[on, 0], b[on, 1], ub[on])
 
 
-def _track_fit(raw, frames, labels, obj: int, fa: int, fb: int, device: str):
+def _track_fit(raw, frames, labels, obj: int, fa: int, fb: int, device: torch.device):
     """(motion fa -> fb from every camera's tracks, correspondence count)."""
     pairs = [_track_correspondences(raw, frames, labels, v, obj, fa, fb) for v in range(len(raw.cameras))]
     src, dst = np.concatenate([p[0] for p in pairs]), np.concatenate([p[1] for p in pairs])
@@ -322,7 +318,7 @@ def _estimate_poses(raw: RawScene, frames: _Frames, labels, m: int, cfg: Prepare
     tables = [{o: {} for o in range(m)} for _ in range(c)]
     errors = [{o: {} for o in range(m)} for _ in range(c)]
     icp = o3d.pipelines.registration
-    device = _resolve_device(cfg.device)
+    device = resolve_device(cfg.device)
     for o in tqdm(range(m), desc="object poses", disable=not progress):
         obj = o + 1
         seen0 = _seeing(frames, labels, 0, obj, min_pixels)
@@ -374,17 +370,11 @@ def _estimate_poses(raw: RawScene, frames: _Frames, labels, m: int, cfg: Prepare
     return tables, errors
 
 
-def _resolve_device(name: str) -> str:
-    if name == "auto":
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    return name
-
-
 def prepare_scene(raw_dir: str | os.PathLike, out_dir: str | os.PathLike, config: PrepareConfig | None = None,
                   progress: bool = True) -> dict:
     """Turn the raw scene ``raw_dir`` into the scene layout at ``out_dir``; returns the report dict."""
     cfg = config or PrepareConfig()
-    device = _resolve_device(cfg.device)
+    device = resolve_device(cfg.device)
     report = _Report()
     clock = time.perf_counter()
 
@@ -454,7 +444,8 @@ def prepare_scene(raw_dir: str | os.PathLike, out_dir: str | os.PathLike, config
             g, gamma = g.subset(keep), gamma[keep, :, :m]
             with torch.no_grad():
                 rendered = render(g, sub).rgb
-            report.psnr[str(f)] = {cams.names[v]: round(_psnr(rendered[i], images[i]), 2) for i, v in enumerate(views)}
+            view_psnr = psnr(rendered, images).tolist()  # per view, one host read
+            report.psnr[str(f)] = {cams.names[v]: round(p, 2) for v, p in zip(views, view_psnr)}
             report.gaussians[str(f)] = {"fitted": int(keep.numel()), "kept": int(keep.sum())}
             full = torch.zeros(len(g), c, m)
             full[:, views] = gamma.cpu()

@@ -29,6 +29,7 @@ import numpy as np
 import torch
 
 from ..cameras import Cameras
+from ..checks import check_int
 from ..gaussians import Gaussians
 from ..imagefile import read_png
 from ..model.rotations import matrix_to_quat, quat_multiply
@@ -381,11 +382,9 @@ class SceneDataset(torch.utils.data.Dataset):
             raise ValueError(f"root: {folder} does not exist (expected <root>/<scenario>/<split>/scene_*)")
         if id_mode not in ("vote", "soft"):
             raise ValueError(f"id_mode: expected 'vote' or 'soft', got {id_mode!r}")
-        if isinstance(future, bool) or not isinstance(future, int) or future < 1:
-            raise ValueError(f"future: expected an int >= 1, got {future!r}")
-        min_gs_frames = future if min_gs_frames is None else min_gs_frames
-        if isinstance(min_gs_frames, bool) or not isinstance(min_gs_frames, int) or min_gs_frames < future:
-            raise ValueError(f"min_gs_frames: expected an int >= future ({future}), got {min_gs_frames!r}")
+        future = check_int("future", future)
+        min_gs_frames = check_int("min_gs_frames", future if min_gs_frames is None else min_gs_frames, future,
+                                  why="at least future")
         paths = sorted(p for p in folder.glob("scene_*") if p.is_dir())
         if not paths:
             raise ValueError(f"root: no scene_* folders in {folder}")

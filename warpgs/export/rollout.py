@@ -8,7 +8,7 @@ import torch
 
 from .. import ops
 from ..cameras import Cameras
-from ..checks import check_tensor
+from ..checks import check_int, check_tensor
 from ..gaussians import Gaussians
 from ..model import DynamicsModel, rollout
 
@@ -62,9 +62,7 @@ class Rollout:
                 or not all(c.isalnum() or c == "_" for c in self.name):
             raise ValueError(f"name: expected letters, digits and underscores starting with a letter, "
                              f"got {self.name!r}")
-        if isinstance(self.input_frames, bool) or not isinstance(self.input_frames, int) \
-                or not 0 <= self.input_frames <= t:
-            raise ValueError(f"input_frames: expected an int in [0, {t}], got {self.input_frames!r}")
+        self.input_frames = check_int("input_frames", self.input_frames, 0, t, why="the rollout's frames")
 
     @property
     def num_frames(self) -> int:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
+from ..checks import check_int
 from ..kernels.neighbors import KNN_MAX_K
 
 __all__ = ["ModelConfig"]
@@ -20,16 +21,15 @@ def _int_tuple(name: str, value, length: int | None) -> tuple[int, ...]:
     """``value`` as a tuple of ints >= 1 (of ``length`` where given); an int is repeated ``length``
     times (once without a length)."""
     if isinstance(value, int) and not isinstance(value, bool):
-        value = (value,) * (length or 1)
+        return (check_int(name, value),) * (length or 1)
     try:
         values = tuple(value)
     except TypeError:
         raise ValueError(f"{name}: expected an int or a sequence of ints, got {value!r}") from None
-    if (not values or any(isinstance(v, bool) or not isinstance(v, int) or v < 1 for v in values)
-            or (length is not None and len(values) != length)):
+    if not values or (length is not None and len(values) != length):
         count = "one or more" if length is None else str(length)
         raise ValueError(f"{name}: expected {count} ints >= 1, got {value!r}")
-    return values
+    return tuple(check_int(f"{name}[{i}]", v) for i, v in enumerate(values))
 
 
 @dataclass(kw_only=True)
@@ -117,8 +117,7 @@ class ModelConfig:
                               ("normaliser", NORMALISERS), ("rigid_fit_ids", RIGID_FIT_IDS)):
             if getattr(self, name) not in choices:
                 raise ValueError(f"{name}: expected one of {choices}, got {getattr(self, name)!r}")
-        if isinstance(self.c_mid, bool) or not isinstance(self.c_mid, int) or self.c_mid < 1:
-            raise ValueError(f"c_mid: expected an int >= 1, got {self.c_mid!r}")
+        self.c_mid = check_int("c_mid", self.c_mid)
         if not isinstance(self.isolated_relational_shortcut, bool):
             raise ValueError(f"isolated_relational_shortcut: expected a bool, "
                              f"got {self.isolated_relational_shortcut!r}")

@@ -22,6 +22,7 @@ from torch import nn
 from ..atomic import atomic_write
 from ..checkpoint import check_model_checkpoint
 from ..checks import (
+    check_int,
     check_object_count,
     check_offsets,
     check_quats,
@@ -233,7 +234,10 @@ class DynamicsModel(nn.Module):
             raise ValueError(f"{path}: not a readable warpgs checkpoint ({e})") from e
         if not isinstance(ckpt, dict) or "config" not in ckpt or "state_dict" not in ckpt:
             raise ValueError(f"{path}: expected a dict with 'config' and 'state_dict'")
-        config = ModelConfig.from_dict(ckpt["config"])
+        try:
+            config = ModelConfig.from_dict(ckpt["config"])
+        except (ValueError, TypeError) as e:  # the config's own checks: a field of the wrong type or range
+            raise ValueError(f"{path}: config: {str(e).removeprefix('config: ')}") from e
         check_model_checkpoint(path, config, ckpt["state_dict"], lambda: cls(config))  # before allocating
         model = cls(config)
         model.load_state_dict(ckpt["state_dict"])
@@ -288,8 +292,7 @@ def rollout(model: DynamicsModel, positions: torch.Tensor, quats: torch.Tensor, 
     Returns predicted positions (steps, N, 3) and quaternions (steps, N, 4); each
     prediction is fed back as the newest input frame.
     """
-    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
-        raise ValueError(f"steps: expected an int >= 1, got {steps!r}")
+    steps = check_int("steps", steps)
     history = list(positions.unbind(0))
     out_x, out_q = [], []
     for _ in range(steps):

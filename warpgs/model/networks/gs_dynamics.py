@@ -24,6 +24,7 @@ import torch
 from torch import nn
 
 from ... import ops
+from ...checks import check_int
 from ...gaussians import scene_index
 from ...kernels.neighbors import KNN_MAX_K
 from ..config import ModelConfig
@@ -47,9 +48,7 @@ class GSDynamicsConfig:
         if not (self.grid_size > 0 and self.radius > 0):
             raise ValueError("grid_size, radius: expected > 0")
         for name in ("steps", "hidden", "skin_k"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"{name}: expected an int >= 1, got {v!r}")
+            setattr(self, name, check_int(name, getattr(self, name)))
         if self.skin_k > KNN_MAX_K:
             raise ValueError(f"skin_k: at most {KNN_MAX_K} neighbours (warpgs.ops.knn's limit), got {self.skin_k}")
 
