@@ -288,6 +288,12 @@ def test_benchmark_workers_resume_and_spec_check(tmp_path):
     generate.generate_benchmark(tmp_path / "two", tiny, workers=2, progress=False)
     assert scenes[0].stat().st_mtime_ns == stamps[scenes[0]] and _files(tmp_path / "two") == {
         **two, Path("benchmark.json"): (tmp_path / "two" / "benchmark.json").read_bytes()}
+    # One scenario at a time builds the same scenes as the whole benchmark at once.
+    three = generate.generate_benchmark(tmp_path / "three", tiny, progress=False, scenarios=["cube_stacks"])
+    assert three == [tmp_path / "three" / "cube_stacks" / "test" / scenes[1].name]
+    assert _files(tmp_path / "three" / "cube_stacks") == _files(tmp_path / "two" / "cube_stacks")
+    with pytest.raises(ValueError, match="scenarios: \\['pool'\\] not in 'tiny-v1'"):
+        generate.generate_benchmark(tmp_path / "three", tiny, progress=False, scenarios=["pool"])
     with pytest.raises(ValueError, match="tiny-v1"):
         generate.generate_benchmark(tmp_path / "two", {**tiny, "name": "tiny-v2"}, progress=False)
     with pytest.raises(ValueError, match="without benchmark.json"):

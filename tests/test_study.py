@@ -87,7 +87,7 @@ def test_a_parallel_study_matches_one_run_after_another_and_a_budget_stops_and_r
     trained = results["bowling"]["b"][0]["warpgs (trained)"]
     assert alone["bowling"]["b"][0]["warpgs (trained)"] == trained
     assert json.loads((run / "eval.json").read_text())["bowling"]["warpgs (trained)"] == trained
-    with pytest.raises(ValueError, match="parallel"):
+    with pytest.raises(ValueError, match="parallel: expected an int >= 1"):
         run_study(rows, base, ["bowling"], [0], runs, data=str(tiny_root), parallel=0)
     # --report: the finished runs' tables and learning curves, a row with fewer seeds labelled so.
     rows_file = tmp_path / "rows.json"

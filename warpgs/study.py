@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from .atomic import atomic_write
+from .checks import check_int
 from .distributed import resolve_device
 from .evaluate import evaluate_run
 from .train import PRESETS, TrainConfig, train
@@ -106,8 +107,7 @@ def run_study(rows: dict[str, dict], base: dict, scenarios: list[str], seeds: li
     the budget of this call; runs still training when it ends checkpoint and stop, runs not started wait,
     and calling again with the same arguments goes on from there.
     """
-    if isinstance(parallel, bool) or not isinstance(parallel, int) or parallel < 1:
-        raise ValueError(f"parallel: expected an int >= 1, got {parallel!r}")
+    parallel = check_int("parallel", parallel)
     if stop_after_minutes is not None and not stop_after_minutes > 0:
         raise ValueError(f"stop_after_minutes: expected a number of minutes > 0, got {stop_after_minutes!r}")
     deadline = None if stop_after_minutes is None else time.monotonic() + 60.0 * stop_after_minutes

@@ -11,6 +11,7 @@ set -euo pipefail
 CALL_SECONDS=${CALL_SECONDS:-540}
 DATA=${DATA:-runs/data-paper-320}
 RUNS=${RUNS:-runs/study-gpu}
+SCENARIOS=${SCENARIOS:-bowling cube_stacks}  # a subset builds and trains only those (the rest in a later call)
 LOGS=${LOGS:-runs/campaign-logs}
 MARGIN_SECONDS=${MARGIN_SECONDS:-75}  # the last steps, checkpoints and an evaluation after the budget
 start=$SECONDS
@@ -20,12 +21,14 @@ nvidia-smi --query-gpu=name,memory.total --format=csv,noheader >> "$LOGS/gpu.txt
 monitor=$!
 trap 'kill $monitor 2>/dev/null || true' EXIT
 
-if ! timeout $(( CALL_SECONDS - MARGIN_SECONDS )) \
-        python -m warpgs.data.generate --benchmark paper-320 --out "$DATA" --workers 16 --device cuda 2>&1 \
-        | tr '\r' '\n' | tail -n 3; then
-    echo "campaign: the data is not complete yet after $(( SECONDS - start )) s; call again to go on"
-    exit 0
-fi
+for scenario in $SCENARIOS; do
+    if ! timeout $(( CALL_SECONDS - MARGIN_SECONDS - (SECONDS - start) )) python -m warpgs.data.generate \
+            --benchmark paper-320 --scenario "$scenario" --out "$DATA" --workers 16 --device cuda 2>&1 \
+            | tr '\r' '\n' | tail -n 3; then
+        echo "campaign: the data is not complete yet after $(( SECONDS - start )) s; call again to go on"
+        exit 0
+    fi
+done
 echo "campaign: data ready after $(( SECONDS - start )) s ($(du -sh "$DATA" | cut -f1))"
 left=$(( CALL_SECONDS - MARGIN_SECONDS - (SECONDS - start) ))
 if (( left < 60 )); then
@@ -33,7 +36,7 @@ if (( left < 60 )); then
     exit 0
 fi
 minutes=$(python -c "print(round($left / 60, 2))")
-common=(--scale paper --data "$DATA" --runs "$RUNS" --stop-after-minutes "$minutes"
+common=(--scale paper --data "$DATA" --runs "$RUNS" --stop-after-minutes "$minutes" --scenarios $SCENARIOS
         --set device=cuda --set epochs=5 --set samples_per_scene=4 --set loader_workers=2
         --set hard_example_mining=false)
 python -m warpgs.study --rows benchmarks/campaign/warpgs.json --seeds 0 1 2 --parallel 6 \

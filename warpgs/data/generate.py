@@ -341,8 +341,11 @@ def generate_dataset(root: Path, scenario: str, split: str, scenes: int, seed: i
 
 
 def generate_benchmark(root: Path, benchmark: str | dict, workers: int = 1, device: str = "cpu",
-                       progress: bool = True) -> list[Path]:
+                       progress: bool = True, scenarios: list[str] | None = None) -> list[Path]:
     """Write every scenario and split of a benchmark under ``root`` (finished scenes are kept).
+
+    ``scenarios``: only these of the benchmark's scenarios (None: all); the same scenes as a full build,
+    which a later call for the others completes.
 
     ``benchmark``: a name of ``BENCHMARKS``, or a spec with the same keys (timings, tests).
     ``root/benchmark.json`` records the spec and the device kind; a root that holds another benchmark,
@@ -372,8 +375,11 @@ def generate_benchmark(root: Path, benchmark: str | dict, workers: int = 1, devi
     else:
         root.mkdir(parents=True, exist_ok=True)
         record.write_text(json.dumps(manifest, indent=1))
-    jobs = [job for scenario, splits in spec["scenes"].items() for split, count in splits.items()
-            for job in _scene_jobs(root, scenario, split, count, spec["seed"])]
+    unknown = sorted(set(scenarios or ()) - set(spec["scenes"]))
+    if unknown:
+        raise ValueError(f"scenarios: {unknown} not in {spec['name']!r} (it has {sorted(spec['scenes'])})")
+    jobs = [job for scenario, splits in spec["scenes"].items() if scenarios is None or scenario in scenarios
+            for split, count in splits.items() for job in _scene_jobs(root, scenario, split, count, spec["seed"])]
     settings = {**{key: spec[key] for key in _SCENE_SETTINGS}, "device": device}
     _run_jobs(jobs, settings, workers, progress, spec["name"])
     return [job[0] for job in jobs]
@@ -401,9 +407,10 @@ def main(argv=None) -> None:
     settings = {key: value for key, value in vars(a).items()
                 if key not in ("benchmark", "scenario", "scenes", "out", "workers", "device") and value is not None}
     if a.benchmark:
-        if a.scenario or a.scenes is not None or settings:
-            p.error("--benchmark fixes the scenes and their settings: pass only --out, --workers and --device with it")
-        generate_benchmark(a.out, a.benchmark, a.workers, a.device)
+        if a.scenes is not None or settings:
+            p.error("--benchmark fixes the scenes and their settings: pass only --out, --workers, --device and "
+                    "--scenario (one of its scenarios) with it")
+        generate_benchmark(a.out, a.benchmark, a.workers, a.device, scenarios=[a.scenario] if a.scenario else None)
     elif a.scenario and a.scenes is not None:
         generate_dataset(a.out, a.scenario, scenes=a.scenes, workers=a.workers, device=a.device,
                          **{"split": "train", **settings})
