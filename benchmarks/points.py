@@ -7,7 +7,7 @@ Prints one markdown table of median time and peak memory:
   vs gather + einsum (forward and forward+backward).
 
 The warpgs rows run the ops as the dynamics model calls them, inside
-``warpgs.checks.trusted_values()`` (the model checks its inputs once per step), knn with
+``warpgs.utils.checks.trusted_values()`` (the model checks its inputs once per step), knn with
 its search stages planned once and reused (as the model does); the "with value checks"
 rows add the public ops' NaN scans and index-range reads, each a host read that waits for
 the device, and knn's stage planning (a density sample and one more read) in every call.
@@ -27,8 +27,8 @@ import torch
 from common import kernel_table, median_time, peak_memory
 
 import warpgs as wg
-from warpgs.checks import trusted_values
 from warpgs.kernels import reference as ref
+from warpgs.utils.checks import trusted_values
 
 K, CIN, CMID = 16, 64, 4
 CDIST_CHUNK = 1024  # query rows per torch.cdist call, bounding its (chunk, N) distance matrix

@@ -18,7 +18,7 @@ import torch
 from common import kernel_table, median_time, peak_memory
 
 import warpgs as wg
-from warpgs.checks import trusted_values
+from warpgs.utils.checks import trusted_values
 
 
 def make_scene(n: int, device: str, seed: int = 0) -> wg.Gaussians:

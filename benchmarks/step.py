@@ -18,8 +18,8 @@ import warp as wp
 from common import kernel_table, median_time, peak_memory
 
 import warpgs as wg
-from warpgs.checks import trusted_values
 from warpgs.model.hierarchy import PAIRS, build_hierarchy
+from warpgs.utils.checks import trusted_values
 
 
 def tower(n: int, device: str, seed: int = 0):

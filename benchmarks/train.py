@@ -21,7 +21,7 @@ from step import tower
 import warpgs as wg
 from warpgs.data import Sample
 from warpgs.train import PRESETS, TrainConfig, batch_loss
-from warpgs.typed_config import build
+from warpgs.utils.typed_config import build
 
 PAPER_TRAIN_SCENES = 452  # the paper's training videos (bowling + cube stacks)
 

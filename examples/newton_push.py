@@ -20,9 +20,10 @@ import torch
 import warp as wp
 
 import warpgs as wg
-from warpgs.conventions import FPS
 from warpgs.data.generate import object_mesh, surface_gaussians
 from warpgs.data.simulate import SimObject, SimScene, simulate
+from warpgs.utils.bridge import xyzw_to_wxyz
+from warpgs.utils.conventions import FPS
 
 PUSH_FRAMES = 3  # frames newton drives the ball before the learned model takes over (wg.step needs 3)
 GAUSSIANS_PER_OBJECT = 300  # surface Gaussians per object (the default dataset's density)
@@ -89,7 +90,7 @@ def main() -> None:
                 state_in, state_out = state_out, state_in
             history.append((wp.clone(state_in.positions[2]), wp.clone(state_in.rotations)))
         positions = torch.stack([wp.to_torch(x) for x, _ in history]).cpu()
-        quats = wg.bridge.xyzw_to_wxyz(torch.stack([wp.to_torch(q) for _, q in history]).cpu())
+        quats = xyzw_to_wxyz(torch.stack([wp.to_torch(q) for _, q in history]).cpu())
     if not bool(torch.isfinite(positions).all()):
         raise SystemExit("the rollout produced NaN or Inf")
     moved = (positions[-1] - positions[0]).norm(dim=1)

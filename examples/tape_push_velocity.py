@@ -17,9 +17,9 @@ import numpy as np
 import warp as wp
 
 import warpgs as wg
-from warpgs.conventions import FPS
 from warpgs.data.generate import object_mesh, surface_gaussians
 from warpgs.data.simulate import SimObject
+from warpgs.utils.conventions import FPS
 
 STEPS = 4  # learned steps (video frames) after the push; each is rendered and compared
 TRUE_VELOCITY = (1.2, 0.25, 0.0)  # [m/s] the push that made the target images

@@ -15,7 +15,7 @@ from pathlib import Path
 import warpgs as wg
 from warpgs.data.generate import generate_dataset
 from warpgs.train import PRESETS, TrainConfig, train
-from warpgs.typed_config import build
+from warpgs.utils.typed_config import build
 
 
 def main() -> None:

@@ -23,7 +23,7 @@ Pixel (u, v) covers [u, u+1) x [v, v+1); its centre is (u + 0.5, v + 0.5).
 
 import warp as wp
 
-from .. import conventions
+from ..utils import conventions
 from .collectives import warp_any, warp_leader, warp_max, warp_sum
 
 __all__ = ["TILE_SIZE", "NEAR_PLANE", "project_kernel", "tile_keys_kernel", "tile_ranges_kernel",

@@ -14,7 +14,7 @@ def _cuda_available() -> bool:
     try:
         import warp as wp
 
-        import warpgs.bridge  # noqa: F401  (quiets Warp before init)
+        import warpgs.utils.bridge  # noqa: F401  (quiets Warp before init)
 
         wp.init()
         return torch.cuda.is_available() and wp.is_cuda_available()

@@ -7,7 +7,7 @@ import stat
 import pytest
 from conftest import random_gaussians
 
-from warpgs.atomic import atomic_write
+from warpgs.utils.atomic import atomic_write
 
 
 @contextlib.contextmanager

@@ -6,7 +6,7 @@ import torch
 import warp as wp
 from conftest import DEVICES
 
-from warpgs.bridge import kernel_arg, to_warp, torch_stream, typed_kernel, warp_device, wxyz_to_xyzw, xyzw_to_wxyz
+from warpgs.utils.bridge import kernel_arg, to_warp, torch_stream, typed_kernel, warp_device, wxyz_to_xyzw, xyzw_to_wxyz
 
 
 @wp.kernel

@@ -6,7 +6,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import warpgs as wg
-from warpgs.checkpoint import MAX_MODEL_LAYERS, MAX_MODEL_WIDTH
+from warpgs.formats.checkpoint import MAX_MODEL_LAYERS, MAX_MODEL_WIDTH
 from warpgs.model.networks import NETWORKS
 
 SMALL = dict(widths=[8, 16, 16], k=8)

@@ -5,8 +5,8 @@ import torch
 import warp as wp
 from conftest import DEVICES
 
-from warpgs.bridge import to_warp, torch_stream
 from warpgs.kernels.collectives import group_min, group_sum, order_key, warp_any, warp_leader, warp_max, warp_sum
+from warpgs.utils.bridge import to_warp, torch_stream
 
 
 @wp.kernel(enable_backward=False)

@@ -9,8 +9,8 @@ import pytest
 import torch
 import warp as wp
 
-from warpgs.bridge import init_warp, typed_kernel
 from warpgs.kernels import neighbors, pointconv, raster, umeyama, voxel
+from warpgs.utils.bridge import init_warp, typed_kernel
 
 
 def _nvrtc_archs():

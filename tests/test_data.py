@@ -10,7 +10,7 @@ import torch
 import warpgs as wg
 from warpgs.data import Scene, SceneDataset, colour_key, load_npz
 from warpgs.data.scene import RELEASE_EXCLUDED_SCENES
-from warpgs.npzfile import safe_loads
+from warpgs.formats.npzfile import safe_loads
 
 
 class _Evil:

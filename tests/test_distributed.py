@@ -10,8 +10,8 @@ import torch
 from test_train import tiny_config, tiny_root  # noqa: F401  (the module-scoped dataset fixture)
 
 import warpgs as wg
-from warpgs.distributed import init_world
 from warpgs.train import train
+from warpgs.utils.distributed import init_world
 
 
 def test_two_gloo_ranks_match_one_process(tiny_root, tmp_path):  # noqa: F811

@@ -6,9 +6,9 @@ import pytest
 import torch
 from test_train import tiny_config, tiny_root  # noqa: F401  (the module-scoped dataset fixture)
 
-import warpgs.checkpoint
+import warpgs.formats.checkpoint
 import warpgs.train
-from warpgs.checkpoint import config_hash, load_checkpoint
+from warpgs.formats.checkpoint import config_hash, load_checkpoint
 from warpgs.train import train
 
 
@@ -106,10 +106,10 @@ def test_a_failed_checkpoint_write_keeps_the_previous_one(tiny_root, tmp_path, m
             raise OSError(28, "No space left on device")
         return real_save(obj, f, *args, **kwargs)
 
-    monkeypatch.setattr(warpgs.checkpoint.torch, "save", failing_save)
+    monkeypatch.setattr(warpgs.formats.checkpoint.torch, "save", failing_save)
     with pytest.raises(OSError, match="No space left"):
         train(cfg, tmp_path / "run", progress=False)
-    monkeypatch.setattr(warpgs.checkpoint.torch, "save", real_save)
+    monkeypatch.setattr(warpgs.formats.checkpoint.torch, "save", real_save)
     state = load_checkpoint(tmp_path / "run" / "checkpoint.pt", _digest(tmp_path / "run"))
     assert state["epoch"] == 1
     assert sorted(p.name for p in (tmp_path / "run").iterdir() if p.name.startswith(".")) == []

@@ -28,9 +28,9 @@ from hypothesis import strategies as st
 from numpy._core.multiarray import _reconstruct
 
 import warpgs as wg
-from warpgs import npzfile
 from warpgs.data import Scene, load_npz
-from warpgs.imagefile import png_size, read_png
+from warpgs.formats import npzfile
+from warpgs.formats.imagefile import png_size, read_png
 
 # WARPGS_FUZZ_EXAMPLES=2000 for a long local fuzzing session (fresh random examples each run);
 # the default 40 per property keeps CI quick and, derandomised, the same on every run.

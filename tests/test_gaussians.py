@@ -4,9 +4,9 @@ import torch
 from conftest import DEVICES, random_gaussians
 
 import warpgs as wg
-from warpgs.checks import trusted_values
-from warpgs.conventions import SH_C0
-from warpgs.plyfile import read_ply
+from warpgs.formats.plyfile import read_ply
+from warpgs.utils.checks import trusted_values
+from warpgs.utils.conventions import SH_C0
 
 
 def assert_same(a: wg.Gaussians, b: wg.Gaussians):

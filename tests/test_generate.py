@@ -95,8 +95,8 @@ def test_images_masks_depth_and_gaussians_agree(sim_root, scenario):
 
 
 def test_free_fall_matches_g_and_scenes_come_to_rest():
-    from warpgs.conventions import FPS, GRAVITY
     from warpgs.data.simulate import SimObject, SimScene, sample_scene, simulate
+    from warpgs.utils.conventions import FPS, GRAVITY
 
     drop = SimScene("cube_stacks", 0, [SimObject("cube", (0.06,), 0.1, 0.5, (0.5, 0.5, 0.5), (0.0, 0.0, 0.6))], 0.5)
     z = np.array([state.body_q.numpy()[0, 2] for _, _, state in simulate(drop, 10)])

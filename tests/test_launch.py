@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import warp as wp
 
-import warpgs.bridge  # noqa: F401  (quiets Warp before init)
+import warpgs.utils.bridge  # noqa: F401  (quiets Warp before init)
 from warpgs.kernels import neighbors
 from warpgs.kernels.launch import launch, parameter_names
 

@@ -14,11 +14,11 @@ ROOT = Path(__file__).resolve().parents[1]
 # or packages under ``warpgs`` (kernels/ is installed as ``warpgs.kernels``); "" is the package's
 # public face, ``warpgs/__init__.py``.
 LAYERS = {
-    "plumbing": ["atomic", "bridge", "checkpoint", "checks", "conventions", "distributed", "imagefile",
-                 "npzfile", "plyfile", "typed_config"],
+    "utils": ["utils"],
+    "formats": ["formats"],
     "kernels": ["kernels"],  # reference.py, the torch twins, too: nothing but tests may import it (below)
-    "core": ["arrays", "cameras", "gaussians", "metrics", "ops", "render"],
-    "model": ["model", "step"],  # step(): the model behind Warp arrays and tapes, so it sits with the model
+    "core": ["core"],
+    "model": ["model"],
     "data": ["data"],
     "baselines": ["baselines"],
     "applications": ["eval", "evaluate", "prepare", "study", "train"],

@@ -17,7 +17,7 @@ sys.path.insert(0, sys.argv[1])
 import torch, warp as wp
 import warpgs as wg
 from step import tower
-from warpgs.metrics import chamfer_cm, delta_counts
+from warpgs.core.metrics import chamfer_cm, delta_counts
 
 n, with_step = int(sys.argv[2]), sys.argv[3] == "1"
 peak = lambda: resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # MiB

@@ -6,7 +6,7 @@ import torch
 from scipy.ndimage import gaussian_filter
 
 from warpgs.baselines import constant_velocity, constant_velocity_gravity, stay_still
-from warpgs.metrics import chamfer_cm, delta_avg, delta_counts, psnr, ssim
+from warpgs.core.metrics import chamfer_cm, delta_avg, delta_counts, psnr, ssim
 
 
 def test_chamfer_on_constructed_sets():

@@ -8,6 +8,7 @@ from scipy.spatial import cKDTree
 
 import warpgs as wg
 from warpgs.kernels import reference as ref
+from warpgs.utils.checks import trusted_values
 
 ops = wg.ops
 
@@ -202,7 +203,7 @@ def test_masked_aggregate_ignores_whatever_padding_holds():
     idx[:, 2] = -1
     clean = ops.masked_pointconv_aggregate(x, w, idx, m)
     w[:, 2], m[:, 2] = float("nan"), float("inf")
-    with wg.checks.trusted_values():
+    with trusted_values():
         dirty = ops.masked_pointconv_aggregate(x, w, idx, m)
     assert torch.equal(clean, dirty)
 

@@ -10,10 +10,10 @@ from conftest import DEVICES
 from test_model import touching_objects
 
 import warpgs as wg
-from warpgs import ops
+from warpgs.core import ops
 from warpgs.model.dynamics import StepPlan
 
-step_module = importlib.import_module("warpgs.step")  # the package's `step` attribute is the function
+step_module = importlib.import_module("warpgs.model.step")  # the package's `step` attribute is the function
 
 
 def _packed(device):

@@ -6,8 +6,8 @@ import warp as wp
 from conftest import DEVICES, random_gaussians
 
 import warpgs as wg
-from warpgs.checks import trusted_values
 from warpgs.kernels import reference as ref
+from warpgs.utils.checks import trusted_values
 
 W, H = 40, 30
 

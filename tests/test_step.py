@@ -9,8 +9,9 @@ from conftest import DEVICES
 from test_model import touching_objects
 
 import warpgs as wg
+from warpgs.utils.checks import MAX_OBJECTS
 
-step_module = importlib.import_module("warpgs.step")  # the package's `step` attribute is the function
+step_module = importlib.import_module("warpgs.model.step")  # the package's `step` attribute is the function
 
 
 @pytest.fixture(scope="module")
@@ -154,7 +155,7 @@ def test_zero_quaternions_and_huge_object_ids_are_refused(model):
         wg.step(model, wg.State.from_torch(positions, zero, ids), wg.State.from_torch(positions, quats, ids))
     huge = ids.clone()
     huge[3] = 10**6
-    message = rf"object_ids: id 1000000 is over the limit of MAX_OBJECTS = {wg.checks.MAX_OBJECTS} objects"
+    message = rf"object_ids: id 1000000 is over the limit of MAX_OBJECTS = {MAX_OBJECTS} objects"
     with pytest.raises(ValueError, match=message):
         model(positions, quats, huge)
     with pytest.raises(ValueError, match=message):

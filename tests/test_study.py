@@ -49,7 +49,7 @@ def test_scaling_rows_train_on_the_first_n_scenes(tmp_path, tiny_root):  # noqa:
 
     from warpgs.study import scaling_rows
     from warpgs.train import _datasets
-    from warpgs.typed_config import build, merge
+    from warpgs.utils.typed_config import build, merge
 
     root = tmp_path / "data"
     for number in ("00000", "00001", "00002"):

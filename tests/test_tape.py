@@ -7,8 +7,8 @@ import warp as wp
 from conftest import DEVICES, random_gaussians
 
 import warpgs as wg
-from warpgs.bridge import wxyz_to_xyzw
 from warpgs.kernels import reference as ref
+from warpgs.utils.bridge import wxyz_to_xyzw
 
 
 @wp.kernel

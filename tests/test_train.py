@@ -23,7 +23,7 @@ from warpgs.train import (
     position_loss,
     train,
 )
-from warpgs.typed_config import build, merge
+from warpgs.utils.typed_config import build, merge
 
 
 @pytest.fixture(scope="module")

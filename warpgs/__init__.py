@@ -3,13 +3,14 @@
 The whole public API is re-exported here.
 """
 
-from . import arrays, data, ops
-from .cameras import Cameras
+from . import data
+from .core import arrays, ops
+from .core.cameras import Cameras
+from .core.gaussians import Gaussians
+from .core.render import RenderOutput, assign_object_ids, render, rendering_contributions
 from .export import Rollout, export_ply_frames, export_usd, read_usd
-from .gaussians import Gaussians
 from .model import DynamicsModel, ModelConfig, rollout
-from .render import RenderOutput, assign_object_ids, render, rendering_contributions
-from .step import State, step
+from .model.step import State, step
 
 __version__ = "0.1.0"
 

@@ -25,15 +25,15 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from . import ops
-from .atomic import atomic_write
 from .baselines import REFERENCE_PREDICTORS
+from .core import ops
+from .core.gaussians import Gaussians
+from .core.metrics import chamfer_cm, delta_avg, delta_counts, psnr, ssim
+from .core.render import render
 from .data import SceneDataset
-from .distributed import resolve_device
-from .gaussians import Gaussians
-from .metrics import chamfer_cm, delta_avg, delta_counts, psnr, ssim
 from .model import DynamicsModel, bundled_checkpoints, resolve_checkpoint, rollout
-from .render import render
+from .utils.atomic import atomic_write
+from .utils.distributed import resolve_device
 
 __all__ = ["evaluate_predictor", "evaluate_model", "evaluate_run", "evaluate_checkpoint", "markdown_table",
            "summarize_runs", "EVAL_MIN_GS_FRAMES"]

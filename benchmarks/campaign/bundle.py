@@ -16,7 +16,7 @@ import shutil
 from pathlib import Path
 
 import warpgs as wg
-from warpgs.atomic import atomic_write
+from warpgs.utils.atomic import atomic_write
 
 CHECKPOINTS = Path(__file__).resolve().parents[2] / "assets" / "checkpoints"
 

@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import torch
 
-from ..conventions import FPS, GRAVITY
-from ..gaussians import scene_index
+from ..core.gaussians import scene_index
+from ..utils.conventions import FPS, GRAVITY
 
 GRAVITY_PER_FRAME2 = GRAVITY / FPS**2  # [m / frame^2]; one step is one video frame
 

@@ -1,6 +1,6 @@
 """Data: the paper's scene layout (reader and writer), the restricted unpickler, the simulated dataset generator."""
 
-from ..npzfile import load_npz
+from ..formats.npzfile import load_npz
 from .default import default_dataset_root
 from .layout import SceneFiles, colour_key
 from .scene import Sample, Scene, SceneDataset

@@ -34,13 +34,13 @@ import torch
 import warp as wp
 from tqdm import tqdm
 
-from ..bridge import wxyz_to_xyzw
-from ..cameras import Cameras
-from ..checks import check_int
-from ..conventions import FPS, SH_C0
-from ..gaussians import Gaussians
+from ..core.cameras import Cameras
+from ..core.gaussians import Gaussians
+from ..core.render import rendering_contributions
 from ..model.rotations import matrix_to_quat
-from ..render import rendering_contributions
+from ..utils.bridge import wxyz_to_xyzw
+from ..utils.checks import check_int
+from ..utils.conventions import FPS, SH_C0
 from .layout import EXTRA_IMAGE_FRAMES, SEG_PALETTE, SceneFiles
 from .scene import RELEASE_EXCLUDED_SCENES
 from .simulate import SUBSTEPS, SimScene, body_poses, sample_scene, simulate

@@ -33,9 +33,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..cameras import Cameras
-from ..gaussians import Gaussians
-from ..imagefile import write_png
+from ..core.cameras import Cameras
+from ..core.gaussians import Gaussians
+from ..formats.imagefile import write_png
 
 __all__ = ["SceneFiles", "SEG_PALETTE", "EXTRA_IMAGE_FRAMES", "IMAGE_KINDS", "GT_REQUIRED_KEYS", "colour_key",
            "GAMMA_KEY", "COLOUR_TABLE_KEY", "POSES_KEY", "POSE_ERRORS_KEY"]

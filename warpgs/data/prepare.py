@@ -42,14 +42,14 @@ import torch
 from scipy.optimize import linear_sum_assignment
 from tqdm import tqdm
 
-from .. import ops
-from ..cameras import Cameras
-from ..checks import check_int
-from ..conventions import SH_C0
-from ..distributed import resolve_device
-from ..gaussians import Gaussians
-from ..metrics import psnr
-from ..render import render, rendering_contributions
+from ..core import ops
+from ..core.cameras import Cameras
+from ..core.gaussians import Gaussians
+from ..core.metrics import psnr
+from ..core.render import render, rendering_contributions
+from ..utils.checks import check_int
+from ..utils.conventions import SH_C0
+from ..utils.distributed import resolve_device
 from .layout import EXTRA_IMAGE_FRAMES, SEG_PALETTE, SceneFiles
 from .raw import RawScene
 

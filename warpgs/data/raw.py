@@ -29,10 +29,10 @@ import cv2
 import numpy as np
 import torch
 
-from ..atomic import atomic_write
-from ..cameras import Cameras
-from ..imagefile import read_png, write_png
-from ..npzfile import load_npz
+from ..core.cameras import Cameras
+from ..formats.imagefile import read_png, write_png
+from ..formats.npzfile import load_npz
+from ..utils.atomic import atomic_write
 from .scene import Scene
 
 __all__ = ["RawScene", "simulate_raw_scene"]

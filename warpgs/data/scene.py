@@ -28,13 +28,13 @@ import cv2
 import numpy as np
 import torch
 
-from ..cameras import Cameras
-from ..checks import check_int
-from ..gaussians import Gaussians
-from ..imagefile import read_png
+from ..core.cameras import Cameras
+from ..core.gaussians import Gaussians
+from ..core.render import assign_object_ids
+from ..formats.imagefile import read_png
+from ..formats.npzfile import load_npz
 from ..model.rotations import matrix_to_quat, quat_multiply
-from ..npzfile import load_npz
-from ..render import assign_object_ids
+from ..utils.checks import check_int
 from .layout import (
     COLOUR_TABLE_KEY,
     EXTRA_IMAGE_FRAMES,

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import warp as wp
 
-from ..conventions import FPS
+from ..utils.conventions import FPS
 
 __all__ = ["SimObject", "SimScene", "sample_scene", "build_model", "simulate", "body_poses", "SUBSTEPS"]
 

@@ -6,11 +6,11 @@ from dataclasses import dataclass
 
 import torch
 
-from .. import ops
-from ..cameras import Cameras
-from ..checks import check_int, check_tensor
-from ..gaussians import Gaussians
+from ..core import ops
+from ..core.cameras import Cameras
+from ..core.gaussians import Gaussians
 from ..model import DynamicsModel, rollout
+from ..utils.checks import check_int, check_tensor
 
 __all__ = ["Rollout", "usd_name"]
 

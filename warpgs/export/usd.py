@@ -31,11 +31,11 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from ..atomic import atomic_write
-from ..bridge import wxyz_to_xyzw, xyzw_to_wxyz
-from ..cameras import Cameras
-from ..conventions import SH_C0
-from ..gaussians import Gaussians, sh_coeffs_for_degree
+from ..core.cameras import Cameras
+from ..core.gaussians import Gaussians, sh_coeffs_for_degree
+from ..utils.atomic import atomic_write
+from ..utils.bridge import wxyz_to_xyzw, xyzw_to_wxyz
+from ..utils.conventions import SH_C0
 from .rollout import Rollout, usd_name
 
 __all__ = ["export_usd", "read_usd"]

@@ -5,8 +5,8 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
-from ..checks import check_int
 from ..kernels.neighbors import KNN_MAX_K
+from ..utils.checks import check_int
 
 __all__ = ["ModelConfig"]
 

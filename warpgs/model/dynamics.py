@@ -19,9 +19,10 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from ..atomic import atomic_write
-from ..checkpoint import check_model_checkpoint
-from ..checks import (
+from ..formats.checkpoint import check_model_checkpoint
+from ..kernels.voxel import CELL_BITS
+from ..utils.atomic import atomic_write
+from ..utils.checks import (
     check_int,
     check_object_count,
     check_offsets,
@@ -31,7 +32,6 @@ from ..checks import (
     trusted_values,
     value_range,
 )
-from ..kernels.voxel import CELL_BITS
 from .config import ModelConfig
 from .networks import NETWORKS
 from .rotations import matrix_to_quat, quat_multiply

@@ -19,8 +19,8 @@ from dataclasses import dataclass
 
 import torch
 
-from .. import ops
-from ..gaussians import scene_index
+from ..core import ops
+from ..core.gaussians import scene_index
 from .config import ModelConfig
 
 __all__ = ["Level", "Neighbours", "Hierarchy", "PAIRS", "build_hierarchy"]

@@ -12,7 +12,7 @@ from collections.abc import Callable, Sequence
 import torch
 from torch import nn
 
-from .. import ops
+from ..core import ops
 from .config import ModelConfig
 from .hierarchy import Neighbours
 

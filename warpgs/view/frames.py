@@ -17,8 +17,8 @@ import struct
 import numpy as np
 import torch
 
-from ..conventions import SH_C0
 from ..export import Rollout
+from ..utils.conventions import SH_C0
 
 __all__ = ["MAGIC", "encode_rollout", "decode_rollout"]
 

@@ -23,10 +23,10 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from ... import ops
-from ...checks import check_int
-from ...gaussians import scene_index
+from ...core import ops
+from ...core.gaussians import scene_index
 from ...kernels.neighbors import KNN_MAX_K
+from ...utils.checks import check_int
 from ..config import ModelConfig
 from . import DynamicsNetwork, input_features, predicted_positions, register_network
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import torch
 
-from ... import ops
-from ...gaussians import scene_index
+from ...core import ops
+from ...core.gaussians import scene_index
 from ..config import ModelConfig
 from ..hierarchy import PAIRS, build_hierarchy
 from ..rotations import rotation_6d_to_matrix

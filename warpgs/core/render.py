@@ -15,12 +15,12 @@ from dataclasses import dataclass
 import torch
 import warp as wp
 
-from .bridge import kernel_arg, to_warp, torch_stream
+from ..kernels import raster
+from ..kernels.launch import launch
+from ..utils.bridge import kernel_arg, to_warp, torch_stream
+from ..utils.checks import check_int, check_tensor, checked_range, values_trusted
 from .cameras import Cameras
-from .checks import check_int, check_tensor, checked_range, values_trusted
 from .gaussians import Gaussians
-from .kernels import raster
-from .kernels.launch import launch
 
 __all__ = ["RenderOutput", "render", "rendering_contributions", "assign_object_ids"]
 

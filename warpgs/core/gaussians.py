@@ -22,11 +22,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .atomic import atomic_write
-from .checks import as_tensor, check_offsets, values_trusted
-from .conventions import SH_C0
-from .npzfile import load_npz
-from .plyfile import read_ply, write_ply
+from ..formats.npzfile import load_npz
+from ..formats.plyfile import read_ply, write_ply
+from ..utils.atomic import atomic_write
+from ..utils.checks import as_tensor, check_offsets, values_trusted
+from ..utils.conventions import SH_C0
 
 __all__ = ["Gaussians", "scene_index", "sh_coeffs_for_degree", "sh_degree_for_coeffs"]
 
@@ -70,7 +70,7 @@ class Gaussians:
         offsets: ``None`` for one scene, else (B+1,) int64 scene boundaries.
 
     Construction checks shapes, dtypes and devices, and the values (NaN / Inf, zero
-    quaternions, ids, offsets) unless inside ``warpgs.checks.trusted_values()``: those
+    quaternions, ids, offsets) unless inside ``warpgs.utils.checks.trusted_values()``: those
     checks read back from the device, which a hot loop on tensors it made itself can skip.
     """
 

@@ -20,11 +20,10 @@ from dataclasses import dataclass
 import torch
 import warp as wp
 
-from .arrays import tape_call
-from .bridge import active_tape, torch_on_warp_stream, warp_device, wxyz_to_xyzw, xyzw_to_wxyz
-from .gaussians import Gaussians
-from .model import DynamicsModel
-from .model.dynamics import StepPlan
+from ..core.arrays import tape_call
+from ..core.gaussians import Gaussians
+from ..utils.bridge import active_tape, torch_on_warp_stream, warp_device, wxyz_to_xyzw, xyzw_to_wxyz
+from .dynamics import DynamicsModel, StepPlan
 
 __all__ = ["State", "step", "GRAPH_CHECK_STEPS"]
 

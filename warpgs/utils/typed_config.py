@@ -71,7 +71,7 @@ def _convert(value, kind, where: str):
         if not isinstance(value, str):
             raise ValueError(f"{where}: expected a string, got {value!r}")
         return value
-    raise TypeError(f"{where}: annotation {kind!r} is not supported by warpgs.typed_config")
+    raise TypeError(f"{where}: annotation {kind!r} is not supported by warpgs.utils.typed_config")
 
 
 def build(cls, values: dict, where: str = ""):

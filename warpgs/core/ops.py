@@ -19,11 +19,11 @@ from dataclasses import dataclass
 import torch
 import warp as wp
 
-from .bridge import kernel_arg, torch_stream, typed_kernel
-from .checks import check_int, check_offsets, check_tensor, checked_range, values_trusted
+from ..kernels import collectives, neighbors, pointconv, umeyama, voxel
+from ..kernels.launch import launch
+from ..utils.bridge import kernel_arg, torch_stream, typed_kernel
+from ..utils.checks import check_int, check_offsets, check_tensor, checked_range, values_trusted
 from .gaussians import scene_index
-from .kernels import collectives, neighbors, pointconv, umeyama, voxel
-from .kernels.launch import launch
 
 __all__ = ["knn", "knn_stages", "radius_neighbors", "voxel_clusters", "voxel_pool", "voxel_unpool",
            "masked_pointconv_aggregate", "fit_rigid"]

@@ -18,8 +18,8 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from .atomic import atomic_write
-from .checks import as_tensor, check_int
+from ..utils.atomic import atomic_write
+from ..utils.checks import as_tensor, check_int
 
 __all__ = ["Cameras"]
 

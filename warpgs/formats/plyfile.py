@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .atomic import atomic_write
+from ..utils.atomic import atomic_write
 
 __all__ = ["read_ply", "write_ply", "MAX_HEADER_BYTES"]
 

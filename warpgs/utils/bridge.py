@@ -105,7 +105,7 @@ def torch_stream(device: torch.device | str) -> Iterator[wp.context.Device]:
     """Run the Warp launches inside on torch's current stream of ``device``; yields the Warp device.
 
     A user's active ``wp.Tape`` is paused meanwhile: warpgs's kernels reach the tape through
-    their hand-written adjoints (:mod:`warpgs.arrays`), never as raw launches the tape would
+    their hand-written adjoints (:mod:`warpgs.core.arrays`), never as raw launches the tape would
     try to differentiate itself.
     """
     wd = warp_device(device)

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from .atomic import atomic_write
+from ..utils.atomic import atomic_write
 
 __all__ = ["config_hash", "digest", "save_checkpoint", "load_checkpoint", "check_model_checkpoint",
            "MAX_MODEL_WIDTH", "MAX_MODEL_LAYERS"]

@@ -11,8 +11,8 @@ from __future__ import annotations
 
 import torch
 
+from ..utils.checks import check_tensor
 from . import ops
-from .checks import check_tensor
 
 __all__ = ["chamfer_cm", "delta_counts", "delta_avg", "psnr", "ssim", "DELTA_THRESHOLDS"]
 

@@ -25,8 +25,8 @@ from typing import Callable, Sequence
 import torch
 import warp as wp
 
+from ..utils.bridge import active_tape, torch_on_warp_stream, xyzw_to_wxyz
 from . import ops
-from .bridge import active_tape, torch_on_warp_stream, xyzw_to_wxyz
 from .cameras import Cameras
 from .gaussians import Gaussians
 from .render import render as _render_torch
