@@ -12,9 +12,9 @@ from scipy.spatial import cKDTree
 
 import warpgs as wg
 from warpgs.data.generate import generate_scene
-from warpgs.data.prepare import PrepareConfig, prepare_scene
 from warpgs.data.raw import RawScene, simulate_raw_scene
 from warpgs.data.scene import Scene, SceneDataset
+from warpgs.prepare import PrepareConfig, prepare_scene
 
 FAST = PrepareConfig(iterations=40, max_gaussians=2500, device="cpu")
 
@@ -231,7 +231,7 @@ def test_bad_settings_get_clear_errors(field, value, err):
 
 
 def test_cli_prints_the_timings(simulated, tmp_path, capsys):
-    from warpgs.prepare import main
+    from warpgs.prepare.__main__ import main
 
     _, raw = simulated
     main([str(raw), "--out", str(tmp_path / "out"), "--iterations", "5", "--max-gaussians", "800", "--device", "cpu"])

@@ -1,4 +1,5 @@
-"""Data: the paper's scene layout (reader and writer), the restricted unpickler, the simulated dataset generator."""
+"""Data: the paper's scene layout (reader and writer), raw recordings, the simulated dataset generator and the
+embedded default dataset; ``load_npz`` (the restricted unpickler, :mod:`warpgs.formats.npzfile`) is re-exported."""
 
 from ..formats.npzfile import load_npz
 from .default import default_dataset_root

@@ -18,7 +18,7 @@ frames more than gs/, appended at the end. An obj_poses key is an object's seg c
 channel as ``str(c / 255)``, joined by '_' (:func:`colour_key`).
 
 :class:`SceneFiles` names the paths of one scene folder; :class:`warpgs.data.scene.Scene` reads
-through it, and the simulator (``warpgs.data.generate``) and ``warpgs.data.prepare`` write
+through it, and the simulator (``warpgs.data.generate``) and ``warpgs.prepare`` write
 through its ``write_*`` methods, so both write the same files the same way.
 """
 

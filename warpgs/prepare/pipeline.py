@@ -47,11 +47,11 @@ from ..core.cameras import Cameras
 from ..core.gaussians import Gaussians
 from ..core.metrics import psnr
 from ..core.render import render, rendering_contributions
+from ..data.layout import EXTRA_IMAGE_FRAMES, SEG_PALETTE, SceneFiles
+from ..data.raw import RawScene
 from ..utils.checks import check_int
 from ..utils.conventions import SH_C0
 from ..utils.distributed import resolve_device
-from .layout import EXTRA_IMAGE_FRAMES, SEG_PALETTE, SceneFiles
-from .raw import RawScene
 
 __all__ = ["PrepareConfig", "prepare_scene", "associate_masks"]
 

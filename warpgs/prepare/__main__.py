@@ -1,7 +1,7 @@
 """python -m warpgs.prepare RAW_SCENE --out SCENE: multi-view recordings -> training data.
 
-See :mod:`warpgs.data.prepare` for the steps and :mod:`warpgs.data.raw` for the input layout.
-Every :class:`~warpgs.data.prepare.PrepareConfig` field is a flag (``--max-gaussians 8000``).
+See :mod:`warpgs.prepare.pipeline` for the steps and :mod:`warpgs.data.raw` for the input layout.
+Every :class:`~warpgs.prepare.PrepareConfig` field is a flag (``--max-gaussians 8000``).
 """
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ import argparse
 import dataclasses
 from pathlib import Path
 
-from .data.prepare import PrepareConfig, prepare_scene
+from .pipeline import PrepareConfig, prepare_scene
 
 __all__ = ["main"]
 
