@@ -4,7 +4,7 @@ import pytest
 from conftest import FIXTURE_ROOT
 
 import warpgs as wg
-from warpgs.evaluate import evaluate_checkpoint
+from warpgs.eval import evaluate_checkpoint
 from warpgs.model import bundled_checkpoints, resolve_checkpoint
 
 

@@ -7,7 +7,7 @@ import torch
 from test_train import tiny_config, tiny_root  # noqa: F401  (the module-scoped dataset fixture)
 
 import warpgs.formats.checkpoint
-import warpgs.train
+import warpgs.train.loop
 from warpgs.formats.checkpoint import config_hash, load_checkpoint
 from warpgs.train import train
 
@@ -18,7 +18,7 @@ def _records(run):
 
 def _poison(monkeypatch, bad_calls, kind="loss"):
     """Make the training loss (calls made with gradients on) non-finite on the given call numbers."""
-    real = warpgs.train.batch_loss
+    real = warpgs.train.loop.batch_loss
     calls = {"n": 0}
 
     def faulty(model, samples, cfg):
@@ -33,7 +33,7 @@ def _poison(monkeypatch, bad_calls, kind="loss"):
             return out + 0.0 * torch.sqrt(p - p).sum()  # finite loss, NaN gradient (d sqrt / dx at 0 is inf)
         return out
 
-    monkeypatch.setattr(warpgs.train, "batch_loss", faulty)
+    monkeypatch.setattr(warpgs.train.loop, "batch_loss", faulty)
 
 
 @pytest.mark.parametrize("kind", ["loss", "gradient"])
@@ -49,7 +49,7 @@ def test_a_non_finite_step_is_skipped_and_counted(tiny_root, tmp_path, monkeypat
 
 
 def _digest(run):
-    return config_hash(warpgs.train._resumable_config(json.loads((run / "config.json").read_text())))
+    return config_hash(warpgs.train.loop._resumable_config(json.loads((run / "config.json").read_text())))
 
 
 def test_repeated_non_finite_steps_stop_the_run_with_the_last_checkpoint_intact(tiny_root, tmp_path,  # noqa: F811

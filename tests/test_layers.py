@@ -21,7 +21,11 @@ LAYERS = {
     "model": ["model"],
     "data": ["data"],
     "baselines": ["baselines"],
-    "applications": ["eval", "evaluate", "prepare", "study", "train"],
+    # The applications, each a folder whose __main__ is its command; train evaluates, the study trains.
+    "prepare": ["prepare"],
+    "eval": ["eval"],
+    "train": ["train"],
+    "study": ["study"],
     "export": ["export"],
     "view": ["view"],
     "public API": [""],

@@ -76,7 +76,7 @@ def test_reference_predictors():
 def test_summary_over_runs_is_mean_and_std(tmp_path):
     import json
 
-    from warpgs.evaluate import summarize_runs
+    from warpgs.eval import summarize_runs
 
     runs = []
     for i, (cd, delta) in enumerate([(10.0, 40.0), (14.0, 50.0)]):
@@ -98,7 +98,7 @@ def test_summary_over_runs_is_mean_and_std(tmp_path):
 def test_eval_cli_summarises_several_runs(tmp_path, capsys):
     import json
 
-    from warpgs.evaluate import main
+    from warpgs.eval.__main__ import main
 
     runs = []
     for i in range(2):

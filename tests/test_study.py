@@ -7,7 +7,9 @@ import numpy as np
 import pytest
 from test_train import tiny_root  # noqa: F401  (the module-scoped dataset fixture)
 
-from warpgs.study import _row_config, _train_and_evaluate, _welch_worse, main, run_study, study_report
+from warpgs.study import run_study, study_report
+from warpgs.study.__main__ import main
+from warpgs.study.runner import _row_config, _train_and_evaluate, _welch_worse
 from warpgs.train import TrainConfig
 
 
@@ -48,7 +50,7 @@ def test_scaling_rows_train_on_the_first_n_scenes(tmp_path, tiny_root):  # noqa:
     import shutil
 
     from warpgs.study import scaling_rows
-    from warpgs.train import _datasets
+    from warpgs.train.loop import _datasets
     from warpgs.utils.typed_config import build, merge
 
     root = tmp_path / "data"

@@ -15,7 +15,6 @@ from warpgs.train import (
     LossConfig,
     OptimizerConfig,
     TrainConfig,
-    _sample_to,
     batch_loss,
     config_from_args,
     lr_factor,
@@ -23,6 +22,7 @@ from warpgs.train import (
     position_loss,
     train,
 )
+from warpgs.train.loop import _sample_to
 from warpgs.utils.typed_config import build, merge
 
 
@@ -145,7 +145,7 @@ def test_config_presets_files_and_overrides(tmp_path):
 
 
 def test_cli_errors_are_one_line_with_exit_code_2(capsys):
-    from warpgs.train import main
+    from warpgs.train.__main__ import main
 
     with pytest.raises(SystemExit) as e:
         main(["--set", "epochs=abc"])
@@ -240,8 +240,8 @@ def test_training_on_cuda_matches_cpu(tmp_path, fixture_scene):
 
 
 def test_paper_preset_per_scenario_on_the_released_layout_from_the_command_line(fixture_scene, tmp_path, capsys):
-    from warpgs.evaluate import main as eval_main
-    from warpgs.train import main as train_main
+    from warpgs.eval.__main__ import main as eval_main
+    from warpgs.train.__main__ import main as train_main
 
     root = tmp_path / "release"  # the vendored scene, numbered from video frame 35 as released
     for split in ("train", "test"):

@@ -28,12 +28,12 @@ from pathlib import Path
 
 import numpy as np
 
-from .evaluate import evaluate_run
-from .train import PRESETS, TrainConfig, train
-from .utils.atomic import atomic_write
-from .utils.checks import check_int
-from .utils.distributed import resolve_device
-from .utils.typed_config import build, merge, parse_override
+from ..eval import evaluate_run
+from ..train import PRESETS, TrainConfig, train
+from ..utils.atomic import atomic_write
+from ..utils.checks import check_int
+from ..utils.distributed import resolve_device
+from ..utils.typed_config import build, merge, parse_override
 
 __all__ = ["ABLATION_ROWS", "RESULT_ROWS", "ROW_SETS", "SCALES", "finished_runs", "learning_curves_plot", "run_study",
            "scaling_rows", "study_report"]

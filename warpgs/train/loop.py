@@ -33,19 +33,19 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from .baselines import REFERENCE_PREDICTORS
-from .core.cameras import Cameras
-from .core.gaussians import Gaussians
-from .core.render import render
-from .data import Sample, SceneDataset, default_dataset_root
-from .evaluate import EVAL_MIN_GS_FRAMES, evaluate_predictor, evaluate_run
-from .formats.checkpoint import config_hash, digest, load_checkpoint, save_checkpoint
-from .model import DynamicsModel, ModelConfig, rollout
-from .model.rotations import quat_multiply
-from .utils.atomic import atomic_write
-from .utils.checks import trusted_values
-from .utils.distributed import World, init_world
-from .utils.typed_config import build, merge, parse_override
+from ..baselines import REFERENCE_PREDICTORS
+from ..core.cameras import Cameras
+from ..core.gaussians import Gaussians
+from ..core.render import render
+from ..data import Sample, SceneDataset, default_dataset_root
+from ..eval import EVAL_MIN_GS_FRAMES, evaluate_predictor, evaluate_run
+from ..formats.checkpoint import config_hash, digest, load_checkpoint, save_checkpoint
+from ..model import DynamicsModel, ModelConfig, rollout
+from ..model.rotations import quat_multiply
+from ..utils.atomic import atomic_write
+from ..utils.checks import trusted_values
+from ..utils.distributed import World, init_world
+from ..utils.typed_config import build, merge, parse_override
 
 __all__ = ["TrainConfig", "OptimizerConfig", "LossConfig", "PRESETS", "train", "batch_loss", "position_loss",
            "lr_factor", "plot_learning_curve"]

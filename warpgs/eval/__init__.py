@@ -1,0 +1,14 @@
+"""Evaluation: rollouts over a split's test scenes, the paper's metrics and the report (``python -m warpgs.eval``)."""
+
+from .evaluate import (
+    EVAL_MIN_GS_FRAMES,
+    evaluate_checkpoint,
+    evaluate_model,
+    evaluate_predictor,
+    evaluate_run,
+    markdown_table,
+    summarize_runs,
+)
+
+__all__ = ["evaluate_predictor", "evaluate_model", "evaluate_run", "evaluate_checkpoint", "markdown_table",
+           "summarize_runs", "EVAL_MIN_GS_FRAMES"]
