@@ -9,7 +9,8 @@ from test_train import tiny_root  # noqa: F401  (the module-scoped dataset fixtu
 
 from warpgs.study import run_study, study_report
 from warpgs.study.__main__ import main
-from warpgs.study.runner import _row_config, _train_and_evaluate, _welch_worse
+from warpgs.study.report import _welch_worse
+from warpgs.study.runner import _row_config, _train_and_evaluate
 from warpgs.train import TrainConfig
 
 

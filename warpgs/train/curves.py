@@ -1,0 +1,52 @@
+"""learning_curve.png of a run folder, drawn from its metrics.jsonl."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from ..utils.atomic import atomic_write
+
+__all__ = ["plot_learning_curve"]
+
+
+def plot_learning_curve(run_dir: Path) -> Path | None:
+    """learning_curve.png from metrics.jsonl: train loss per epoch, validation CD and delta_avg per epoch
+    per scenario, the reference predictors as horizontal lines."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    records = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines() if line.strip()]
+    losses: dict[int, list] = {}
+    for r in records:
+        if r.get("loss") is not None and "event" not in r:
+            losses.setdefault(r["epoch"], []).append(r["loss"])
+    validation = [r for r in records if r.get("event") == "validation"]
+    references = next((r["references"] for r in records if r.get("event") == "reference_validation"), {})
+    if not losses:
+        return None
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
+    epochs = sorted(losses)
+    axes[0].plot([e + 1 for e in epochs], [float(np.mean(losses[e])) for e in epochs], marker="o")
+    axes[0].set(xlabel="epoch", ylabel="train loss (epoch mean)", yscale="log")
+    for ax, key, label in ((axes[1], "CD", "validation CD [cm] ↓"), (axes[2], "delta_avg", "validation δ_avg [%] ↑")):
+        for i, scenario in enumerate(sorted({s for r in validation for s in r["scenarios"]})):
+            colour = f"C{i}"
+            xs = [r["epoch"] + 1 for r in validation if scenario in r["scenarios"]]
+            ax.plot(xs, [r["scenarios"][scenario][key] for r in validation if scenario in r["scenarios"]],
+                    marker="o", color=colour, label=f"{scenario}: warpgs")
+            for j, (name, m) in enumerate(references.get(scenario, {}).items()):
+                ax.axhline(m[key], color=colour, linestyle=("--", ":", "-.")[j % 3], linewidth=1,
+                           label=f"{scenario}: {name}")
+        ax.set(xlabel="epoch", ylabel=label)
+    axes[2].legend(fontsize=6, loc="best")
+    fig.tight_layout()
+    path = run_dir / "learning_curve.png"
+    with atomic_write(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=110)
+    plt.close(fig)
+    return path
