@@ -1,2 +1,2 @@
-"""Containers and ops: Gaussians, Cameras, the Warp ops (knn, point convolution, rigid fits), the
-rasteriser, image and point-cloud metrics, and the Warp-array entry points (arrays)."""
+"""Containers and ops: Gaussians, Cameras, the Warp ops (knn, voxel pooling, point convolution, rigid fits),
+the rasteriser, image and point-cloud metrics, and the ops on Warp arrays (arrays)."""
