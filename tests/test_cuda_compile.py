@@ -9,7 +9,7 @@ import pytest
 import torch
 import warp as wp
 
-from warpgs.kernels import neighbors, pointconv, raster, umeyama, voxel
+from warpgs.kernels import neighbors, pointconv, raster, rigid, voxel
 from warpgs.utils.bridge import init_warp, typed_kernel
 
 
@@ -23,7 +23,7 @@ def _nvrtc_archs():
 
 
 @pytest.mark.skipif(90 not in _nvrtc_archs(), reason="this Warp build has no NVRTC for sm_90")
-@pytest.mark.parametrize("module", [raster, pointconv, neighbors, umeyama, voxel], ids=lambda m: m.__name__)
+@pytest.mark.parametrize("module", [raster, pointconv, neighbors, rigid, voxel], ids=lambda m: m.__name__)
 def test_kernel_module_compiles_for_cuda(module, tmp_path):
     for name in dir(module):  # the float32 / float64 overloads the ops launch
         kernel = getattr(module, name)

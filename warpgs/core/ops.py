@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import torch
 import warp as wp
 
-from ..kernels import collectives, neighbors, pointconv, umeyama, voxel
+from ..kernels import collectives, neighbors, pointconv, rigid, voxel
 from ..kernels.launch import launch
 from ..utils.bridge import kernel_arg, torch_stream, typed_kernel
 from ..utils.checks import check_int, check_offsets, check_tensor, checked_range, values_trusted
@@ -535,13 +535,13 @@ class _FitRigid(torch.autograd.Function):
         sums = _sum_args(wsum, src_sum, dst_sum)
         with torch_stream(dev) as wd:
             if len(src):
-                threads = -(-len(src) // umeyama.ROWS_PER_THREAD)
-                launch(typed_kernel(umeyama.rigid_moments_kernel, src.dtype), dim=threads, inputs=point_args,
+                threads = -(-len(src) // rigid.ROWS_PER_THREAD)
+                launch(typed_kernel(rigid.rigid_moments_kernel, src.dtype), dim=threads, inputs=point_args,
                        outputs={**sums, "count": kernel_arg(count)}, device=wd)
-                launch(typed_kernel(umeyama.rigid_covariance_kernel, src.dtype), dim=threads,
+                launch(typed_kernel(rigid.rigid_covariance_kernel, src.dtype), dim=threads,
                        inputs={**point_args, **sums}, outputs={"cov": kernel_arg(cov, wp.mat33d)}, device=wd)
             svd = _svd_args(svd_u, svd_s, svd_v, valid)
-            launch(typed_kernel(umeyama.rigid_solve_kernel, src.dtype), dim=num_segments,
+            launch(typed_kernel(rigid.rigid_solve_kernel, src.dtype), dim=num_segments,
                    inputs={"cov": kernel_arg(cov, wp.mat33d), **sums, "count": kernel_arg(count)},
                    outputs={"rot": kernel_arg(R), "trans": kernel_arg(t), **svd}, device=wd)
         ctx.save_for_backward(src, dst, weights, segment_ids, wsum, src_sum, dst_sum, svd_u, svd_s, svd_v, valid)
@@ -560,12 +560,12 @@ class _FitRigid(torch.autograd.Function):
                      "grad_cd": kernel_arg(grad_cd, wp.vec3d)}
         sums = _sum_args(wsum, src_sum, dst_sum)
         with torch_stream(src.device) as wd:
-            launch(typed_kernel(umeyama.rigid_backward_segment_kernel, src.dtype), dim=s,
+            launch(typed_kernel(rigid.rigid_backward_segment_kernel, src.dtype), dim=s,
                    inputs={"grad_rot": kernel_arg(grad_R), "grad_trans": kernel_arg(grad_t), "wsum": sums["wsum"],
                            "src_sum": sums["src_sum"], **_svd_args(svd_u, svd_s, svd_v, valid)},
                    outputs=seg_grads, device=wd)
             if len(src):
-                launch(typed_kernel(umeyama.rigid_backward_point_kernel, src.dtype), dim=len(src),
+                launch(typed_kernel(rigid.rigid_backward_point_kernel, src.dtype), dim=len(src),
                        inputs={**_point_args(src, dst, weights, segment_ids), **sums, **seg_grads},
                        outputs={"grad_src": kernel_arg(grad_src), "grad_dst": kernel_arg(grad_dst),
                                 "grad_weights": kernel_arg(grad_w)}, device=wd)
