@@ -19,11 +19,11 @@ from dataclasses import dataclass
 import torch
 import warp as wp
 
-from ..kernels import collectives, neighbors, pointconv, rigid, voxel
-from ..kernels.launch import launch
-from ..utils.bridge import kernel_arg, torch_stream, typed_kernel
-from ..utils.checks import check_int, check_offsets, check_tensor, checked_range, values_trusted
-from .gaussians import scene_index
+from ...kernels import collectives, neighbors, pointconv, rigid, voxel
+from ...kernels.launch import launch
+from ...utils.bridge import kernel_arg, torch_stream, typed_kernel
+from ...utils.checks import check_int, check_offsets, check_tensor, checked_range, values_trusted
+from ..gaussians import scene_index
 
 __all__ = ["knn", "knn_stages", "radius_neighbors", "voxel_clusters", "voxel_pool", "voxel_unpool",
            "masked_pointconv_aggregate", "fit_rigid"]
