@@ -7,6 +7,7 @@ from conftest import DEVICES
 from scipy.spatial import cKDTree
 
 import warpgs as wg
+from warpgs.core.ops import neighbors as neighbor_ops
 from warpgs.kernels import reference as ref
 from warpgs.utils.checks import trusted_values
 
@@ -68,12 +69,12 @@ def test_knn_staged_search_is_exact_where_the_radius_holds_many_points(device):
         assert (ops.knn_stages(points, 16, radius) > 1) == staged
         idx, d2 = ops.knn(points, 16, radius)
         _assert_same_neighbour_sets(idx, d2, points, points, 16, radius)
-        for stages in range(1, ops.KNN_MAX_STAGES + 1):
+        for stages in range(1, neighbor_ops.KNN_MAX_STAGES + 1):
             other = ops.knn(points, 16, radius, stages=stages)
             assert torch.equal(other[0], idx) and torch.equal(other[1], d2), stages
         queries = points[::7] + 0.001
         cross = ops.knn(points, 16, radius, queries=queries)
-        for stages in range(1, ops.KNN_MAX_STAGES + 1):
+        for stages in range(1, neighbor_ops.KNN_MAX_STAGES + 1):
             other = ops.knn(points, 16, radius, queries=queries, stages=stages)
             assert torch.equal(other[0], cross[0]) and torch.equal(other[1], cross[1]), stages
 
@@ -91,9 +92,9 @@ def test_knn_warp_per_query_matches_thread_per_query(monkeypatch):
     qoff = torch.tensor([0, 500, 999], device="cuda")
     for kwargs in [dict(), dict(queries=queries), dict(offsets=offsets, queries=queries, query_offsets=qoff)]:
         for k, radius in [(16, 0.03), (32, 0.2), (5, 0.004)]:
-            monkeypatch.setattr(ops, "KNN_WARP_QUERIES", 10**9)
+            monkeypatch.setattr(neighbor_ops, "KNN_WARP_QUERIES", 10**9)
             warp_idx, warp_d2 = ops.knn(points, k, radius, **kwargs)
-            monkeypatch.setattr(ops, "KNN_WARP_QUERIES", 0)
+            monkeypatch.setattr(neighbor_ops, "KNN_WARP_QUERIES", 0)
             thread_idx, thread_d2 = ops.knn(points, k, radius, **kwargs)
             assert torch.equal(warp_idx, thread_idx) and torch.equal(warp_d2, thread_d2), (kwargs.keys(), k)
 
