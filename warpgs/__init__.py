@@ -7,7 +7,7 @@ from . import data
 from .core import arrays, ops
 from .core.cameras import Cameras
 from .core.gaussians import Gaussians
-from .core.render import RenderOutput, assign_object_ids, render, rendering_contributions
+from .core.raster import RenderOutput, assign_object_ids, render, rendering_contributions
 from .export import Rollout, export_ply_frames, export_usd, read_usd
 from .model import DynamicsModel, ModelConfig, rollout
 from .model.step import State, step

@@ -29,7 +29,7 @@ from ..utils.bridge import active_tape, torch_on_warp_stream, xyzw_to_wxyz
 from . import ops
 from .cameras import Cameras
 from .gaussians import Gaussians
-from .render import render as _render_torch
+from .raster import render as _render_torch
 
 __all__ = ["tape_call", "render", "knn", "masked_pointconv_aggregate", "fit_rigid"]
 

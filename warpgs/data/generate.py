@@ -36,7 +36,7 @@ from tqdm import tqdm
 
 from ..core.cameras import Cameras
 from ..core.gaussians import Gaussians
-from ..core.render import rendering_contributions
+from ..core.raster import rendering_contributions
 from ..model.rotations import matrix_to_quat
 from ..utils.bridge import wxyz_to_xyzw
 from ..utils.checks import check_int

@@ -30,7 +30,7 @@ import torch
 
 from ..core.cameras import Cameras
 from ..core.gaussians import Gaussians
-from ..core.render import assign_object_ids
+from ..core.raster import assign_object_ids
 from ..formats.imagefile import read_png
 from ..formats.npzfile import load_npz
 from ..model.rotations import matrix_to_quat, quat_multiply

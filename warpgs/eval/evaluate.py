@@ -28,7 +28,7 @@ from ..baselines import REFERENCE_PREDICTORS
 from ..core import ops
 from ..core.gaussians import Gaussians
 from ..core.metrics import chamfer_cm, delta_avg, delta_counts, psnr, ssim
-from ..core.render import render
+from ..core.raster import render
 from ..data import SceneDataset
 from ..model import DynamicsModel, resolve_checkpoint, rollout
 from ..utils.atomic import atomic_write

@@ -46,7 +46,7 @@ from ..core import ops
 from ..core.cameras import Cameras
 from ..core.gaussians import Gaussians
 from ..core.metrics import psnr
-from ..core.render import render, rendering_contributions
+from ..core.raster import render, rendering_contributions
 from ..data.layout import EXTRA_IMAGE_FRAMES, SEG_PALETTE, SceneFiles
 from ..data.raw import RawScene
 from ..utils.checks import check_int

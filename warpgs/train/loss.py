@@ -10,7 +10,7 @@ import torch
 
 from ..core.cameras import Cameras
 from ..core.gaussians import Gaussians
-from ..core.render import render
+from ..core.raster import render
 from ..data import Sample
 from ..model import DynamicsModel
 from ..model.rotations import quat_multiply

@@ -1,7 +1,8 @@
-"""Differentiable Gaussian rendering, rendering contributions, and object-ID assignment.
+"""Differentiable Gaussian rendering, rendering contributions, and object-ID assignment: the torch-facing
+op of the rasteriser ``warpgs.kernels.raster`` (hence the module's name; users call ``warpgs.render``).
 
-``render`` composes the tile-based Warp rasteriser (``warpgs.kernels.raster``)
-into one ``torch.autograd.Function``: forward projects, bins, radix-sorts and
+``render`` composes the tile-based Warp rasteriser into one
+``torch.autograd.Function``: forward projects, bins, radix-sorts and
 composites; backward runs the hand-written compositing adjoint, then the
 projection's adjoint. ``warpgs.kernels.reference.render`` is the dense
 pure-torch twin the tests compare against.
