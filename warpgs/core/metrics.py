@@ -1,4 +1,4 @@
-"""Evaluation metrics, as the paper's evaluation computes them (ARCHITECTURE.md, "Metrics").
+"""Evaluation metrics, as the paper's evaluation computes them (docs/architecture.md, "Metrics").
 
 - :func:`chamfer_cm`: mean nearest-neighbour distance A->B plus B->A, in cm, by
   hash-grid search (never an N x N matrix).

@@ -9,7 +9,7 @@
 Per scene: newton (SolverXPBD) simulates the objects, newton's SensorCamera
 renders RGB, depth and per-shape masks in the calibrated rig, and the scene is
 written through ``warpgs.data.layout`` (the released layout plus ``depth/`` and
-``gt/``). The data carries the paper's noise (ARCHITECTURE.md): every gs/ frame
+``gt/``). The data carries the paper's noise (docs/architecture.md): every gs/ frame
 is an independent surface sample, obj_poses/ are per-camera estimates with
 mm / degree errors, and Gamma scores come from rendering contributions to the
 masks. ``--clean`` turns the pose noise off. Each scene is written to a

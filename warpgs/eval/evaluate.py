@@ -1,7 +1,7 @@
 """python -m warpgs.eval --run DIR [--run DIR2 ...]: rollouts over every test scene and the paper's metrics.
 
 Each test scene is rolled out from its first three frames to its last gs/
-frame (scenes with fewer than 4 gs/ frames are skipped). Metrics (ARCHITECTURE.md):
+frame (scenes with fewer than 4 gs/ frames are skipped). Metrics (docs/architecture.md, "Metrics"):
 PSNR / SSIM on every predicted frame and view (prediction rendered on black against
 the masked rgb; LPIPS is reported as unavailable: its backbone weights cannot be
 fetched here), Chamfer distance [cm] on that last frame (against its own gs/
