@@ -25,7 +25,7 @@ from ..train import TrainConfig
 from ..utils.atomic import atomic_write
 from ..utils.typed_config import merge, parse_override
 from .report import _scaling_plot, learning_curves_plot, study_report
-from .runner import ROW_SETS, SCALES, _slug, finished_runs, run_study, scaling_rows
+from .runner import ROW_SETS, SCALES, finished_runs, run_folder, run_study, scaling_rows
 
 __all__ = ["main"]
 
@@ -84,7 +84,7 @@ def main(argv=None) -> None:
         _scaling_plot(a.out / "scaling.png", results, a.scaling)
     report = study_report(results, a.out, f"warpgs study ({a.scale} scale, seeds {a.seeds})", len(a.seeds))
     for scenario in a.scenarios:
-        folders = {name: [a.runs / scenario / _slug(name) / f"seed{seed}" for seed in a.seeds] for name in rows}
+        folders = {name: [run_folder(a.runs, scenario, name, seed) for seed in a.seeds] for name in rows}
         if learning_curves_plot(a.out / f"{scenario}_learning_curves.png", folders, scenario) is not None:
             report += f"\n\n![{scenario}: learning curves]({scenario}_learning_curves.png)"
     report += "\n\nBase configuration of every row:\n\n```json\n" + json.dumps(base, indent=1) + "\n```\n"

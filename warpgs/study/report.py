@@ -3,12 +3,12 @@ significantly worse, Welch's t-test) and its plots."""
 
 from __future__ import annotations
 
-import json
 import warnings
 from pathlib import Path
 
 import numpy as np
 
+from ..train.curves import read_learning_curve
 from ..utils.atomic import atomic_write
 from .runner import scaling_rows
 
@@ -124,25 +124,17 @@ def learning_curves_plot(path: Path, runs: dict[str, list[Path]], scenario: str)
     drawn = False
     for i, (name, folders) in enumerate(runs.items()):
         for j, folder in enumerate(folders):
-            log = Path(folder) / "metrics.jsonl"
-            if not log.is_file():
+            if not (Path(folder) / "metrics.jsonl").is_file():
                 continue
-            records = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
-            losses: dict[int, list] = {}
-            for r in records:
-                if r.get("loss") is not None and "event" not in r:
-                    losses.setdefault(r["epoch"], []).append(r["loss"])
+            losses, validation, run_references = read_learning_curve(folder)
             label = name if j == 0 else None
-            epochs = sorted(losses)
-            axes[0].plot([e + 1 for e in epochs], [float(np.mean(losses[e])) for e in epochs], color=f"C{i}",
-                         marker=".", label=label)
-            validation = [r for r in records if r.get("event") == "validation" and scenario in r["scenarios"]]
+            axes[0].plot([e + 1 for e in losses], list(losses.values()), color=f"C{i}", marker=".", label=label)
+            validation = [r for r in validation if scenario in r["scenarios"]]
             for ax, key in ((axes[1], "CD"), (axes[2], "delta_avg")):
                 ax.plot([r["epoch"] + 1 for r in validation], [r["scenarios"][scenario][key] for r in validation],
                         color=f"C{i}", marker=".", label=label)
-            references = references or next((r["references"].get(scenario, {}) for r in records
-                                             if r.get("event") == "reference_validation"), {})
-            drawn = drawn or bool(epochs)
+            references = references or run_references.get(scenario, {})
+            drawn = drawn or bool(losses)
     if not drawn:
         plt.close(fig)
         return None

@@ -12,11 +12,13 @@ from pathlib import Path
 
 from ..eval import evaluate_run
 from ..train import PRESETS, TrainConfig, train
+from ..train.loop import deadline_after
 from ..utils.checks import check_int
 from ..utils.distributed import resolve_device
 from ..utils.typed_config import build, merge
 
-__all__ = ["ABLATION_ROWS", "RESULT_ROWS", "ROW_SETS", "SCALES", "finished_runs", "run_study", "scaling_rows"]
+__all__ = ["ABLATION_ROWS", "RESULT_ROWS", "ROW_SETS", "SCALES", "finished_runs", "run_folder", "run_study",
+           "scaling_rows"]
 
 # The paper's ablation table, top to bottom (Pos. loss, Rend. loss, O-centric, Disc. ID, P. fit, HEM),
 # then GS-Dynamics*. Per-scenario overrides: {"scenario": {...}}.
@@ -81,15 +83,13 @@ def run_study(rows: dict[str, dict], base: dict, scenarios: list[str], seeds: li
     of the finished runs (all of them unless the time budget ran out first).
 
     ``parallel``: runs trained at once, each in a process of its own (its output in ``<run>/train.log``);
-    runs of small batches can share one GPU (docs/results.md has the measured throughput). ``stop_after_minutes``:
+    runs of small batches may share one GPU better than one run uses it (not measured yet). ``stop_after_minutes``:
     the budget of this call; runs still training when it ends checkpoint and stop, runs not started wait,
     and calling again with the same arguments goes on from there.
     """
     parallel = check_int("parallel", parallel)
-    if stop_after_minutes is not None and not stop_after_minutes > 0:
-        raise ValueError(f"stop_after_minutes: expected a number of minutes > 0, got {stop_after_minutes!r}")
-    deadline = None if stop_after_minutes is None else time.monotonic() + 60.0 * stop_after_minutes
-    jobs = [(scenario, name, seed, runs / scenario / _slug(name) / f"seed{seed}")
+    deadline = deadline_after(stop_after_minutes)
+    jobs = [(scenario, name, seed, run_folder(runs, scenario, name, seed))
             for scenario in scenarios for name in rows for seed in seeds]
     pending = []
     for scenario, name, seed, run in jobs:
@@ -153,12 +153,14 @@ def finished_runs(rows: dict[str, dict], scenarios: list[str], seeds: list[int],
     for scenario in scenarios:
         for name in rows:
             for seed in seeds:
-                path = Path(runs) / scenario / _slug(name) / f"seed{seed}" / "eval.json"
+                path = run_folder(runs, scenario, name, seed) / "eval.json"
                 if path.is_file():
                     results.setdefault(scenario, {}).setdefault(name, []).append(
                         json.loads(path.read_text())[scenario])
     return results
 
 
-def _slug(name: str) -> str:
-    return "".join(c if c.isalnum() else "_" for c in name.lower()).strip("_")
+def run_folder(runs: Path, scenario: str, row: str, seed: int) -> Path:
+    """The run folder of one (scenario, row, seed) under ``runs``: runs/scenario/row_slug/seedN."""
+    slug = "".join(c if c.isalnum() else "_" for c in row.lower()).strip("_")
+    return Path(runs) / scenario / slug / f"seed{seed}"

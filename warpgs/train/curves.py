@@ -9,7 +9,21 @@ import numpy as np
 
 from ..utils.atomic import atomic_write
 
-__all__ = ["plot_learning_curve"]
+__all__ = ["plot_learning_curve", "read_learning_curve"]
+
+
+def read_learning_curve(run_dir: Path) -> tuple[dict[int, float], list[dict], dict]:
+    """From a run folder's metrics.jsonl: the mean train loss of each epoch (0-based), the validation records
+    and the reference predictors' validation scores ({scenario: {predictor: metrics}}, {} if none)."""
+    records = [json.loads(line) for line in (Path(run_dir) / "metrics.jsonl").read_text().splitlines()
+               if line.strip()]
+    losses: dict[int, list] = {}
+    for r in records:
+        if r.get("loss") is not None and "event" not in r:
+            losses.setdefault(r["epoch"], []).append(r["loss"])
+    validation = [r for r in records if r.get("event") == "validation"]
+    references = next((r["references"] for r in records if r.get("event") == "reference_validation"), {})
+    return {e: float(np.mean(losses[e])) for e in sorted(losses)}, validation, references
 
 
 def plot_learning_curve(run_dir: Path) -> Path | None:
@@ -20,18 +34,11 @@ def plot_learning_curve(run_dir: Path) -> Path | None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    records = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines() if line.strip()]
-    losses: dict[int, list] = {}
-    for r in records:
-        if r.get("loss") is not None and "event" not in r:
-            losses.setdefault(r["epoch"], []).append(r["loss"])
-    validation = [r for r in records if r.get("event") == "validation"]
-    references = next((r["references"] for r in records if r.get("event") == "reference_validation"), {})
+    losses, validation, references = read_learning_curve(run_dir)
     if not losses:
         return None
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
-    epochs = sorted(losses)
-    axes[0].plot([e + 1 for e in epochs], [float(np.mean(losses[e])) for e in epochs], marker="o")
+    axes[0].plot([e + 1 for e in losses], list(losses.values()), marker="o")
     axes[0].set(xlabel="epoch", ylabel="train loss (epoch mean)", yscale="log")
     for ax, key, label in ((axes[1], "CD", "validation CD [cm] ↓"), (axes[2], "delta_avg", "validation δ_avg [%] ↑")):
         for i, scenario in enumerate(sorted({s for r in validation for s in r["scenarios"]})):

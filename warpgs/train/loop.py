@@ -26,7 +26,7 @@ from .config import OptimizerConfig, TrainConfig
 from .curves import plot_learning_curve
 from .loss import batch_loss, rotate_sample, some_views
 
-__all__ = ["train", "lr_factor"]
+__all__ = ["train", "lr_factor", "deadline_after"]
 
 
 class _SummedLoss(torch.nn.Module):
@@ -79,6 +79,15 @@ def _epoch_plan(ds: SceneDataset, weights: list[np.ndarray], cfg: TrainConfig, r
         offset += n
     rng.shuffle(plan)
     return plan
+
+
+def deadline_after(stop_after_minutes: float | None) -> float | None:
+    """The ``time.monotonic()`` at which a budget of ``stop_after_minutes`` (> 0) from now ends; None: no budget."""
+    if stop_after_minutes is None:
+        return None
+    if not stop_after_minutes > 0:
+        raise ValueError(f"stop_after_minutes: expected a number of minutes > 0, got {stop_after_minutes!r}")
+    return time.monotonic() + 60.0 * stop_after_minutes
 
 
 def _batch_draws(epoch_rng: np.random.Generator, batch: tuple, cfg: TrainConfig, max_cameras: list[int]):
@@ -212,9 +221,7 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, stop_after_step
     torchrun every rank trains on its share of each global batch of ``batch_size`` windows
     (gradients averaged by DDP), and only rank 0 writes into ``run_dir``.
     """
-    if stop_after_minutes is not None and not stop_after_minutes > 0:
-        raise ValueError(f"stop_after_minutes: expected a number of minutes > 0, got {stop_after_minutes!r}")
-    deadline = None if stop_after_minutes is None else time.monotonic() + 60.0 * stop_after_minutes
+    deadline = deadline_after(stop_after_minutes)
     world = init_world(cfg.device)
     run_dir = Path(run_dir)
     progress = progress and world.is_main
