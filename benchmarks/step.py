@@ -18,8 +18,11 @@ import warp as wp
 from common import kernel_table, median_time, peak_memory
 
 import warpgs as wg
+from warpgs.model.config import ModelConfig
 from warpgs.model.hierarchy import PAIRS, build_hierarchy
 from warpgs.utils.checks import trusted_values
+
+MODELS = {"default": ModelConfig, "paper": ModelConfig.paper}
 
 
 def tower(n: int, device: str, seed: int = 0):
@@ -41,7 +44,8 @@ def tower(n: int, device: str, seed: int = 0):
 def knn_pair_table(model, state, device: str, repeats: int) -> str:
     """Median time of each level pair's search, with the stages the step plans for it."""
     x = wp.to_torch(state.positions)
-    plan = model.plan(x, torch.zeros(x.shape[1], 4, device=x.device), wp.to_torch(state.object_ids))
+    identity = torch.tensor([1.0, 0.0, 0.0, 0.0], device=x.device).expand(x.shape[1], 4)  # plan reads no rotation
+    plan = model.plan(x, identity, wp.to_torch(state.object_ids))
     ids = torch.eye(plan.num_objects, device=x.device)[wp.to_torch(state.object_ids)]
     cfg = model.config
     with trusted_values(), torch.no_grad():
@@ -64,15 +68,19 @@ def main() -> None:
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--sizes", type=int, nargs="+", default=[10_000, 100_000, 1_000_000])
     parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--model", choices=sorted(MODELS), default="default",
+                        help="default: ModelConfig(); paper: ModelConfig.paper() (k = 32 / 16 / 8, 0.15 m radii)")
     parser.add_argument("--profile", type=int, nargs="+", default=[], metavar="N",
                         help="also print where the device time of one step of N Gaussians goes")
     parser.add_argument("--knn-pairs", type=int, nargs="+", default=[], metavar="N",
                         help="also time the step's knn search of each level pair at N Gaussians")
     args = parser.parse_args()
     torch.manual_seed(0)
-    model = wg.DynamicsModel().eval().to(args.device)
+    config = MODELS[args.model]()
+    model = wg.DynamicsModel(config).eval().to(args.device)
     name = torch.cuda.get_device_name() if args.device.startswith("cuda") else "CPU (Warp runs one thread)"
-    print(f"# warpgs.step on {args.device}: {name}, default ModelConfig (k=16, pose fitting)\n")
+    print(f"# warpgs.step on {args.device}: {name}, {args.model} ModelConfig "
+          f"(k = {config.k}, radii {config.radii} m)\n")
     graphs = args.device.startswith("cuda")
     print("| N Gaussians | time per step [ms] | peak memory [MiB] | Gaussians per second "
           "| captured: time per step [ms] | captured: Gaussians per second |")

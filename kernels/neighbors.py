@@ -17,7 +17,8 @@ import warp as wp
 
 from .collectives import group_min, group_sum, order_key
 
-__all__ = ["KNN_MAX_K", "MAX_GROUPS", "grid_keys_kernel", "grid_ranges_kernel", "knn_kernel", "radius_search_kernel"]
+__all__ = ["KNN_MAX_K", "MAX_GROUPS", "grid_keys_kernel", "grid_ranges_kernel", "knn_kernel", "radius_search_kernel",
+           "shell_counts_kernel"]
 
 # Odd multiples of a group id added to its cell coordinates, so the scenes of a packed batch,
 # which overlap in space, land in different buckets.
@@ -80,7 +81,11 @@ def box_lo(p: wp.vec3, rho: float, inv_cell: float) -> wp.vec3i:
 
 @wp.func
 def box_size(p: wp.vec3, rho: float, inv_cell: float, lo: wp.vec3i, dim: int) -> wp.vec3i:
-    """Cells per axis of that sphere's box, at most ``dim`` (more would revisit buckets)."""
+    """Cells per axis of that sphere's box, at most ``dim`` (more would revisit buckets).
+
+    The searches skip a cell by its distance to the query, so a box wider than ``dim`` cells
+    would skip buckets that hold points of its clipped cells: callers size the grid so that
+    2 radius / cell + 2 <= ``dim`` (``warpgs.core.ops.neighbors``)."""
     return wp.vec3i(wp.min(cell_coord(p[0] + rho, inv_cell) - lo[0] + 1, dim),
                     wp.min(cell_coord(p[1] + rho, inv_cell) - lo[1] + 1, dim),
                     wp.min(cell_coord(p[2] + rho, inv_cell) - lo[2] + 1, dim))
@@ -287,3 +292,52 @@ def radius_search_kernel(
                         n += wp.int64(1)
     if not fill:
         counts[q] = n
+
+
+@wp.kernel(enable_backward=False)
+def shell_counts_kernel(
+    points: wp.array(dtype=wp.vec4),
+    cell_starts: wp.array(dtype=wp.int32),
+    cell_ends: wp.array(dtype=wp.int32),
+    inv_cell: float,
+    dim: int,
+    queries: wp.array(dtype=wp.vec4),
+    radius: float,
+    counts: wp.array2d(dtype=wp.int32),
+):
+    """counts[q, j] = the points of query q's group within radius / 2^j, j = 0 .. J-1 (J =
+    counts.shape[1]): one pass over the ball of ``radius``, each point counted into the
+    smallest of those balls that holds it, then summed outwards. ``counts`` is zeroed beforehand."""
+    q = wp.tid()
+    query = queries[q]
+    p = wp.vec3(query[0], query[1], query[2])
+    group = int(query[3])
+    shells = counts.shape[1]
+    r2 = radius * radius
+    lo = box_lo(p, radius, inv_cell)
+    size = box_size(p, radius, inv_cell, lo, dim)
+    u = p * inv_cell
+    reach2 = (radius * inv_cell) * (radius * inv_cell)
+    for iz in range(size[2]):
+        gz = cell_gap(u[2], lo[2] + iz)
+        for iy in range(size[1]):
+            gy = cell_gap(u[1], lo[1] + iy)
+            for ix in range(size[0]):
+                gx = cell_gap(u[0], lo[0] + ix)
+                if gx * gx + gy * gy + gz * gz > reach2:
+                    continue
+                b = bucket(wp.vec3i(lo[0] + ix, lo[1] + iy, lo[2] + iz), group, dim)
+                for index in range(cell_starts[b], cell_ends[b]):
+                    point = points[index]
+                    d2 = wp.length_sq(wp.vec3(point[0], point[1], point[2]) - p)
+                    if int(point[3]) != group or d2 > r2:
+                        continue
+                    j = int(0)
+                    shell2 = 0.25 * r2
+                    while j < shells - 1 and d2 <= shell2:
+                        j += 1
+                        shell2 *= 0.25
+                    counts[q, j] = counts[q, j] + 1
+    for j in range(shells - 1):
+        inner = shells - 2 - j
+        counts[q, inner] = counts[q, inner] + counts[q, inner + 1]

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["knn", "radius_neighbors", "voxel_clusters", "voxel_pool", "voxel_unpool",
+__all__ = ["knn", "shell_counts", "radius_neighbors", "voxel_clusters", "voxel_pool", "voxel_unpool",
            "masked_pointconv_aggregate", "fit_rigid", "sh_to_rgb", "quat_to_matrix", "render",
            "rendering_contributions"]
 
@@ -40,6 +40,13 @@ def knn(points, k, radius, offsets=None, queries=None, query_offsets=None):
     idx = torch.nn.functional.pad(idx, (0, pad), value=-1)
     vals = torch.nn.functional.pad(vals, (0, pad), value=float("inf"))
     return idx, vals.float()
+
+
+def shell_counts(points, radius, shells, offsets=None, queries=None, query_offsets=None):
+    """(Q, shells) int32: each query's points within radius / 2^j, j = 0 .. shells - 1."""
+    d2 = _masked_d2(points, queries, offsets, query_offsets, radius)
+    bounds = radius * 0.5 ** torch.arange(shells, dtype=torch.float64, device=points.device)
+    return (d2[:, None, :] <= bounds[None, :, None] ** 2).sum(2).to(torch.int32)
 
 
 def radius_neighbors(points, radius, offsets=None, queries=None, query_offsets=None):

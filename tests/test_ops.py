@@ -79,6 +79,36 @@ def test_knn_staged_search_is_exact_where_the_radius_holds_many_points(device):
             assert torch.equal(other[0], cross[0]) and torch.equal(other[1], cross[1]), stages
 
 
+@pytest.mark.parametrize("device", DEVICES)
+def test_shell_counts_match_reference(device):
+    """The stage plan's counts within radius / 2^j, scenes apart, self and cross queries."""
+    gen = torch.Generator().manual_seed(4)
+    points = (torch.rand(3000, 3, generator=gen) * torch.tensor([0.3, 0.3, 0.01])).to(device)
+    queries = (torch.rand(200, 3, generator=gen) * 0.3).to(device)
+    offsets = torch.tensor([0, 1800, 3000], device=device)
+    qoff = torch.tensor([0, 120, 200], device=device)
+    radius = 0.1
+    for kwargs in [dict(), dict(offsets=offsets, queries=queries, query_offsets=qoff)]:
+        pts, qs = neighbor_ops._prepare_search(points, radius, kwargs.get("offsets"), kwargs.get("queries"),
+                                               kwargs.get("query_offsets"))
+        with wg.utils.bridge.torch_stream(pts.device) as wd:
+            grid = neighbor_ops._cell_grid(pts, radius, radius, wd)
+            counts = neighbor_ops._shell_counts(grid, qs, radius, wd)
+        expected = ref.shell_counts(points, radius, neighbor_ops.KNN_MAX_STAGES, **kwargs)
+        assert torch.equal(counts.cpu(), expected.cpu())
+        assert int(counts[:, 0].max()) > 100 and int(counts[:, -1].min()) <= 1  # dense to empty shells
+
+
+def test_knn_stage_plan_starts_small_only_where_balls_hold_k():
+    """Balls that all hold many more than k points: start from the smallest; balls below k inside
+    the radius: one stage (a staged search would only rescan)."""
+    k = 16
+    dense = (torch.tensor([4.0 ** -j for j in range(neighbor_ops.KNN_MAX_STAGES)]) * 1e6).int()[None].expand(50, -1)
+    assert int(neighbor_ops._stage_costs(dense, k).argmin()) + 1 == neighbor_ops.KNN_MAX_STAGES
+    sparse = torch.tensor([[k - 1] + [0] * (neighbor_ops.KNN_MAX_STAGES - 1)]).expand(50, -1)
+    assert int(neighbor_ops._stage_costs(sparse, k).argmin()) + 1 == 1
+
+
 @pytest.mark.gpu
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
 def test_knn_warp_per_query_matches_thread_per_query(monkeypatch):

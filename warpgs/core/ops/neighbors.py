@@ -26,16 +26,19 @@ __all__ = ["knn", "knn_stages", "radius_neighbors"]
 # 16 MB of bounds miss the cache in every query (a 5k-Gaussian step took 506 ms there, 250 ms
 # with 64^3). Small clouds (the U-Net's coarse levels) take fewer: the bounds are zeroed on
 # every build, and about 8 buckets per point keep collisions (extra candidates) rare. A search
-# box spans at most 10 cells per axis (knn: 2 radius / (radius / 4) + 2), so 16 buckets never
-# wrap one onto itself.
+# box must not wrap onto itself (see ``neighbors.box_size``): a grid has at least as many
+# buckets per axis as its widest search box has cells, whatever the point count.
 _GRID_DIM_CPU = 64
 _GRID_DIM_CUDA = 128
 _GRID_DIM_MIN = 16
 
 
-def _grid_dim(n: int, wd) -> int:
+def _grid_dim(n: int, wd, box_cells: int) -> int:
+    """Buckets per axis for ``n`` points whose widest search box spans ``box_cells`` cells."""
     dim = _GRID_DIM_MIN
     while dim ** 3 < 8 * n and dim < (_GRID_DIM_CPU if wd.is_cpu else _GRID_DIM_CUDA):
+        dim *= 2
+    while dim < box_cells:
         dim *= 2
     return dim
 
@@ -67,9 +70,11 @@ def _cell_order(points: torch.Tensor, inv_cell: float, dim: int, wd):
     return torch.sort(keys)
 
 
-def _cell_grid(points: torch.Tensor, cell_size: float, wd) -> _CellGrid:
-    """Sort ``points`` (N, 4) (x, y, z, group) into a grid of ``cell_size`` cells."""
-    dim = _grid_dim(len(points), wd)
+def _cell_grid(points: torch.Tensor, cell_size: float, radius: float, wd) -> _CellGrid:
+    """Sort ``points`` (N, 4) (x, y, z, group) into a grid of ``cell_size`` cells, searched
+    within at most ``radius``."""
+    # 2 radius / cell + 2 cells per axis, one more for the rounding of inv_cell.
+    dim = _grid_dim(len(points), wd, math.ceil(2 * radius / cell_size) + 3)
     inv_cell = 1.0 / float(cell_size)
     keys, order = _cell_order(points, inv_cell, dim, wd)
     starts = torch.zeros(dim ** 3, dtype=torch.int32, device=points.device)
@@ -162,9 +167,10 @@ def _prepare_search(points, radius, offsets, queries, query_offsets):
     return pts, qs
 
 
-KNN_MAX_STAGES = 4  # knn's search radii: radius / 2^(stages-1), ..., radius (see neighbors.knn_kernel)
+KNN_MAX_STAGES = 7  # knn's search radii: radius / 2^(stages-1), ..., radius (see neighbors.knn_kernel)
 KNN_DENSITY_SAMPLE = 1024  # queries whose neighbour counts pick the stages
 KNN_WARP_QUERIES = 65536  # below this many queries a CUDA search gives each query a warp
+KNN_CELL_COST = 1.0  # a visited grid cell's cost in the stage plan, in candidate points
 
 
 def _radius_search(grid: _CellGrid, qs, radius: float, wd, row_splits=None, counts=None, out_idx=None):
@@ -177,20 +183,57 @@ def _radius_search(grid: _CellGrid, qs, radius: float, wd, row_splits=None, coun
                     "out_idx": kernel_arg(empty if out_idx is None else out_idx)}, device=wd)
 
 
-def _knn_stages(grid: _CellGrid, qs, radius: float, k: int, wd) -> int:
-    """How many search stages pay off, from the mean count within radius / 2 of a sample of queries.
+def _stage_cell(radius: float, stages: int) -> float:
+    """The grid cell of a search in ``stages`` stages: twice the first stage's radius (that stage
+    visits at most 2 cells per axis), the radius itself for one stage."""
+    return radius / 2 ** max(stages - 2, 0)
 
-    Where a query's radius / 2 holds far more than k points (dense surfaces, coarse queries into
-    dense levels), the search starts at a smaller ball that still holds about 2k points on a
-    surface (counts fall 4x per halving); where it holds fewer than 2k, one stage at the full
-    radius is fastest (a staged search would rescan, and divergent threads wait for each other).
+
+def _stage_costs(counts: torch.Tensor, k: int) -> torch.Tensor:
+    """(KNN_MAX_STAGES,) the modelled work of a search in 1 .. KNN_MAX_STAGES stages, summed over
+    queries whose counts (Q, KNN_MAX_STAGES) within radius / 2^j are given.
+
+    A query runs stages from radius / 2^(stages-1) outwards and stops at the first ball holding
+    >= k points. A stage of radius r over cells of size c costs the points of its box (on a
+    surface, the ball's count times the area of a box of half-width r + c/2 over the disc's) plus
+    ``KNN_CELL_COST`` for each cell of the box inside the sphere's reach (~pi/6 of the box).
+    """
+    n = counts.double()
+    costs = []
+    for stages in range(1, KNN_MAX_STAGES + 1):
+        cell = _stage_cell(1.0, stages)
+        cost = torch.zeros(len(n), dtype=torch.float64, device=n.device)
+        running = torch.ones(len(n), dtype=torch.bool, device=n.device)
+        for j in range(stages - 1, -1, -1):
+            r = 0.5 ** j
+            points = n[:, j] * (1 + cell / (2 * r)) ** 2 * (4 / math.pi)
+            cells = (2 * r / cell + 2) ** 3 * (math.pi / 6)
+            cost += torch.where(running, points + KNN_CELL_COST * cells, 0.0)
+            running &= n[:, j] < k
+        costs.append(cost.sum())
+    return torch.stack(costs)
+
+
+def _knn_stages(grid: _CellGrid, qs, radius: float, k: int, wd) -> int:
+    """The stage count of least modelled work (``_stage_costs``) for a sample of the queries,
+    from their counts within radius / 2^j (one pass, ``neighbors.shell_counts_kernel``).
+
+    Where the radius holds far more than k points (dense surfaces, coarse queries into dense
+    levels) a search that starts from a small ball scans far fewer points; where it holds about
+    k, one stage is cheapest (a staged search would rescan, over more cells).
     """
     stride = max(1, len(qs) // KNN_DENSITY_SAMPLE)
-    sample = qs[::stride].contiguous()
-    counts = torch.empty(len(sample), dtype=torch.int64, device=qs.device)
-    _radius_search(grid, sample, 0.5 * radius, wd, counts=counts)
-    ratio = float(counts.double().mean()) / (2 * k)
-    return 1 if ratio < 1 else min(KNN_MAX_STAGES, 2 + int(math.log(ratio, 4)))
+    return 1 + int(_stage_costs(_shell_counts(grid, qs[::stride].contiguous(), radius, wd), k).argmin())
+
+
+def _shell_counts(grid: _CellGrid, qs, radius: float, wd) -> torch.Tensor:
+    """(Q, KNN_MAX_STAGES) int32: the points of ``grid`` within radius / 2^j of each query (x, y, z, group)."""
+    counts = torch.zeros(len(qs), KNN_MAX_STAGES, dtype=torch.int32, device=qs.device)
+    launch(neighbors.shell_counts_kernel, dim=len(qs),
+           inputs={**{name: v for name, v in grid.args().items() if name != "order"},
+                   "queries": kernel_arg(qs, wp.vec4), "radius": float(radius)},
+           outputs={"counts": kernel_arg(counts, wp.int32)}, device=wd)
+    return counts
 
 
 def _check_k(k) -> int:
@@ -231,11 +274,10 @@ def knn(points, k: int, radius: float, offsets=None, queries=None, query_offsets
     with torch_stream(pts.device) as wd:
         planning_grid = None
         if stages is None:
-            planning_grid = _cell_grid(pts, radius, wd)
+            planning_grid = _cell_grid(pts, radius, radius, wd)
             stages = _knn_stages(planning_grid, qs, radius, k, wd)
-        # Cells twice the first stage radius: that stage visits at most 2 cells per axis.
-        cell = radius / 2 ** max(stages - 2, 0)
-        grid = planning_grid if planning_grid is not None and cell == radius else _cell_grid(pts, cell, wd)
+        cell = _stage_cell(radius, stages)
+        grid = planning_grid if planning_grid is not None and cell == radius else _cell_grid(pts, cell, radius, wd)
         # Queries in cell order, so neighbouring threads search neighbouring cells.
         if qs is pts:
             rows, sorted_queries = grid.order, grid.points
@@ -256,7 +298,7 @@ def knn_stages(points, k: int, radius: float, offsets=None, queries=None, query_
     k = _check_k(k)
     pts, qs = _prepare_search(points, radius, offsets, queries, query_offsets)
     with torch_stream(pts.device) as wd:
-        return _knn_stages(_cell_grid(pts, radius, wd), qs, radius, k, wd)
+        return _knn_stages(_cell_grid(pts, radius, radius, wd), qs, radius, k, wd)
 
 
 def radius_neighbors(points, radius: float, offsets=None, queries=None, query_offsets=None):
@@ -269,7 +311,7 @@ def radius_neighbors(points, radius: float, offsets=None, queries=None, query_of
     pts, qs = _prepare_search(points, radius, offsets, queries, query_offsets)
     counts = torch.empty(len(qs), dtype=torch.int64, device=pts.device)
     with torch_stream(pts.device) as wd:
-        grid = _cell_grid(pts, radius, wd)
+        grid = _cell_grid(pts, radius, radius, wd)
         _radius_search(grid, qs, radius, wd, counts=counts)
         row_splits = torch.zeros(len(qs) + 1, dtype=torch.int64, device=pts.device)
         torch.cumsum(counts, 0, out=row_splits[1:])
