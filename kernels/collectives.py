@@ -9,7 +9,8 @@ written against these run unchanged on both.
 
 import warp as wp
 
-__all__ = ["WARP_LANES", "warp_sum", "group_sum", "group_min", "warp_max", "warp_any", "warp_leader", "order_key"]
+__all__ = ["WARP_LANES", "warp_sum", "group_sum", "group_min", "warp_max", "warp_any", "warp_leader", "order_key",
+           "key_distance", "key_index"]
 
 WARP_LANES = 32  # lanes of a CUDA warp, the width the snippets below reduce over (1 on CPU)
 
@@ -144,3 +145,19 @@ def warp_any(x: int) -> int:
 def warp_leader() -> int:
     """1 on the warp's first lane (on CPU: on every thread, each its own warp)."""
     ...
+
+
+@wp.func_native("""
+    union { float f; unsigned int u; } bits;
+    bits.u = (unsigned int)(key >> 32);
+    return bits.f;
+""")
+def key_distance(key: wp.uint64) -> wp.float32:
+    """The d of ``order_key(d, i)``."""
+    ...
+
+
+@wp.func
+def key_index(key: wp.uint64) -> int:
+    """The i of ``order_key(d, i)``."""
+    return int(key & wp.uint64(0xFFFFFFFF))

@@ -15,7 +15,7 @@ which keeps the search capturable in a CUDA graph.
 
 import warp as wp
 
-from .collectives import group_min, group_sum, order_key
+from .collectives import group_min, group_sum, key_distance, key_index, order_key
 
 __all__ = ["KNN_MAX_K", "MAX_GROUPS", "grid_keys_kernel", "grid_ranges_kernel", "knn_kernel", "radius_search_kernel",
            "shell_counts_kernel"]
@@ -100,9 +100,16 @@ def cell_gap(u: float, cell: int) -> float:
     return wp.max(wp.max(lo - u, u - (lo + 1.0)) - 1.0e-3, 0.0)
 
 
+@wp.func
+def cell_reach(u: float, cell: int) -> float:
+    """Farthest distance, in cell units, from coordinate ``u`` to cell ``cell`` along one axis,
+    plus a margin of 1e-3 cells (a cell is skipped as wholly inside a ball only when it is)."""
+    lo = float(cell)
+    return wp.max(u - lo, lo + 1.0 - u) + 1.0e-3
+
+
 KNN_MAX_K = 32  # longest neighbour list a query keeps in its thread's local arrays
-_knn_dists = wp.types.vector(length=KNN_MAX_K, dtype=wp.float32)
-_knn_ids = wp.types.vector(length=KNN_MAX_K, dtype=wp.int32)
+_knn_keys = wp.types.vector(length=KNN_MAX_K, dtype=wp.uint64)
 
 
 @wp.kernel(enable_backward=False)
@@ -138,8 +145,9 @@ def knn_kernel(
     The search grows through ``num_stages`` radii radius / 2^(num_stages-1), ..., radius and
     stops at the first that holds >= k points: those k are then the nearest within
     ``radius`` too (every point outside lies farther), so the result is exact while dense
-    regions scan only a small ball. A stage is skipped when the count found so far could
-    not reach k even growing with the volume (x8 per doubling).
+    regions scan only a small ball. A stage that ends below k has kept every point of its
+    ball, so the next one adds only the points of its shell. A stage is skipped when the
+    count found so far could not reach k even growing with the volume (x8 per doubling).
     """
     t, lane = wp.tid()
     row = query_rows[t]
@@ -147,25 +155,26 @@ def knn_kernel(
     p = wp.vec3(query[0], query[1], query[2])
     u = p * inv_cell  # the query in cell units
     group = int(query[3])
-    dist = _knn_dists()
-    ids = _knn_ids()
+    keys = _knn_keys()  # order_key(distance^2, index), ascending
     rho = radius
     for s in range(num_stages - 1):
         rho *= 0.5
     count = int(0)
+    found = int(0)  # points of the query's lanes within the radius of the last stage scanned
+    inner2 = float(-1.0)  # that radius squared: its points are in the lists already
     stage = int(0)
     while stage < num_stages:
         last = stage == num_stages - 1
         if last:
             rho = radius
         r2 = rho * rho
-        count = int(0)
         inside = int(0)
-        worst = float(wp.inf)  # the k-th entry once the list is full
-        worst_id = int(0)
+        worst = wp.uint64(0)  # the k-th key once the list is full
+        worst_d2 = float(wp.inf)  # its distance^2
         lo = box_lo(p, rho, inv_cell)
         size = box_size(p, rho, inv_cell, lo, dim)
         reach2 = (rho * inv_cell) * (rho * inv_cell)
+        inner_reach2 = inner2 * inv_cell * inv_cell  # cells wholly within it were scanned already
         # The box's cells in x-fastest order, numbered by c: lane l takes those with c = l mod
         # lanes. Slabs, rows and cells out of reach of the sphere are skipped (the box holds
         # ~6x the sphere's volume, mostly in its corners), c advancing as if they were seen.
@@ -175,72 +184,72 @@ def knn_kernel(
             if gz * gz > reach2:
                 c += size[0] * size[1]
                 continue
+            fz = cell_reach(u[2], lo[2] + iz)
             for iy in range(size[1]):
                 gy = cell_gap(u[1], lo[1] + iy)
                 if gy * gy + gz * gz > reach2:
                     c += size[0]
                     continue
+                fy = cell_reach(u[1], lo[1] + iy)
                 for ix in range(size[0]):
                     mine = (c & (lanes - 1)) == lane
                     c += 1
                     gx = cell_gap(u[0], lo[0] + ix)
                     if not mine or gx * gx + gy * gy + gz * gz > reach2:
                         continue
+                    fx = cell_reach(u[0], lo[0] + ix)
+                    if fx * fx + fy * fy + fz * fz < inner_reach2:
+                        continue
                     b = bucket(wp.vec3i(lo[0] + ix, lo[1] + iy, lo[2] + iz), group, dim)
                     for index in range(cell_starts[b], cell_ends[b]):
                         point = points[index]
                         d2 = wp.length_sq(wp.vec3(point[0], point[1], point[2]) - p)
-                        if d2 > r2 or int(point[3]) != group:
+                        if d2 > r2 or d2 <= inner2 or int(point[3]) != group:
                             continue
                         inside += 1
-                        if count == k and d2 > worst:
+                        if count == k and d2 > worst_d2:
                             continue
-                        cand = int(order[index])
-                        if count == k and d2 == worst and cand > worst_id:
+                        key = order_key(d2, int(order[index]))
+                        if count == k and key > worst:
                             continue
-                        # Insertion into the sorted list: shift larger entries one place right.
+                        # Insertion into the sorted list: shift larger keys one place right.
                         j = wp.min(count, k - 1)
-                        while j > 0:
-                            pd = dist[j - 1]
-                            pi = ids[j - 1]
-                            if pd > d2 or (pd == d2 and pi > cand):
-                                dist[j] = pd
-                                ids[j] = pi
-                                j -= 1
-                            else:
-                                break
-                        dist[j] = d2
-                        ids[j] = cand
+                        while j > 0 and keys[j - 1] > key:
+                            keys[j] = keys[j - 1]
+                            j -= 1
+                        keys[j] = key
                         count = wp.min(count + 1, k)
                         if count == k:
-                            worst = dist[k - 1]
-                            worst_id = ids[k - 1]
+                            worst = keys[k - 1]
+                            worst_d2 = key_distance(worst)
         # Over the query's lanes only (with lanes = 1 a warp holds 32 queries): the same on each
         # of them, so they leave the loop together.
-        inside = group_sum(inside, lanes)
-        if inside >= k or last:
+        found += group_sum(inside, lanes)
+        if found >= k or last:
             break
+        inner2 = r2
         stage += 1
         rho *= 2.0
-        while stage < num_stages - 1 and inside * 8 < k:
+        projected = found
+        while stage < num_stages - 1 and projected * 8 < k:
             stage += 1
             rho *= 2.0
-            inside *= 8
+            projected *= 8
     # Merge: the r-th nearest is the least head of the lanes' lists (a lane alone: its list).
     none = wp.uint64(0xFFFFFFFFFFFFFFFF)
     head = int(0)
     for r in range(k):
         key = none
         if head < count:
-            key = order_key(dist[head], ids[head])
+            key = keys[head]
         best = group_min(key, lanes)
         if best == none:
             if lane == 0:
                 out_idx[row, r] = wp.int64(-1)
                 out_d2[row, r] = wp.inf
         elif key == best:
-            out_idx[row, r] = wp.int64(ids[head])
-            out_d2[row, r] = dist[head]
+            out_idx[row, r] = wp.int64(key_index(key))
+            out_d2[row, r] = key_distance(key)
             head += 1
 
 
