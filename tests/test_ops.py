@@ -320,7 +320,7 @@ def test_fit_rigid_fallbacks():
 @pytest.mark.parametrize("call,err,match", [
     (lambda: ops.knn(torch.rand(5, 3), 0, 0.1), ValueError, "k: expected an int in 1..32"),
     (lambda: ops.knn(torch.rand(5, 3), 33, 0.1), ValueError, "k: expected an int in 1..32"),
-    (lambda: ops.knn(torch.rand(5, 3), 2, 0.1, stages=5), ValueError, "stages: expected None or an int in 1..4"),
+    (lambda: ops.knn(torch.rand(5, 3), 2, 0.1, stages=8), ValueError, "stages: expected None or an int in 1..7"),
     (lambda: ops.knn_stages(torch.rand(5, 3), 0, 0.1), ValueError, "k: expected an int in 1..32"),
     (lambda: ops.knn(torch.rand(5, 3), 2, -1.0), ValueError, "radius: expected a finite number > 0"),
     (lambda: ops.knn(torch.rand(5, 3), 2, float("inf")), ValueError, "radius"),
