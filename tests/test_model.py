@@ -238,3 +238,22 @@ def test_a_network_registered_here_is_built_and_run_by_the_model(tmp_path):
         assert isinstance(wg.DynamicsModel.load(tmp_path / "model.pt").net, ScaledVelocity)
     finally:
         del NETWORKS["scaled_velocity"]
+
+
+def test_hierarchy_sorts_each_level_once_for_the_searches_that_read_it_alike(monkeypatch):
+    """The paper preset's searches share a radius, so those of one source level in the same stages
+    share one knn_grid; their lists equal those of searches that each sort for themselves."""
+    gen = torch.Generator().manual_seed(2)
+    x = torch.rand(3000, 3, generator=gen) * torch.tensor([0.3, 0.3, 0.05])
+    ids = torch.eye(3)[torch.randint(0, 3, (3000,), generator=gen)]
+    offsets = torch.tensor([0, 3000])
+    cfg = wg.ModelConfig.paper()
+    built = []
+    knn_grid = wg.ops.knn_grid
+    monkeypatch.setattr(wg.ops, "knn_grid", lambda *a, **kw: built.append(a[1:3]) or knn_grid(*a, **kw))
+    stages = {}
+    shared = build_hierarchy(x, ids, offsets, cfg, stages)
+    assert len(built) == len({(s, stages[(q, s)]) for q, s in stages}) < len(stages)
+    alone = build_hierarchy(x, ids, offsets, cfg)  # no stages given: every search plans and sorts itself
+    for pair, n in shared.neighbours.items():
+        assert torch.equal(n.idx, alone.neighbours[pair].idx), pair

@@ -80,6 +80,33 @@ def test_knn_staged_search_is_exact_where_the_radius_holds_many_points(device):
 
 
 @pytest.mark.parametrize("device", DEVICES)
+def test_knn_grid_sorted_once_serves_every_search_alike(device):
+    """Searches through one knn_grid give the lists of searches that sort the points themselves:
+    self and cross queries, several k, packed scenes; a grid of other points or radius is refused."""
+    gen = torch.Generator().manual_seed(8)
+    points = (torch.rand(2000, 3, generator=gen) * torch.tensor([0.2, 0.2, 0.02])).to(device)
+    queries = (torch.rand(300, 3, generator=gen) * 0.2).to(device)
+    offsets = torch.tensor([0, 1200, 2000], device=device)
+    qoff = torch.tensor([0, 100, 300], device=device)
+    for stages in (1, 3, neighbor_ops.KNN_MAX_STAGES):
+        grid = ops.knn_grid(points, 0.05, stages, offsets=offsets)
+        for k in (1, 8, 32):
+            for kwargs in [dict(), dict(queries=queries, query_offsets=qoff)]:
+                alone = ops.knn(points, k, 0.05, offsets=offsets, stages=stages, **kwargs)
+                shared = ops.knn(points, k, 0.05, offsets=offsets, grid=grid, **kwargs)
+                assert torch.equal(alone[0], shared[0]) and torch.equal(alone[1], shared[1]), (stages, k)
+    grid = ops.knn_grid(points, 0.05, 3, offsets=offsets)
+    with pytest.raises(ValueError, match="grid: built from other points"):
+        ops.knn(points.clone(), 4, 0.05, offsets=offsets, grid=grid)
+    with pytest.raises(ValueError, match="grid: built for radius 0.05 in 3 stages"):
+        ops.knn(points, 4, 0.06, offsets=offsets, grid=grid)
+    with pytest.raises(ValueError, match="grid: built for radius 0.05 in 3 stages"):
+        ops.knn(points, 4, 0.05, offsets=offsets, stages=2, grid=grid)
+    with pytest.raises(TypeError, match="grid: expected a KnnGrid"):
+        ops.knn(points, 4, 0.05, offsets=offsets, grid=object())
+
+
+@pytest.mark.parametrize("device", DEVICES)
 def test_shell_counts_match_reference(device):
     """The stage plan's counts within radius / 2^j, scenes apart, self and cross queries."""
     gen = torch.Generator().manual_seed(4)

@@ -139,6 +139,7 @@ def build_hierarchy(positions: torch.Tensor, ids: torch.Tensor, offsets: torch.T
         levels.append(level)
         counts.append(count)
     neighbours = {}
+    grids = {}  # (source level, radius, stages): one sort of a level for every search that reads it alike
     for q, s in PAIRS:
         radius = max(config.radii[q], config.radii[s])
         k = config.k[q]  # the released code's k follows the query level, across levels too
@@ -147,7 +148,13 @@ def build_hierarchy(positions: torch.Tensor, ids: torch.Tensor, offsets: torch.T
         stages = None if knn_stages is None else knn_stages.get((q, s))
         if stages is None and knn_stages is not None:
             stages = knn_stages[(q, s)] = ops.knn_stages(src.positions, k, radius, **search)
-        idx, _ = ops.knn(src.positions, k, radius, stages=stages, **search)
+        grid = None
+        if stages is not None:
+            key = (s, radius, stages)
+            if key not in grids:
+                grids[key] = ops.knn_grid(src.positions, radius, stages, offsets=src.offsets)
+            grid = grids[key]
+        idx, _ = ops.knn(src.positions, k, radius, stages=stages, grid=grid, **search)
         valid = (idx >= 0).to(positions.dtype)
         # Padded slots (idx -1) read point 0: the aggregate ignores their masks (see pointconv), and
         # their rel is zeroed, so that no layer (the bottleneck's BatchNorm statistics) sees point 0.

@@ -6,17 +6,17 @@ a gradient) is a ``torch.autograd.Function`` whose backward runs the
 hand-written adjoint kernels. ``warpgs.kernels.reference`` holds the
 pure-torch twins with the same signatures.
 
-- ``neighbors``: :func:`knn`, :func:`knn_stages`, :func:`radius_neighbors`: grouped cell-grid neighbour
-  search (one sort per build).
+- ``neighbors``: :func:`knn`, :func:`knn_stages`, :func:`knn_grid`, :func:`radius_neighbors`: grouped
+  cell-grid neighbour search (one sort per grid, which several knn searches of one point set may share).
 - ``voxel``: :func:`voxel_clusters`, :func:`voxel_pool`, :func:`voxel_unpool`: grid pooling.
 - ``pointconv``: :func:`masked_pointconv_aggregate`: the fused masked PointConv sum (paper eq. 11).
 - ``rigid``: :func:`fit_rigid`: batched weighted Kabsch with a polar-factor gradient.
 """
 
-from .neighbors import knn, knn_stages, radius_neighbors
+from .neighbors import KnnGrid, knn, knn_grid, knn_stages, radius_neighbors
 from .pointconv import masked_pointconv_aggregate
 from .rigid import fit_rigid
 from .voxel import voxel_clusters, voxel_pool, voxel_unpool
 
-__all__ = ["knn", "knn_stages", "radius_neighbors", "voxel_clusters", "voxel_pool", "voxel_unpool",
-           "masked_pointconv_aggregate", "fit_rigid"]
+__all__ = ["KnnGrid", "knn", "knn_grid", "knn_stages", "radius_neighbors", "voxel_clusters", "voxel_pool",
+           "voxel_unpool", "masked_pointconv_aggregate", "fit_rigid"]

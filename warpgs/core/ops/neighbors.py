@@ -19,7 +19,7 @@ from ...utils.checks import check_int, check_offsets, check_tensor, values_trust
 from ..gaussians import scene_index
 from ._common import FLOATS
 
-__all__ = ["knn", "knn_stages", "radius_neighbors"]
+__all__ = ["KnnGrid", "knn", "knn_grid", "knn_stages", "radius_neighbors"]
 
 # Grid buckets per axis (cells hash into them, so any extent works): at most 128 on CUDA, 64
 # on CPU, where (one thread) 128^3 buckets cost 2.2 ms a build (vs 0.24 ms for 64^3) and their
@@ -139,7 +139,9 @@ def _with_groups(name: str, xyz: torch.Tensor, offsets: torch.Tensor | None, ori
     return torch.cat([local.float(), scene[:, None].float()], 1)
 
 
-def _prepare_search(points, radius, offsets, queries, query_offsets):
+def _prepare_search(points, radius, offsets, queries, query_offsets, grid=None):
+    """(points, queries) as the kernels take them (see ``_with_groups``); the same tensor for a
+    self-search. With ``grid`` (a :class:`KnnGrid` of these points), its sorted points."""
     points = check_tensor("points", points, (None, 3), dtypes=FLOATS)
     if points.shape[0] == 0:
         raise ValueError("points: the point set is empty")
@@ -160,8 +162,11 @@ def _prepare_search(points, radius, offsets, queries, query_offsets):
             raise ValueError("query_offsets: must give as many scenes as offsets (both or neither)")
     # Both searched relative to the points' scene origins: the kernels' float32 resolves the
     # radius at any distance from the origin (see _with_groups).
-    origins = _scene_origins(points, offsets)
-    pts = _with_groups("points", points, offsets, origins, radius)
+    if grid is None:
+        origins = _scene_origins(points, offsets)
+        pts = _with_groups("points", points, offsets, origins, radius)
+    else:
+        origins, pts = grid.origins, grid.cells.points
     qs = pts if queries is points and query_offsets is offsets else \
         _with_groups("queries", queries, query_offsets, origins, radius)
     return pts, qs
@@ -240,7 +245,45 @@ def _check_k(k) -> int:
     return check_int("k", k, 1, neighbors.KNN_MAX_K, why="lists live in the thread's local arrays")
 
 
-def knn(points, k: int, radius: float, offsets=None, queries=None, query_offsets=None, stages: int | None = None):
+@dataclass
+class KnnGrid:
+    """The points of knn searches within ``radius`` in ``stages`` stages, sorted once into their
+    cell grid (:func:`knn_grid`), for every :func:`knn` call over them (``grid=``): any queries
+    and k, no sort. It holds the points as they were when it was built."""
+
+    points: torch.Tensor  # the (N, 3) tensor it was built from
+    offsets: torch.Tensor | None  # and its scene boundaries
+    radius: float
+    stages: int
+    origins: torch.Tensor  # (B, 3) the scene origins the search coordinates are relative to
+    cells: _CellGrid
+
+
+def knn_grid(points, radius: float, stages: int, offsets=None) -> KnnGrid:
+    """Sort ``points`` (N, 3) once for several :func:`knn` calls with this ``radius``, ``stages``
+    and ``offsets`` (arguments as in :func:`knn`; ``stages`` must be given: no host read)."""
+    stages = check_int("stages", stages, 1, KNN_MAX_STAGES)
+    pts, _ = _prepare_search(points, radius, offsets, None, None)
+    origins = _scene_origins(points, _check_offsets("offsets", offsets, len(points), points.device))
+    with torch_stream(pts.device) as wd:
+        cells = _cell_grid(pts, _stage_cell(radius, stages), radius, wd)
+    return KnnGrid(points, offsets, float(radius), stages, origins, cells)
+
+
+def _check_grid(grid, points, offsets, radius, stages) -> int:
+    """``grid``'s stages, where it was built for these points, offsets, radius (and stages)."""
+    if not isinstance(grid, KnnGrid):
+        raise TypeError(f"grid: expected a KnnGrid (ops.knn_grid), got {type(grid).__name__}")
+    if grid.points is not points or grid.offsets is not offsets:
+        raise ValueError("grid: built from other points or offsets (pass the same tensors)")
+    if float(radius) != grid.radius or (stages is not None and stages != grid.stages):
+        raise ValueError(f"grid: built for radius {grid.radius} in {grid.stages} stages, "
+                         f"searched with radius {radius} in {stages} stages")
+    return grid.stages
+
+
+def knn(points, k: int, radius: float, offsets=None, queries=None, query_offsets=None, stages: int | None = None,
+        grid: KnnGrid | None = None):
     """Exact k nearest neighbours within ``radius``, object-agnostic, scenes kept apart.
 
     Args:
@@ -254,6 +297,8 @@ def knn(points, k: int, radius: float, offsets=None, queries=None, query_offsets
             them from a sampled density (one host read); every value gives the same result, only
             the speed differs, so a caller that searches alike clouds again may reuse
             :func:`knn_stages`'s answer and skip that read.
+        grid: the points already sorted (:func:`knn_grid` of the same ``points``, ``offsets``,
+            ``radius`` and stages), so that several searches of one point set sort it once.
 
     Returns:
         idx: (Q, k) int64 indices into ``points``, sorted by distance (ties by index), -1 padded.
@@ -268,26 +313,32 @@ def knn(points, k: int, radius: float, offsets=None, queries=None, query_offsets
     """
     k = _check_k(k)
     stages = check_int("stages", stages, 1, KNN_MAX_STAGES, allow_none=True)
-    pts, qs = _prepare_search(points, radius, offsets, queries, query_offsets)
+    if grid is not None:
+        stages = _check_grid(grid, points, offsets, radius, stages)
+    pts, qs = _prepare_search(points, radius, offsets, queries, query_offsets, grid)
     idx = torch.empty(len(qs), k, dtype=torch.int64, device=pts.device)
     d2 = torch.empty(len(qs), k, dtype=torch.float32, device=pts.device)
     with torch_stream(pts.device) as wd:
-        planning_grid = None
-        if stages is None:
-            planning_grid = _cell_grid(pts, radius, radius, wd)
-            stages = _knn_stages(planning_grid, qs, radius, k, wd)
-        cell = _stage_cell(radius, stages)
-        grid = planning_grid if planning_grid is not None and cell == radius else _cell_grid(pts, cell, radius, wd)
+        if grid is not None:
+            cells = grid.cells
+        else:
+            planning_cells = None
+            if stages is None:
+                planning_cells = _cell_grid(pts, radius, radius, wd)
+                stages = _knn_stages(planning_cells, qs, radius, k, wd)
+            cell = _stage_cell(radius, stages)
+            cells = planning_cells if planning_cells is not None and cell == radius else \
+                _cell_grid(pts, cell, radius, wd)
         # Queries in cell order, so neighbouring threads search neighbouring cells.
         if qs is pts:
-            rows, sorted_queries = grid.order, grid.points
+            rows, sorted_queries = cells.order, cells.points
         else:
-            _, rows = _cell_order(qs, grid.inv_cell, grid.dim, wd)
+            _, rows = _cell_order(qs, cells.inv_cell, cells.dim, wd)
             sorted_queries = qs[rows]
         # A warp per query where a thread per query would leave most of the GPU idle.
         lanes = collectives.WARP_LANES if wd.is_cuda and len(qs) < KNN_WARP_QUERIES else 1
         launch(neighbors.knn_kernel, dim=(len(qs), lanes),
-               inputs={**grid.args(), "queries": kernel_arg(sorted_queries, wp.vec4), "query_rows": kernel_arg(rows),
+               inputs={**cells.args(), "queries": kernel_arg(sorted_queries, wp.vec4), "query_rows": kernel_arg(rows),
                        "radius": float(radius), "num_stages": stages, "k": k, "lanes": lanes},
                outputs={"out_idx": kernel_arg(idx), "out_d2": kernel_arg(d2)}, device=wd)
     return idx, d2
