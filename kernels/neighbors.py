@@ -29,9 +29,26 @@ MAX_GROUPS = 1 << 24  # group ids travel as float32, exact below 2^24
 _CELL_LIMIT = 1.0e9  # |cell coordinate| bound, so far-away points cannot overflow an int
 
 
+# Rounding slack of cell-unit coordinates: a float32 product and its floor are each off by up to
+# ~eps |u| cells, so the box bounds and cell skips widen by 4 eps |u| (plus 1e-3 cells). At the
+# float32 resolution knn accepts (ops' KNN_RADIUS_RESOLUTION), that is at most 2 cells.
+_FLOAT32_EPS = 1.1920929e-7
+BOX_SLACK_CELLS = 2  # the most cells the slack adds on each side of a box
+
+
+@wp.func
+def cell_margin(u: float) -> float:
+    return 1.0e-3 + 4.0 * _FLOAT32_EPS * wp.abs(u)
+
+
+@wp.func
+def cell_floor(u: float) -> int:
+    return int(wp.clamp(wp.floor(u), -_CELL_LIMIT, _CELL_LIMIT))
+
+
 @wp.func
 def cell_coord(v: float, inv_cell: float) -> int:
-    return int(wp.clamp(wp.floor(v * inv_cell), -_CELL_LIMIT, _CELL_LIMIT))
+    return cell_floor(v * inv_cell)
 
 
 @wp.func
@@ -73,39 +90,39 @@ def grid_ranges_kernel(sorted_keys: wp.array(dtype=wp.int32), order: wp.array(dt
 
 
 @wp.func
-def box_lo(p: wp.vec3, rho: float, inv_cell: float) -> wp.vec3i:
-    """The lowest cell a sphere of radius ``rho`` around ``p`` overlaps."""
-    return wp.vec3i(cell_coord(p[0] - rho, inv_cell), cell_coord(p[1] - rho, inv_cell),
-                    cell_coord(p[2] - rho, inv_cell))
+def box_lo(u: wp.vec3, reach: float) -> wp.vec3i:
+    """The lowest cell a sphere of radius ``reach`` around ``u`` (both in cell units) overlaps,
+    less the rounding slack."""
+    return wp.vec3i(cell_floor(u[0] - reach - cell_margin(u[0])), cell_floor(u[1] - reach - cell_margin(u[1])),
+                    cell_floor(u[2] - reach - cell_margin(u[2])))
 
 
 @wp.func
-def box_size(p: wp.vec3, rho: float, inv_cell: float, lo: wp.vec3i, dim: int) -> wp.vec3i:
+def box_size(u: wp.vec3, reach: float, lo: wp.vec3i, dim: int) -> wp.vec3i:
     """Cells per axis of that sphere's box, at most ``dim`` (more would revisit buckets).
 
     The searches skip a cell by its distance to the query, so a box wider than ``dim`` cells
     would skip buckets that hold points of its clipped cells: callers size the grid so that
-    2 radius / cell + 2 <= ``dim`` (``warpgs.core.ops.neighbors``)."""
-    return wp.vec3i(wp.min(cell_coord(p[0] + rho, inv_cell) - lo[0] + 1, dim),
-                    wp.min(cell_coord(p[1] + rho, inv_cell) - lo[1] + 1, dim),
-                    wp.min(cell_coord(p[2] + rho, inv_cell) - lo[2] + 1, dim))
+    2 reach + 2 + 2 ``BOX_SLACK_CELLS`` <= ``dim`` (``warpgs.core.ops.neighbors``)."""
+    return wp.vec3i(wp.min(cell_floor(u[0] + reach + cell_margin(u[0])) - lo[0] + 1, dim),
+                    wp.min(cell_floor(u[1] + reach + cell_margin(u[1])) - lo[1] + 1, dim),
+                    wp.min(cell_floor(u[2] + reach + cell_margin(u[2])) - lo[2] + 1, dim))
 
 
 @wp.func
 def cell_gap(u: float, cell: int) -> float:
     """Distance, in cell units, from coordinate ``u`` (in cell units) to cell ``cell`` along one
-    axis, less a margin of 1e-3 cells: rounding in ``cell_coord`` never drops a cell holding a
-    point within the search radius."""
+    axis, less the rounding slack: a cell holding a point within the radius is never skipped."""
     lo = float(cell)
-    return wp.max(wp.max(lo - u, u - (lo + 1.0)) - 1.0e-3, 0.0)
+    return wp.max(wp.max(lo - u, u - (lo + 1.0)) - cell_margin(u), 0.0)
 
 
 @wp.func
 def cell_reach(u: float, cell: int) -> float:
     """Farthest distance, in cell units, from coordinate ``u`` to cell ``cell`` along one axis,
-    plus a margin of 1e-3 cells (a cell is skipped as wholly inside a ball only when it is)."""
+    plus the rounding slack (a cell is skipped as wholly inside a ball only when it is)."""
     lo = float(cell)
-    return wp.max(u - lo, lo + 1.0 - u) + 1.0e-3
+    return wp.max(u - lo, lo + 1.0 - u) + cell_margin(u)
 
 
 KNN_MAX_K = 32  # longest neighbour list a query keeps in its thread's local arrays
@@ -162,6 +179,8 @@ def knn_kernel(
     count = int(0)
     found = int(0)  # points of the query's lanes within the radius of the last stage scanned
     inner2 = float(-1.0)  # that radius squared: its points are in the lists already
+    worst = wp.uint64(0)  # the k-th key once the list is full (a stage that ends below k leaves it so)
+    worst_d2 = float(wp.inf)  # its distance^2
     stage = int(0)
     while stage < num_stages:
         last = stage == num_stages - 1
@@ -169,10 +188,8 @@ def knn_kernel(
             rho = radius
         r2 = rho * rho
         inside = int(0)
-        worst = wp.uint64(0)  # the k-th key once the list is full
-        worst_d2 = float(wp.inf)  # its distance^2
-        lo = box_lo(p, rho, inv_cell)
-        size = box_size(p, rho, inv_cell, lo, dim)
+        lo = box_lo(u, rho * inv_cell)
+        size = box_size(u, rho * inv_cell, lo, dim)
         reach2 = (rho * inv_cell) * (rho * inv_cell)
         inner_reach2 = inner2 * inv_cell * inv_cell  # cells wholly within it were scanned already
         # The box's cells in x-fastest order, numbered by c: lane l takes those with c = l mod
@@ -280,9 +297,9 @@ def radius_search_kernel(
     if fill:
         slot = row_splits[q]
     n = wp.int64(0)
-    lo = box_lo(p, radius, inv_cell)
-    size = box_size(p, radius, inv_cell, lo, dim)
     u = p * inv_cell
+    lo = box_lo(u, radius * inv_cell)
+    size = box_size(u, radius * inv_cell, lo, dim)
     reach2 = (radius * inv_cell) * (radius * inv_cell)
     for iz in range(size[2]):
         gz = cell_gap(u[2], lo[2] + iz)
@@ -323,9 +340,9 @@ def shell_counts_kernel(
     group = int(query[3])
     shells = counts.shape[1]
     r2 = radius * radius
-    lo = box_lo(p, radius, inv_cell)
-    size = box_size(p, radius, inv_cell, lo, dim)
     u = p * inv_cell
+    lo = box_lo(u, radius * inv_cell)
+    size = box_size(u, radius * inv_cell, lo, dim)
     reach2 = (radius * inv_cell) * (radius * inv_cell)
     for iz in range(size[2]):
         gz = cell_gap(u[2], lo[2] + iz)

@@ -43,7 +43,8 @@ def knn(points, k, radius, offsets=None, queries=None, query_offsets=None):
 
 
 def shell_counts(points, radius, shells, offsets=None, queries=None, query_offsets=None):
-    """(Q, shells) int32: each query's points within radius / 2^j, j = 0 .. shells - 1."""
+    """(Q, shells) int32: each query's points within radius / 2^j, j = 0 .. shells - 1 (from float64
+    distances: a point on a shell's boundary may count where the float32 kernel's does not)."""
     d2 = _masked_d2(points, queries, offsets, query_offsets, radius)
     bounds = radius * 0.5 ** torch.arange(shells, dtype=torch.float64, device=points.device)
     return (d2[:, None, :] <= bounds[None, :, None] ** 2).sum(2).to(torch.int32)

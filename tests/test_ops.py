@@ -80,6 +80,22 @@ def test_knn_staged_search_is_exact_where_the_radius_holds_many_points(device):
 
 
 @pytest.mark.parametrize("device", DEVICES)
+def test_knn_is_exact_in_every_stage_count_far_from_the_scene_origin(device):
+    """A dense slab 5 km from its scene's first point: float32 cell coordinates there are off by a
+    fraction of the small cells of many stages, which the boxes and cell skips must allow for."""
+    gen = torch.Generator().manual_seed(6)
+    slab = torch.rand(3000, 3, generator=gen, dtype=torch.float64) * torch.tensor([0.1, 0.1, 0.002],
+                                                                                  dtype=torch.float64)
+    points = torch.cat([torch.zeros(1, 3, dtype=torch.float64), slab + 3000.0]).to(device)
+    one = ops.knn(points, 32, 0.05, stages=1)
+    # float32 coordinates 5 km out are 0.24 mm apart: distances agree with float64 ones that closely
+    assert torch.allclose(one[1][1:].double(), ref.knn(points, 32, 0.05)[1][1:].double(), atol=1e-4 * 0.05)
+    for stages in range(2, neighbor_ops.KNN_MAX_STAGES + 1):
+        idx, d2 = ops.knn(points, 32, 0.05, stages=stages)
+        assert torch.equal(idx, one[0]) and torch.equal(d2, one[1]), stages
+
+
+@pytest.mark.parametrize("device", DEVICES)
 def test_knn_grid_sorted_once_serves_every_search_alike(device):
     """Searches through one knn_grid give the lists of searches that sort the points themselves:
     self and cross queries, several k, packed scenes; a grid of other points or radius is refused."""
@@ -98,12 +114,15 @@ def test_knn_grid_sorted_once_serves_every_search_alike(device):
     grid = ops.knn_grid(points, 0.05, 3, offsets=offsets)
     with pytest.raises(ValueError, match="grid: built from other points"):
         ops.knn(points.clone(), 4, 0.05, offsets=offsets, grid=grid)
-    with pytest.raises(ValueError, match="grid: built for radius 0.05 in 3 stages"):
+    with pytest.raises(ValueError, match="grid: built for radius 0.05 in 3 stages, searched with radius 0.06$"):
         ops.knn(points, 4, 0.06, offsets=offsets, grid=grid)
     with pytest.raises(ValueError, match="grid: built for radius 0.05 in 3 stages"):
         ops.knn(points, 4, 0.05, offsets=offsets, stages=2, grid=grid)
     with pytest.raises(TypeError, match="grid: expected a KnnGrid"):
         ops.knn(points, 4, 0.05, offsets=offsets, grid=object())
+    points.add_(0.001)
+    with pytest.raises(ValueError, match="grid: its points were changed in place"):
+        ops.knn(points, 4, 0.05, offsets=offsets, grid=grid)
 
 
 @pytest.mark.parametrize("device", DEVICES)
@@ -116,7 +135,7 @@ def test_shell_counts_match_reference(device):
     qoff = torch.tensor([0, 120, 200], device=device)
     radius = 0.1
     for kwargs in [dict(), dict(offsets=offsets, queries=queries, query_offsets=qoff)]:
-        pts, qs = neighbor_ops._prepare_search(points, radius, kwargs.get("offsets"), kwargs.get("queries"),
+        pts, qs, _ = neighbor_ops._prepare_search(points, radius, kwargs.get("offsets"), kwargs.get("queries"),
                                                kwargs.get("query_offsets"))
         with wg.utils.bridge.torch_stream(pts.device) as wd:
             grid = neighbor_ops._cell_grid(pts, radius, radius, wd)
@@ -149,11 +168,12 @@ def test_knn_warp_per_query_matches_thread_per_query(monkeypatch):
     qoff = torch.tensor([0, 500, 999], device="cuda")
     for kwargs in [dict(), dict(queries=queries), dict(offsets=offsets, queries=queries, query_offsets=qoff)]:
         for k, radius in [(16, 0.03), (32, 0.2), (5, 0.004)]:
-            monkeypatch.setattr(neighbor_ops, "KNN_WARP_QUERIES", 10**9)
-            warp_idx, warp_d2 = ops.knn(points, k, radius, **kwargs)
-            monkeypatch.setattr(neighbor_ops, "KNN_WARP_QUERIES", 0)
-            thread_idx, thread_d2 = ops.knn(points, k, radius, **kwargs)
-            assert torch.equal(warp_idx, thread_idx) and torch.equal(warp_d2, thread_d2), (kwargs.keys(), k)
+            for stages in [None, *range(1, neighbor_ops.KNN_MAX_STAGES + 1)]:  # lists kept across stages
+                monkeypatch.setattr(neighbor_ops, "KNN_WARP_QUERIES", 10**9)
+                warp_idx, warp_d2 = ops.knn(points, k, radius, stages=stages, **kwargs)
+                monkeypatch.setattr(neighbor_ops, "KNN_WARP_QUERIES", 0)
+                thread_idx, thread_d2 = ops.knn(points, k, radius, stages=stages, **kwargs)
+                assert torch.equal(warp_idx, thread_idx) and torch.equal(warp_d2, thread_d2), (kwargs.keys(), k, stages)
 
 
 @pytest.mark.parametrize("device", DEVICES)

@@ -73,8 +73,8 @@ def _cell_order(points: torch.Tensor, inv_cell: float, dim: int, wd):
 def _cell_grid(points: torch.Tensor, cell_size: float, radius: float, wd) -> _CellGrid:
     """Sort ``points`` (N, 4) (x, y, z, group) into a grid of ``cell_size`` cells, searched
     within at most ``radius``."""
-    # 2 radius / cell + 2 cells per axis, one more for the rounding of inv_cell.
-    dim = _grid_dim(len(points), wd, math.ceil(2 * radius / cell_size) + 3)
+    # 2 radius / cell + 2 cells per axis, the rounding slack on both sides, one more for inv_cell's rounding.
+    dim = _grid_dim(len(points), wd, math.ceil(2 * radius / cell_size) + 3 + 2 * neighbors.BOX_SLACK_CELLS)
     inv_cell = 1.0 / float(cell_size)
     keys, order = _cell_order(points, inv_cell, dim, wd)
     starts = torch.zeros(dim ** 3, dtype=torch.int32, device=points.device)
@@ -139,14 +139,20 @@ def _with_groups(name: str, xyz: torch.Tensor, offsets: torch.Tensor | None, ori
     return torch.cat([local.float(), scene[:, None].float()], 1)
 
 
+def _check_radius(radius) -> float:
+    if not (isinstance(radius, (int, float)) and math.isfinite(radius) and radius > 0):
+        raise ValueError(f"radius: expected a finite number > 0, got {radius!r}")
+    return float(radius)
+
+
 def _prepare_search(points, radius, offsets, queries, query_offsets, grid=None):
-    """(points, queries) as the kernels take them (see ``_with_groups``); the same tensor for a
-    self-search. With ``grid`` (a :class:`KnnGrid` of these points), its sorted points."""
+    """(points, queries, scene origins): points and queries as the kernels take them (see
+    ``_with_groups``), the same tensor for a self-search. With ``grid`` (a :class:`KnnGrid` of
+    these points), its sorted points and origins."""
     points = check_tensor("points", points, (None, 3), dtypes=FLOATS)
     if points.shape[0] == 0:
         raise ValueError("points: the point set is empty")
-    if not (isinstance(radius, (int, float)) and math.isfinite(radius) and radius > 0):
-        raise ValueError(f"radius: expected a finite number > 0, got {radius!r}")
+    _check_radius(radius)
     offsets = _check_offsets("offsets", offsets, len(points), points.device)
     if offsets is not None and len(offsets) - 1 > neighbors.MAX_GROUPS:
         raise ValueError(f"offsets: at most {neighbors.MAX_GROUPS} scenes, got {len(offsets) - 1}")
@@ -169,7 +175,7 @@ def _prepare_search(points, radius, offsets, queries, query_offsets, grid=None):
         origins, pts = grid.origins, grid.cells.points
     qs = pts if queries is points and query_offsets is offsets else \
         _with_groups("queries", queries, query_offsets, origins, radius)
-    return pts, qs
+    return pts, qs, origins
 
 
 KNN_MAX_STAGES = 7  # knn's search radii: radius / 2^(stages-1), ..., radius (see neighbors.knn_kernel)
@@ -189,8 +195,9 @@ def _radius_search(grid: _CellGrid, qs, radius: float, wd, row_splits=None, coun
 
 
 def _stage_cell(radius: float, stages: int) -> float:
-    """The grid cell of a search in ``stages`` stages: twice the first stage's radius (that stage
-    visits at most 2 cells per axis), the radius itself for one stage."""
+    """The grid cell of a search in ``stages`` stages: twice the first stage's radius (that
+    stage's box spans 2 cells per axis, 3 where it straddles a cell boundary), the radius itself
+    for one stage."""
     return radius / 2 ** max(stages - 2, 0)
 
 
@@ -201,7 +208,11 @@ def _stage_costs(counts: torch.Tensor, k: int) -> torch.Tensor:
     A query runs stages from radius / 2^(stages-1) outwards and stops at the first ball holding
     >= k points. A stage of radius r over cells of size c costs the points of its box (on a
     surface, the ball's count times the area of a box of half-width r + c/2 over the disc's) plus
-    ``KNN_CELL_COST`` for each cell of the box inside the sphere's reach (~pi/6 of the box).
+    ``KNN_CELL_COST`` for each cell of the box inside the sphere's reach (~pi/6 of the
+    (2 r / c + 2)^3 cells the box spans at most; with the mean, (2 r / c + 1)^3, the plans of
+    docs/benchmarks.md's CPU sweep came out one stage too many). Left out: a later stage skips the cells
+    wholly inside the last ball and, where its count is far below k, whole stages; the lists'
+    insertions (they bind k = 32 searches of sparse points); the grid's build.
     """
     n = counts.double()
     costs = []
@@ -225,7 +236,7 @@ def _knn_stages(grid: _CellGrid, qs, radius: float, k: int, wd) -> int:
 
     Where the radius holds far more than k points (dense surfaces, coarse queries into dense
     levels) a search that starts from a small ball scans far fewer points; where it holds about
-    k, one stage is cheapest (a staged search would rescan, over more cells).
+    k, one stage is cheapest (a staged search would visit more, smaller cells).
     """
     stride = max(1, len(qs) // KNN_DENSITY_SAMPLE)
     return 1 + int(_stage_costs(_shell_counts(grid, qs[::stride].contiguous(), radius, wd), k).argmin())
@@ -245,14 +256,15 @@ def _check_k(k) -> int:
     return check_int("k", k, 1, neighbors.KNN_MAX_K, why="lists live in the thread's local arrays")
 
 
-@dataclass
+@dataclass(eq=False)
 class KnnGrid:
     """The points of knn searches within ``radius`` in ``stages`` stages, sorted once into their
     cell grid (:func:`knn_grid`), for every :func:`knn` call over them (``grid=``): any queries
-    and k, no sort. It holds the points as they were when it was built."""
+    and k, no sort. Changing the points in place afterwards makes :func:`knn` refuse it."""
 
     points: torch.Tensor  # the (N, 3) tensor it was built from
-    offsets: torch.Tensor | None  # and its scene boundaries
+    version: int  # that tensor's version counter then
+    offsets: torch.Tensor | None  # its scene boundaries, as given
     radius: float
     stages: int
     origins: torch.Tensor  # (B, 3) the scene origins the search coordinates are relative to
@@ -261,24 +273,28 @@ class KnnGrid:
 
 def knn_grid(points, radius: float, stages: int, offsets=None) -> KnnGrid:
     """Sort ``points`` (N, 3) once for several :func:`knn` calls with this ``radius``, ``stages``
-    and ``offsets`` (arguments as in :func:`knn`; ``stages`` must be given: no host read)."""
+    and ``offsets`` (arguments as in :func:`knn`). ``stages`` must be given, so that inside
+    ``trusted_values()`` nothing is read back to the host (capturable, as :func:`knn`)."""
     stages = check_int("stages", stages, 1, KNN_MAX_STAGES)
-    pts, _ = _prepare_search(points, radius, offsets, None, None)
-    origins = _scene_origins(points, _check_offsets("offsets", offsets, len(points), points.device))
+    pts, _, origins = _prepare_search(points, radius, offsets, None, None)
     with torch_stream(pts.device) as wd:
         cells = _cell_grid(pts, _stage_cell(radius, stages), radius, wd)
-    return KnnGrid(points, offsets, float(radius), stages, origins, cells)
+    return KnnGrid(points, points._version, offsets, float(radius), stages, origins, cells)
 
 
 def _check_grid(grid, points, offsets, radius, stages) -> int:
-    """``grid``'s stages, where it was built for these points, offsets, radius (and stages)."""
+    """``grid``'s stages, where it was built for these points (unchanged since), offsets, radius
+    (and stages)."""
     if not isinstance(grid, KnnGrid):
         raise TypeError(f"grid: expected a KnnGrid (ops.knn_grid), got {type(grid).__name__}")
     if grid.points is not points or grid.offsets is not offsets:
         raise ValueError("grid: built from other points or offsets (pass the same tensors)")
-    if float(radius) != grid.radius or (stages is not None and stages != grid.stages):
-        raise ValueError(f"grid: built for radius {grid.radius} in {grid.stages} stages, "
-                         f"searched with radius {radius} in {stages} stages")
+    if points._version != grid.version:
+        raise ValueError("grid: its points were changed in place since it was built (build it again)")
+    radius = _check_radius(radius)
+    if radius != grid.radius or (stages is not None and stages != grid.stages):
+        asked = f"radius {radius}" + ("" if stages is None else f" in {stages} stages")
+        raise ValueError(f"grid: built for radius {grid.radius} in {grid.stages} stages, searched with {asked}")
     return grid.stages
 
 
@@ -315,7 +331,7 @@ def knn(points, k: int, radius: float, offsets=None, queries=None, query_offsets
     stages = check_int("stages", stages, 1, KNN_MAX_STAGES, allow_none=True)
     if grid is not None:
         stages = _check_grid(grid, points, offsets, radius, stages)
-    pts, qs = _prepare_search(points, radius, offsets, queries, query_offsets, grid)
+    pts, qs, _ = _prepare_search(points, radius, offsets, queries, query_offsets, grid)
     idx = torch.empty(len(qs), k, dtype=torch.int64, device=pts.device)
     d2 = torch.empty(len(qs), k, dtype=torch.float32, device=pts.device)
     with torch_stream(pts.device) as wd:
@@ -347,7 +363,7 @@ def knn(points, k: int, radius: float, offsets=None, queries=None, query_offsets
 def knn_stages(points, k: int, radius: float, offsets=None, queries=None, query_offsets=None) -> int:
     """The search stages :func:`knn` would pick for these arguments (one host read)."""
     k = _check_k(k)
-    pts, qs = _prepare_search(points, radius, offsets, queries, query_offsets)
+    pts, qs, _ = _prepare_search(points, radius, offsets, queries, query_offsets)
     with torch_stream(pts.device) as wd:
         return _knn_stages(_cell_grid(pts, radius, radius, wd), qs, radius, k, wd)
 
@@ -359,7 +375,7 @@ def radius_neighbors(points, radius: float, offsets=None, queries=None, query_of
     int64: the neighbours of query q are ``idx[row_splits[q]:row_splits[q+1]]``
     (in no particular order). Arguments as in :func:`knn`.
     """
-    pts, qs = _prepare_search(points, radius, offsets, queries, query_offsets)
+    pts, qs, _ = _prepare_search(points, radius, offsets, queries, query_offsets)
     counts = torch.empty(len(qs), dtype=torch.int64, device=pts.device)
     with torch_stream(pts.device) as wd:
         grid = _cell_grid(pts, radius, radius, wd)
