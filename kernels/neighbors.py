@@ -17,8 +17,7 @@ import warp as wp
 
 from .collectives import group_min, group_sum, key_distance, key_index, order_key
 
-__all__ = ["KNN_MAX_K", "MAX_GROUPS", "grid_keys_kernel", "grid_ranges_kernel", "knn_kernel", "radius_search_kernel",
-           "shell_counts_kernel"]
+__all__ = ["KNN_MAX_K", "MAX_GROUPS", "grid_keys_kernel", "grid_ranges_kernel", "knn_kernel", "radius_search_kernel"]
 
 # Odd multiples of a group id added to its cell coordinates, so the scenes of a packed batch,
 # which overlap in space, land in different buckets.
@@ -281,18 +280,24 @@ def radius_search_kernel(
     queries: wp.array(dtype=wp.vec4),
     radius: float,
     row_splits: wp.array(dtype=wp.int64),
-    counts: wp.array(dtype=wp.int64),
+    counts: wp.array2d(dtype=wp.int32),
     out_idx: wp.array(dtype=wp.int64),
 ):
-    """Points within ``radius`` of each query: their number into ``counts`` (first pass) or,
-    when ``out_idx`` is not empty, their caller indices into the query's CSR row
-    ``row_splits[q]:row_splits[q+1]`` (second pass, in no particular order)."""
+    """Points within ``radius`` of each query, in one of two passes.
+
+    Count pass (``out_idx`` empty): counts[q, j] = those within radius / 2^j, j = 0 .. J-1
+    (J = counts.shape[1]; J = 1: the count alone), each point counted into the smallest of those
+    balls that holds it, then summed outwards (``counts`` zeroed beforehand). Fill pass: their
+    caller indices into the query's CSR row ``row_splits[q]:row_splits[q+1]`` (in no particular
+    order).
+    """
     q = wp.tid()
     query = queries[q]
     p = wp.vec3(query[0], query[1], query[2])
     group = int(query[3])
     r2 = radius * radius
     fill = out_idx.shape[0] > 0
+    shells = counts.shape[1]
     slot = wp.int64(0)
     if fill:
         slot = row_splits[q]
@@ -312,58 +317,20 @@ def radius_search_kernel(
                 b = bucket(wp.vec3i(lo[0] + ix, lo[1] + iy, lo[2] + iz), group, dim)
                 for index in range(cell_starts[b], cell_ends[b]):
                     point = points[index]
-                    if int(point[3]) == group and wp.length_sq(wp.vec3(point[0], point[1], point[2]) - p) <= r2:
-                        if fill:
-                            out_idx[slot + n] = order[index]
-                        n += wp.int64(1)
-    if not fill:
-        counts[q] = n
-
-
-@wp.kernel(enable_backward=False)
-def shell_counts_kernel(
-    points: wp.array(dtype=wp.vec4),
-    cell_starts: wp.array(dtype=wp.int32),
-    cell_ends: wp.array(dtype=wp.int32),
-    inv_cell: float,
-    dim: int,
-    queries: wp.array(dtype=wp.vec4),
-    radius: float,
-    counts: wp.array2d(dtype=wp.int32),
-):
-    """counts[q, j] = the points of query q's group within radius / 2^j, j = 0 .. J-1 (J =
-    counts.shape[1]): one pass over the ball of ``radius``, each point counted into the
-    smallest of those balls that holds it, then summed outwards. ``counts`` is zeroed beforehand."""
-    q = wp.tid()
-    query = queries[q]
-    p = wp.vec3(query[0], query[1], query[2])
-    group = int(query[3])
-    shells = counts.shape[1]
-    r2 = radius * radius
-    u = p * inv_cell
-    lo = box_lo(u, radius * inv_cell)
-    size = box_size(u, radius * inv_cell, lo, dim)
-    reach2 = (radius * inv_cell) * (radius * inv_cell)
-    for iz in range(size[2]):
-        gz = cell_gap(u[2], lo[2] + iz)
-        for iy in range(size[1]):
-            gy = cell_gap(u[1], lo[1] + iy)
-            for ix in range(size[0]):
-                gx = cell_gap(u[0], lo[0] + ix)
-                if gx * gx + gy * gy + gz * gz > reach2:
-                    continue
-                b = bucket(wp.vec3i(lo[0] + ix, lo[1] + iy, lo[2] + iz), group, dim)
-                for index in range(cell_starts[b], cell_ends[b]):
-                    point = points[index]
                     d2 = wp.length_sq(wp.vec3(point[0], point[1], point[2]) - p)
                     if int(point[3]) != group or d2 > r2:
                         continue
-                    j = int(0)
-                    shell2 = 0.25 * r2
-                    while j < shells - 1 and d2 <= shell2:
-                        j += 1
-                        shell2 *= 0.25
-                    counts[q, j] = counts[q, j] + 1
-    for j in range(shells - 1):
-        inner = shells - 2 - j
-        counts[q, inner] = counts[q, inner] + counts[q, inner + 1]
+                    if fill:
+                        out_idx[slot + n] = order[index]
+                        n += wp.int64(1)
+                    else:
+                        j = int(0)
+                        shell2 = 0.25 * r2
+                        while j < shells - 1 and d2 <= shell2:
+                            j += 1
+                            shell2 *= 0.25
+                        counts[q, j] = counts[q, j] + 1
+    if not fill:
+        for j in range(shells - 1):
+            inner = shells - 2 - j
+            counts[q, inner] = counts[q, inner] + counts[q, inner + 1]

@@ -185,12 +185,14 @@ KNN_CELL_COST = 1.0  # a visited grid cell's cost in the stage plan, in candidat
 
 
 def _radius_search(grid: _CellGrid, qs, radius: float, wd, row_splits=None, counts=None, out_idx=None):
-    """One pass of ``neighbors.radius_search_kernel``: counts (no ``out_idx``) or the CSR fill."""
+    """One pass of ``neighbors.radius_search_kernel``: ``counts`` (Q, J) int32, zeroed (no
+    ``out_idx``), or the CSR fill."""
     empty = torch.empty(0, dtype=torch.int64, device=qs.device)
+    no_counts = torch.empty(0, 1, dtype=torch.int32, device=qs.device)
     launch(neighbors.radius_search_kernel, dim=len(qs),
            inputs={**grid.args(), "queries": kernel_arg(qs, wp.vec4), "radius": float(radius),
                    "row_splits": kernel_arg(empty if row_splits is None else row_splits)},
-           outputs={"counts": kernel_arg(empty if counts is None else counts),
+           outputs={"counts": kernel_arg(no_counts if counts is None else counts, wp.int32),
                     "out_idx": kernel_arg(empty if out_idx is None else out_idx)}, device=wd)
 
 
@@ -232,7 +234,7 @@ def _stage_costs(counts: torch.Tensor, k: int) -> torch.Tensor:
 
 def _knn_stages(grid: _CellGrid, qs, radius: float, k: int, wd) -> int:
     """The stage count of least modelled work (``_stage_costs``) for a sample of the queries,
-    from their counts within radius / 2^j (one pass, ``neighbors.shell_counts_kernel``).
+    from their counts within radius / 2^j (one counting pass of ``neighbors.radius_search_kernel``).
 
     Where the radius holds far more than k points (dense surfaces, coarse queries into dense
     levels) a search that starts from a small ball scans far fewer points; where it holds about
@@ -245,10 +247,7 @@ def _knn_stages(grid: _CellGrid, qs, radius: float, k: int, wd) -> int:
 def _shell_counts(grid: _CellGrid, qs, radius: float, wd) -> torch.Tensor:
     """(Q, KNN_MAX_STAGES) int32: the points of ``grid`` within radius / 2^j of each query (x, y, z, group)."""
     counts = torch.zeros(len(qs), KNN_MAX_STAGES, dtype=torch.int32, device=qs.device)
-    launch(neighbors.shell_counts_kernel, dim=len(qs),
-           inputs={**{name: v for name, v in grid.args().items() if name != "order"},
-                   "queries": kernel_arg(qs, wp.vec4), "radius": float(radius)},
-           outputs={"counts": kernel_arg(counts, wp.int32)}, device=wd)
+    _radius_search(grid, qs, radius, wd, counts=counts)
     return counts
 
 
@@ -376,12 +375,12 @@ def radius_neighbors(points, radius: float, offsets=None, queries=None, query_of
     (in no particular order). Arguments as in :func:`knn`.
     """
     pts, qs, _ = _prepare_search(points, radius, offsets, queries, query_offsets)
-    counts = torch.empty(len(qs), dtype=torch.int64, device=pts.device)
+    counts = torch.zeros(len(qs), 1, dtype=torch.int32, device=pts.device)
     with torch_stream(pts.device) as wd:
         grid = _cell_grid(pts, radius, radius, wd)
         _radius_search(grid, qs, radius, wd, counts=counts)
         row_splits = torch.zeros(len(qs) + 1, dtype=torch.int64, device=pts.device)
-        torch.cumsum(counts, 0, out=row_splits[1:])
+        torch.cumsum(counts[:, 0], 0, out=row_splits[1:])
         idx = torch.empty(int(row_splits[-1]), dtype=torch.int64, device=pts.device)
         if len(idx):
             _radius_search(grid, qs, radius, wd, row_splits=row_splits, out_idx=idx)
