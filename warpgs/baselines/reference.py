@@ -9,9 +9,7 @@ from __future__ import annotations
 import torch
 
 from ..core.gaussians import scene_index
-from ..utils.conventions import FPS, GRAVITY
-
-GRAVITY_PER_FRAME2 = GRAVITY / FPS**2  # [m / frame^2]; one step is one video frame
+from ..model.priors import GRAVITY_PER_FRAME2, lift_onto_table
 
 __all__ = ["stay_still", "constant_velocity", "constant_velocity_gravity", "REFERENCE_PREDICTORS"]
 
@@ -39,9 +37,7 @@ def constant_velocity_gravity(positions, quats, object_ids, steps: int, offsets=
         v = v.clone()
         v[:, 2] -= GRAVITY_PER_FRAME2
         x = x + v
-        lowest = torch.full((int(group.max()) + 1,), float("inf"), device=x.device).scatter_reduce(
-            0, group, x[:, 2], reduce="amin")
-        lift = (-lowest).clamp_min(0)[group]
+        lift = lift_onto_table(x, group, int(group.max()) + 1)
         x[:, 2] += lift
         v[:, 2] = torch.where(lift > 0, torch.zeros_like(v[:, 2]), v[:, 2])
         out.append(x)

@@ -2,8 +2,9 @@
 embedded default dataset; ``load_npz`` (the restricted unpickler, :mod:`warpgs.formats.npzfile`) is re-exported."""
 
 from ..formats.npzfile import load_npz
-from .default import default_dataset_root
+from .default import cross_dataset_root, default_dataset_root
 from .layout import SceneFiles, colour_key
 from .scene import Sample, Scene, SceneDataset
 
-__all__ = ["default_dataset_root", "Sample", "Scene", "SceneDataset", "SceneFiles", "colour_key", "load_npz"]
+__all__ = ["cross_dataset_root", "default_dataset_root", "Sample", "Scene", "SceneDataset", "SceneFiles", "colour_key",
+           "load_npz"]

@@ -44,12 +44,15 @@ from ..utils.conventions import FPS, SH_C0
 from .layout import EXTRA_IMAGE_FRAMES, SEG_PALETTE, SceneFiles
 from .scene import RELEASE_EXCLUDED_SCENES
 from .simulate import SUBSTEPS, SimScene, body_poses, sample_scene, simulate
+from .variation import SceneVariation, scene_rig, variation_from_spec
 
 __all__ = ["generate_scene", "generate_dataset", "generate_benchmark", "BENCHMARKS", "object_mesh", "surface_gaussians",
            "first_video_frame", "scene_numbers"]
 
 MIN_MASK_FRACTION = 30 / (640 * 480)  # a pose is estimated only where the mask has >= 30 px at 640x480
 FIRST_FRAME_RANGE = (10, 61)  # a scene's first video frame is drawn from [10, 61), as the release's start mid-video
+VISIBLE_DEPTH_TOLERANCE = 0.015  # [m] a point this close behind a depth image's surface counts as seen
+MIN_UNSEEN_KEPT = 8  # Gaussians an object seen by no camera keeps (its least hidden surface points)
 
 
 def scene_numbers(scenario: str, count: int) -> list[int]:
@@ -73,16 +76,30 @@ def object_mesh(o):
     return trimesh.creation.box(extents=[o.size[0]] * 3)
 
 
-def surface_gaussians(meshes, colours, poses, per_object: int, rng) -> Gaussians:
-    """An independent surface sample (as a per-frame GS fit gives): flat Gaussians along the surface."""
+def surface_gaussians(meshes, colours, poses, per_object: int, rng, seen=None) -> Gaussians:
+    """An independent surface sample (as a per-frame GS fit gives): flat Gaussians along the surface.
+
+    ``seen``: None, or a function of world points (P, 3) -> (P,) how far [m] each lies behind the
+    nearest camera's depth image (<= 0: some camera sees it). Then only seen points are kept (drawn
+    from 4 times the candidates, at most ``per_object`` an object; an object seen nowhere keeps its
+    ``MIN_UNSEEN_KEPT`` least hidden points), as a GS fit has no Gaussians on hidden faces.
+    """
     import trimesh
 
     means, quats, scales, sh, ids = [], [], [], [], []
     for m, (mesh, colour, pose) in enumerate(zip(meshes, colours, poses)):
-        pts, faces = trimesh.sample.sample_surface(mesh, per_object, seed=int(rng.integers(2**31)))
+        draws = per_object if seen is None else 4 * per_object
+        pts, faces = trimesh.sample.sample_surface(mesh, draws, seed=int(rng.integers(2**31)))
         normals = mesh.face_normals[faces]
         world = pts @ pose[:3, :3].T + pose[:3, 3]
         n_world = normals @ pose[:3, :3].T
+        if seen is not None:
+            hidden = seen(world)
+            keep = np.flatnonzero(hidden <= 0)[:per_object]
+            if len(keep) < MIN_UNSEEN_KEPT:
+                keep = np.argsort(hidden, kind="stable")[:MIN_UNSEEN_KEPT]
+            world, n_world = world[keep], n_world[keep]
+        count = len(world)
         # Rotation taking local z to the normal (Gaussian flat in its local xy plane).
         z = np.array([0.0, 0.0, 1.0])
         axis = np.cross(z, n_world)
@@ -91,19 +108,45 @@ def surface_gaussians(meshes, colours, poses, per_object: int, rng) -> Gaussians
         angle = np.arctan2(s[:, 0], c)
         axis = np.where(s > 1e-9, axis / np.maximum(s, 1e-12), np.array([1.0, 0.0, 0.0]))
         q = np.concatenate([np.cos(angle / 2)[:, None], axis * np.sin(angle / 2)[:, None]], 1)
-        spacing = np.sqrt(mesh.area / per_object)
+        spacing = np.sqrt(mesh.area / per_object)  # the density of the whole surface's sample
         means.append(world)
         quats.append(q)
-        scales.append(np.log(np.tile([0.6 * spacing, 0.6 * spacing, 0.15 * spacing], (per_object, 1))))
+        scales.append(np.log(np.tile([0.6 * spacing, 0.6 * spacing, 0.15 * spacing], (count, 1))))
         dc = (np.asarray(colour) - 0.5) / SH_C0
-        coeffs = np.zeros((per_object, 16, 3))
+        coeffs = np.zeros((count, 16, 3))
         coeffs[:, 0] = dc
         sh.append(coeffs)
-        ids.append(np.full(per_object, m))
+        ids.append(np.full(count, m))
     f32 = lambda a: torch.from_numpy(np.concatenate(a).astype(np.float32))  # noqa: E731
-    n = len(meshes) * per_object
+    n = sum(len(a) for a in means)
     return Gaussians(f32(means), f32(quats), f32(scales), torch.full((n,), 3.0), f32(sh),
                      object_ids=torch.from_numpy(np.concatenate(ids)).long())
+
+
+def depth_visibility(cams: Cameras, depth: np.ndarray, tolerance: float = VISIBLE_DEPTH_TOLERANCE):
+    """``seen`` for :func:`surface_gaussians`: how far [m] points lie behind the surface of the depth
+    images ``depth`` (C, H, W; 0 = background) of ``cams``, the least over the cameras that hold them in
+    view, less ``tolerance``; points no camera holds in view get +inf."""
+    K, w2c = cams.K.double().numpy(), cams.w2c.double().numpy()
+
+    def seen(points: np.ndarray) -> np.ndarray:
+        best = np.full(len(points), np.inf)
+        for v in range(len(cams)):
+            local = points @ w2c[v, :3, :3].T + w2c[v, :3, 3]
+            z = local[:, 2]
+            front = z > 1e-6
+            u = np.where(front, K[v, 0, 0] * local[:, 0] / np.where(front, z, 1) + K[v, 0, 2], -1)
+            w = np.where(front, K[v, 1, 1] * local[:, 1] / np.where(front, z, 1) + K[v, 1, 2], -1)
+            col, row = np.floor(u).astype(np.int64), np.floor(w).astype(np.int64)
+            inside = front & (col >= 0) & (col < cams.width) & (row >= 0) & (row < cams.height)
+            surface = np.zeros(len(points))
+            surface[inside] = depth[v, row[inside], col[inside]]
+            inside &= (surface > 0) & np.isfinite(surface)
+            behind = np.where(inside, z - surface - tolerance, np.inf)
+            best = np.minimum(best, behind)
+        return best
+
+    return seen
 
 
 def _camera_transforms(cams: Cameras, device: str) -> wp.array:
@@ -149,9 +192,13 @@ def first_video_frame(seed: int) -> int:
 
 def generate_scene(out_dir: Path, scenario: str, seed: int, cams: Cameras, num_frames: int = 20,
                    gaussians_per_object: int = 400, clean: bool = False, device: str = "cpu",
-                   compress: bool = False) -> dict:
+                   compress: bool = False, variation: SceneVariation | None = None) -> dict:
     """Simulate, render and write one scene folder (``num_frames`` gs/ frames, 3 more rgb frames),
     its files numbered by video frame from ``first_video_frame(seed)``.
+
+    ``variation``: the scene's ranges, simulator, Gaussian count, noise level and visibility rule
+    (:class:`~warpgs.data.variation.SceneVariation`; None: the fixed scheme). Its per-scene draws come
+    from their own generator, so the fixed scheme's scenes stay as they were.
 
     ``device``: where newton simulates and renders and Gamma is computed ("cpu", "cuda", "cuda:N").
     CPU scenes repeat byte for byte, CUDA scenes are meant to match on every GPU; the two differ in
@@ -161,9 +208,14 @@ def generate_scene(out_dir: Path, scenario: str, seed: int, cams: Cameras, num_f
     from newton.sensors import SensorCamera
 
     _check_device(device)
-
-    scene: SimScene = sample_scene(scenario, seed)
+    variation = SceneVariation() if variation is None else variation
+    scene: SimScene = sample_scene(scenario, seed, variation.scene_ranges)
     rng = np.random.default_rng(seed + 1)
+    draws = np.random.default_rng([seed, 23])
+    if variation.gaussians_per_object is not None:
+        low, high = variation.gaussians_per_object
+        gaussians_per_object = int(draws.integers(low, high + 1))
+    noise_level = float(draws.uniform(*variation.pose_noise)) if variation.pose_noise != (1.0, 1.0) else 1.0
     first = first_video_frame(seed)
     m = len(scene.objects)
     w, h, c = cams.width, cams.height, len(cams)
@@ -175,11 +227,12 @@ def generate_scene(out_dir: Path, scenario: str, seed: int, cams: Cameras, num_f
     poses = np.zeros((total, m, 4, 4))
     velocities = np.zeros((total, m, 3))
     labels_all = np.zeros((total, c, h, w), dtype=np.int64)
+    depth_all = np.zeros((total, c, h, w), dtype=np.float32)
     fy = float(cams.K[0, 1, 1])
     rays = SensorCamera.compute_camera_rays_pinhole(w, h, camera_fov=2 * np.arctan(h / 2 / fy), device=device)
     transforms = _camera_transforms(cams, device)
     sensor = None
-    for frame, model, state in simulate(scene, total, device):
+    for frame, model, state in simulate(scene, total, device, variation.simulator):
         if sensor is None:
             sensor = SensorCamera(model)
             sensor.create_default_light()
@@ -201,20 +254,23 @@ def generate_scene(out_dir: Path, scenario: str, seed: int, cams: Cameras, num_f
             seen = [rgb[label == i + 1] for i in range(m)]
             observed = [px.mean(0) / 255.0 if len(px) else np.asarray(o.colour) for px, o in zip(seen, scene.objects)]
         depth_m = depth.numpy()
+        depth_all[frame] = depth_m
         for v, name in enumerate(cams.names):
             files.write_images(name, first + frame, rgb[v], label[v], depth_m[v])
     files.write_cameras(cams)
     # Per-frame independent Gaussians, with Gamma from their rendering contributions to the masks.
     cams_on_device = cams.to(device)
     for frame in range(num_frames):
-        g = surface_gaussians(meshes, observed, poses[frame], gaussians_per_object, rng)
+        seen = depth_visibility(cams, depth_all[frame]) if variation.visible_only else None
+        g = surface_gaussians(meshes, observed, poses[frame], gaussians_per_object, rng, seen)
         gamma = rendering_contributions(g.to(device), cams_on_device, torch.from_numpy(labels_all[frame]).to(device),
                                         m).cpu()
         files.write_gaussians(first + frame, g, gamma.numpy(), cams.names)
     # Per-camera pose estimates: a few mm and a degree or two of error, differing per camera.
     noise = {}
     for v, name in enumerate(cams.names):
-        sigma_t, sigma_r = (0.0, 0.0) if clean else (rng.uniform(0.001, 0.005), rng.uniform(0.5, 2.0))
+        sigma_t, sigma_r = (0.0, 0.0) if clean else (noise_level * rng.uniform(0.001, 0.005),
+                                                     noise_level * rng.uniform(0.5, 2.0))
         noise[name] = {"sigma_t_m": sigma_t, "sigma_r_deg": sigma_r}
         table, errors = {}, {}
         for i in range(m):
@@ -231,12 +287,16 @@ def generate_scene(out_dir: Path, scenario: str, seed: int, cams: Cameras, num_f
                   extents=np.array([o.extents for o in objects]), masses=np.array([o.mass for o in objects]),
                   frictions=np.array([o.friction for o in objects]), seg_colors=SEG_PALETTE[:m],
                   times=np.arange(total) / FPS)
-    params = {"scenario": scenario, "seed": seed, "first_video_frame": first, "simulator": "newton SolverXPBD",
-              "fps": FPS,
-              "substeps_per_frame": SUBSTEPS, "n_frames_gs": num_frames, "n_frames_rgb": total,
+    simulator = {"xpbd": "newton SolverXPBD", "mujoco": "newton SolverMuJoCo (MuJoCo C engine)"}[variation.simulator]
+    params = {"scenario": scenario, "seed": seed, "first_video_frame": first, "simulator": simulator,
+              "fps": FPS, "substeps_per_frame": SUBSTEPS[variation.simulator],
+              "restitution": scene.restitution, "angular_damping": scene.angular_damping,
+              "gaussians_per_object": gaussians_per_object, "visible_only": variation.visible_only,
+              "cameras": len(cams), "n_frames_gs": num_frames, "n_frames_rgb": total,
               "table_friction": scene.table_friction, "obj_pose_noise": noise, "clean": clean,
               "objects": [{"kind": o.kind, "size": list(o.size), "mass": o.mass, "friction": o.friction,
-                           "colour": list(o.colour), "velocity": list(o.velocity)} for o in scene.objects],
+                           "colour": list(o.colour), "velocity": list(o.velocity), "spin": list(o.spin)}
+                          for o in scene.objects],
               "conventions": {"pose": "4x4 world-from-object", "depth_png": "uint16 z-depth in mm, 0 = background",
                               "frames": "files are numbered by video frame from first_video_frame (the push); "
                                         "gt/ rows are offsets 0.. from it; gs/ has 3 frames fewer than rgb/"}}
@@ -277,9 +337,10 @@ def _is_finished(scene: Path) -> bool:
 
 def _generate_job(job: tuple[Path, str, int], settings: dict) -> Path:
     path, scenario, seed = job
-    cams = Cameras.from_rig(settings["rig"], width=settings["width"], height=settings["height"])
+    variation = variation_from_spec(settings)
+    cams = scene_rig(settings["rig"], settings["width"], settings["height"], variation.rig_jitter, seed)
     generate_scene(path, scenario, seed, cams, settings["num_frames"], settings["gaussians_per_object"],
-                   settings["clean"], settings["device"], settings["compress"])
+                   settings["clean"], settings["device"], settings["compress"], variation)
     return path
 
 
@@ -361,6 +422,7 @@ def generate_benchmark(root: Path, benchmark: str | dict, workers: int = 1, devi
     else:
         raise ValueError(f"benchmark: expected one of {sorted(BENCHMARKS)} or a spec dict, got {benchmark!r}")
     _check_device(device)
+    variation_from_spec(spec)  # a bad "variation" is refused before anything is written
     manifest = json.loads(json.dumps({**spec, "device": device.split(":")[0]}))
     root = Path(root)
     record = root / "benchmark.json"
@@ -380,7 +442,8 @@ def generate_benchmark(root: Path, benchmark: str | dict, workers: int = 1, devi
         raise ValueError(f"scenarios: {unknown} not in {spec['name']!r} (it has {sorted(spec['scenes'])})")
     jobs = [job for scenario, splits in spec["scenes"].items() if scenarios is None or scenario in scenarios
             for split, count in splits.items() for job in _scene_jobs(root, scenario, split, count, spec["seed"])]
-    settings = {**{key: spec[key] for key in _SCENE_SETTINGS}, "device": device}
+    settings = {**{key: spec[key] for key in _SCENE_SETTINGS}, "device": device,
+                "variation": variation_from_spec(spec).to_dict()}
     _run_jobs(jobs, settings, workers, progress, spec["name"])
     return [job[0] for job in jobs]
 

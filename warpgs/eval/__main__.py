@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from ..data import cross_dataset_root
 from ..model import bundled_checkpoints
 from ..utils.atomic import atomic_write
 from ..utils.distributed import resolve_device
@@ -23,6 +24,9 @@ def main(argv=None) -> None:
     which.add_argument("--checkpoint", help=f"a bundled model ({', '.join(bundled_checkpoints())}) or a model.pt file; "
                                             f"needs --data; writes into --out-dir")
     p.add_argument("--data", type=Path, default=None, help="dataset root (default: the run's)")
+    p.add_argument("--cross", action="store_true",
+                   help="evaluate on the embedded cross-simulator test split (built if missing) instead; a run's "
+                        "report goes into RUN/cross/")
     p.add_argument("--scenario", action="append", default=None,
                    help="with --checkpoint: the scenarios to evaluate on (default: the model's own)")
     p.add_argument("--out-dir", type=Path, default=Path("runs") / "eval",
@@ -32,11 +36,16 @@ def main(argv=None) -> None:
     p.add_argument("--reuse", action="store_true", help="use a run's existing eval.json instead of evaluating again")
     a = p.parse_args(argv)
     device = resolve_device(a.device)
+    split = None
+    if a.cross:
+        if a.data is not None:
+            p.error("--cross is a dataset of its own: pass --cross or --data, not both")
+        a.data, split = cross_dataset_root(), "cross-simulator split"
     if a.checkpoint is not None:
         if a.data is None:
             p.error("--checkpoint needs --data (a dataset root in the scene layout)")
         try:
-            report = evaluate_checkpoint(a.checkpoint, a.data, a.out_dir, a.scenario, device=device)
+            report = evaluate_checkpoint(a.checkpoint, a.data, a.out_dir, a.scenario, device=device, split=split)
         except ValueError as e:
             p.exit(2, f"{p.prog}: error: {e}\n")
         print(report)
@@ -44,15 +53,17 @@ def main(argv=None) -> None:
     reports = []
     try:
         for run in a.run:
-            if a.reuse and (run / "eval.json").is_file():
+            if a.reuse and (run / ("cross" if a.cross else "") / "eval.json").is_file():  # evaluated before
                 continue
             if not (run / "config.json").is_file() or not (run / "model.pt").is_file():
                 raise ValueError(f"--run: {run} is not a finished run folder (it needs config.json and model.pt)")
-            reports.append(evaluate_run(run, a.data, device=device))
+            reports.append(evaluate_run(run, a.data, device=device, out_dir=run / "cross" if a.cross else None,
+                                        split=split))
+        folder = "cross" if a.cross else ""
         if len(a.run) > 1:
-            report = summarize_runs(a.run)
+            report = summarize_runs(a.run, folder)
         else:
-            report = reports[0] if reports else (a.run[0] / "eval.md").read_text()
+            report = reports[0] if reports else (a.run[0] / folder / "eval.md").read_text()
     except (ValueError, OSError) as e:  # a bad run folder or data root: one line, not a traceback
         p.exit(2, f"{p.prog}: error: {e}\n")
     print(report)

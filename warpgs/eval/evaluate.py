@@ -206,10 +206,11 @@ def _model_description(run_dir: Path) -> str:
 
 def evaluate_model(model: DynamicsModel, description: str, scenarios, id_mode: str, root: Path, out_dir: Path,
                    progress: bool = True, device: str | torch.device = "cpu", videos: bool = True,
-                   references: bool = True) -> str:
+                   references: bool = True, split: str | None = None) -> str:
     """Evaluate ``model`` (and, with ``references``, the reference predictors) on the test split of every
     scenario under ``root``; writes eval.md / eval.json, plots/ and (with ``videos``) an mp4 per test
-    scene into ``out_dir``. ``description`` says in the report which model "warpgs (trained)" is."""
+    scene into ``out_dir``. ``description`` says in the report which model "warpgs (trained)" is;
+    ``split`` names the test split in the headings (e.g. "cross-simulator split")."""
     out_dir = Path(out_dir)
     model = model.eval().to(device)
     results, text = {}, []
@@ -225,7 +226,8 @@ def evaluate_model(model: DynamicsModel, description: str, scenarios, id_mode: s
                            ("position_error_cm_per_frame", "object position error [cm]"),
                            ("rotation_error_deg_per_frame", "object rotation error [deg]")]:
             _plot(out_dir / "plots" / f"{scenario}_{key}.png", rows, key, label)
-        text += [f"## {scenario} ({len(ds.scenes)} test scenes)", "", markdown_table(rows), ""]
+        where = f", {split}" if split else ""
+        text += [f"## {scenario} ({len(ds.scenes)} test scenes{where})", "", markdown_table(rows), ""]
         accuracy = {n: m.get("outcome_accuracy") for n, m in rows.items() if m.get("outcome_accuracy") is not None}
         if accuracy:
             text += ["Fallen-or-standing outcome of pins / cubes predicted right (from gt/): "
@@ -242,18 +244,20 @@ def evaluate_model(model: DynamicsModel, description: str, scenarios, id_mode: s
 
 
 def evaluate_run(run_dir: Path, data_root: Path | None = None, progress: bool = True,
-                 device: str | torch.device = "cpu", videos: bool = True, references: bool = True) -> str:
-    """Evaluate a run folder's final model on every test split of its scenarios (see :func:`evaluate_model`)."""
+                 device: str | torch.device = "cpu", videos: bool = True, references: bool = True,
+                 out_dir: Path | None = None, split: str | None = None) -> str:
+    """Evaluate a run folder's final model on every test split of its scenarios (see :func:`evaluate_model`),
+    into ``out_dir`` (default: the run folder)."""
     run_dir = Path(run_dir)
     config = json.loads((run_dir / "config.json").read_text())
     root = Path(data_root or config["data"])
     model = DynamicsModel.load(run_dir / "model.pt")
-    return evaluate_model(model, _model_description(run_dir), config["scenarios"], config["id_mode"], root, run_dir,
-                          progress, device, videos, references)
+    return evaluate_model(model, _model_description(run_dir), config["scenarios"], config["id_mode"], root,
+                          out_dir or run_dir, progress, device, videos, references, split)
 
 
 def evaluate_checkpoint(checkpoint: str, data_root: Path, out_dir: Path, scenarios=None, progress: bool = True,
-                        device: str | torch.device = "cpu") -> str:
+                        device: str | torch.device = "cpu", split: str | None = None) -> str:
     """Evaluate a bundled model (by name: ``bundled_checkpoints()``) or a model file on ``data_root``.
 
     A bundled model is evaluated on its own scenario unless ``scenarios`` says otherwise."""
@@ -261,17 +265,18 @@ def evaluate_checkpoint(checkpoint: str, data_root: Path, out_dir: Path, scenari
     scenarios = list(scenarios or info.get("scenarios") or ["bowling", "cube_stacks"])
     description = f"{path}" + (f" ({info['description']})" if info.get("description") else "")
     return evaluate_model(DynamicsModel.load(path), description, scenarios, info.get("id_mode", "vote"),
-                          Path(data_root), out_dir, progress, device)
+                          Path(data_root), out_dir, progress, device, split=split)
 
 
 SUMMARY_KEYS = ("PSNR", "SSIM", "LPIPS", "CD", "delta_avg", "outcome_accuracy")
 
 
-def summarize_runs(run_dirs: list[Path]) -> str:
-    """Mean +- std over runs (e.g. seeds) of every metric in their eval.json, as one table per scenario."""
+def summarize_runs(run_dirs: list[Path], folder: str = "") -> str:
+    """Mean +- std over runs (e.g. seeds) of every metric in their eval.json (in the run folder, or in its
+    subfolder ``folder``: "cross" for the cross-simulator split), as one table per scenario."""
     results = []
     for run in run_dirs:
-        path = Path(run) / "eval.json"
+        path = Path(run) / folder / "eval.json"
         if not path.is_file():
             raise ValueError(f"run: {path} does not exist (evaluate the run first)")
         results.append(json.loads(path.read_text()))

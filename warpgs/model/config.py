@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 
 from ..kernels.neighbors import KNN_MAX_K
 from ..utils.checks import check_int
+from .priors import PRIORS
 
 __all__ = ["ModelConfig"]
 
@@ -46,6 +47,11 @@ class ModelConfig:
             baseline, warpgs.model.networks.gs_dynamics; its settings in ``gs_dynamics``, a dict of
             GSDynamicsConfig fields).
         parameterisation: "velocity" (x_{t+1} = x_t + v) or "acceleration" (x_{t+1} = x_t + v_t + a).
+        prior: the step the network corrects (warpgs.model.priors): "none" (the paper's: the output
+            is the motion, decoded by ``parameterisation``), "still" (x_t + correction) or
+            "ballistic" (constant velocity + gravity, each object lifted onto the table, +
+            correction); with a prior the correction starts at zero and ``parameterisation``
+            must be "velocity".
         object_centric: Object / Relational PointConv split by object IDs; False = one conv
             over all neighbours, every Gaussian one object (the ablation), which also
             disables pose fitting.
@@ -86,6 +92,7 @@ class ModelConfig:
 
     architecture: str = "warpgs"
     parameterisation: str = "velocity"
+    prior: str = "none"
     object_centric: bool = True
     pose_fitting: bool = True
     k: tuple[int, int, int] = (16, 16, 16)
@@ -113,6 +120,11 @@ class ModelConfig:
             raise ValueError(f"architecture: expected one of {sorted(NETWORKS)}, got {self.architecture!r}")
         if self.parameterisation not in ("velocity", "acceleration"):
             raise ValueError(f"parameterisation: expected 'velocity' or 'acceleration', got {self.parameterisation!r}")
+        if self.prior not in PRIORS:
+            raise ValueError(f"prior: expected one of {PRIORS}, got {self.prior!r}")
+        if self.prior != "none" and self.parameterisation != "velocity":
+            raise ValueError(f"prior: {self.prior!r} is corrected by the network's output, which needs "
+                             f"parameterisation 'velocity', got {self.parameterisation!r}")
         for name, choices in (("block", BLOCKS), ("pooling", POOLINGS), ("id_similarity", ID_SIMILARITIES),
                               ("normaliser", NORMALISERS), ("rigid_fit_ids", RIGID_FIT_IDS)):
             if getattr(self, name) not in choices:

@@ -65,9 +65,13 @@ class TrainConfig:
 
     validation_scenes: training scenes per scenario (the last ones) held back and evaluated
         after every epoch (CD, delta_avg into metrics.jsonl and the learning-curve plot).
+    cross_data: a second test root the final model is also evaluated on (into ``run/cross/``): "auto"
+        (the embedded cross-simulator split when ``data`` is the embedded default, else none), a
+        dataset root, or None (none).
     """
 
     data: str | None = None
+    cross_data: str | None = "auto"
     scenarios: tuple[str, ...] = ("bowling", "cube_stacks")
     future: int = 3  # K
     batch_size: int = 12

@@ -16,7 +16,7 @@ import torch
 from tqdm import tqdm
 
 from ..baselines import REFERENCE_PREDICTORS
-from ..data import Sample, SceneDataset, default_dataset_root
+from ..data import Sample, SceneDataset, cross_dataset_root, default_dataset_root
 from ..eval import EVAL_MIN_GS_FRAMES, evaluate_predictor, evaluate_run
 from ..formats.checkpoint import config_hash, digest, load_checkpoint, save_checkpoint
 from ..model import DynamicsModel, rollout
@@ -248,8 +248,19 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, stop_after_step
         run.model.save(run_dir / "model.pt")
         if cfg.evaluate:
             print(evaluate_run(run_dir, root, progress=progress, device=world.device))
+            cross = _cross_root(cfg, progress)
+            if cross is not None:
+                print(evaluate_run(run_dir, cross, progress=progress, device=world.device, out_dir=run_dir / "cross",
+                                   split="cross-simulator split"))
     world.barrier()
     return run.model
+
+
+def _cross_root(cfg: TrainConfig, progress: bool) -> Path | None:
+    """The root of ``cfg.cross_data`` ("auto": the embedded cross-simulator split beside the embedded data)."""
+    if cfg.cross_data == "auto":
+        return None if cfg.data else cross_dataset_root(progress=progress)
+    return None if cfg.cross_data is None else Path(cfg.cross_data)
 
 
 @dataclasses.dataclass(eq=False)

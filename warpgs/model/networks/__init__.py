@@ -17,11 +17,14 @@ from typing import TYPE_CHECKING
 import torch
 from torch import nn
 
+from ..priors import prior_step
+
 if TYPE_CHECKING:
     from ..config import ModelConfig
     from ..dynamics import StepPlan
 
-__all__ = ["NETWORKS", "DynamicsNetwork", "input_features", "predicted_positions", "register_network"]
+__all__ = ["NETWORKS", "DynamicsNetwork", "input_features", "predicted_positions", "register_network",
+           "start_at_prior"]
 
 NETWORKS: dict[str, type[DynamicsNetwork]] = {}
 
@@ -72,11 +75,26 @@ def input_features(positions: torch.Tensor, config: ModelConfig) -> torch.Tensor
                       x_prev[:, 2:] / config.height_scale, x_t[:, 2:] / config.height_scale], dim=1)
 
 
-def predicted_positions(x_t: torch.Tensor, v_t: torch.Tensor, output: torch.Tensor,
+def predicted_positions(positions: torch.Tensor, output: torch.Tensor, group: torch.Tensor, num_groups: int,
                         config: ModelConfig) -> torch.Tensor:
-    """Predicted positions from a network's normalised output (the parameterisation's decoder)."""
+    """Predicted positions at t+1 from (3, P, 3) positions and a network's normalised output (P, 3):
+    the prior step plus the output as a correction (``config.prior``), or without a prior the output
+    decoded by ``config.parameterisation``. ``group`` (P,) numbers each point's (scene, object) in
+    [0, num_groups), which the ballistic prior lifts onto the table as one."""
+    x_prev, x_t = positions[1], positions[2]
     motion = output * config.velocity_scale
-    return x_t + motion if config.parameterisation == "velocity" else x_t + v_t + motion
+    if config.prior != "none":
+        return prior_step(config.prior, x_prev, x_t, group, num_groups) + motion
+    return x_t + motion if config.parameterisation == "velocity" else x_t + (x_t - x_prev) + motion
+
+
+def start_at_prior(head: nn.Module, config: ModelConfig) -> None:
+    """With a prior, zero the last Linear layer of ``head`` (the correction), so an untrained model is its prior."""
+    if config.prior == "none":
+        return
+    last = [m for m in head.modules() if isinstance(m, nn.Linear)][-1]
+    nn.init.zeros_(last.weight)
+    nn.init.zeros_(last.bias)
 
 
 for _module in pkgutil.iter_modules(__path__):

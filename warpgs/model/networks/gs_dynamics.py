@@ -28,7 +28,7 @@ from ...core.gaussians import scene_index
 from ...kernels.neighbors import KNN_MAX_K
 from ...utils.checks import check_int
 from ..config import ModelConfig
-from . import DynamicsNetwork, input_features, predicted_positions, register_network
+from . import DynamicsNetwork, input_features, predicted_positions, register_network, start_at_prior
 
 __all__ = ["GSDynamicsConfig", "GSDynamicsNet"]
 
@@ -73,6 +73,7 @@ class GSDynamicsNet(DynamicsNetwork):
         self.update = nn.ModuleList(_mlp(2 * h, h, h) for _ in range(self.config.steps))
         self.root = nn.ModuleList(_mlp(h, h, h) for _ in range(self.config.steps))
         self.decoder = _mlp(h, h, 3)
+        start_at_prior(self.decoder, config)
 
     def forward(self, positions, object_ids, membership, offsets, plan=None):
         """Each object is the argmax of ``membership``; ``object_ids`` and ``plan`` are not used."""
@@ -104,7 +105,7 @@ class GSDynamicsNet(DynamicsNetwork):
             # Object root node: mean of its particles, broadcast back (leaf -> root -> leaf).
             pooled = torch.zeros(len(counts), h.shape[1], dtype=h.dtype, device=h.device).index_add(0, control_group, h)
             h = h + root(pooled / counts[:, None])[control_group]
-        predicted = predicted_positions(x_t, v_t, self.decoder(h), self.model_config)
+        predicted = predicted_positions(control, self.decoder(h), control_group, len(counts), self.model_config)
         R, t = ops.fit_rigid(x_t, predicted, control_group, len(counts))
         fitted = torch.einsum("pij,pj->pi", R[control_group], x_t) + t[control_group]
         return self._skin(positions[2], group, x_t, fitted, control_group, R), R[group]

@@ -11,7 +11,7 @@ from ..config import ModelConfig
 from ..hierarchy import PAIRS, build_hierarchy
 from ..rotations import rotation_6d_to_matrix
 from ..unet import UNet
-from . import DynamicsNetwork, input_features, predicted_positions, register_network
+from . import DynamicsNetwork, input_features, predicted_positions, register_network, start_at_prior
 
 __all__ = ["KNN_REPLAN_STEPS", "ObjectCentricNetwork"]
 
@@ -35,6 +35,7 @@ class ObjectCentricNetwork(UNet, DynamicsNetwork):
         # The 6D rotation head predicts an offset from the identity; a buffer, so a step makes no
         # host-to-device copy (not saved: checkpoints are unchanged).
         self.register_buffer("_identity_6d", torch.tensor([1.0, 0, 0, 0, 1.0, 0]), persistent=False)
+        start_at_prior(self.head, config)
         # knn search stages per level pair, reused for KNN_REPLAN_STEPS steps: each plan costs a
         # host read, and any plan gives the same neighbours (only speed depends on it).
         self._knn_stages: dict = {}
@@ -42,7 +43,7 @@ class ObjectCentricNetwork(UNet, DynamicsNetwork):
 
     def forward(self, positions, object_ids, membership, offsets, plan=None):
         cfg = self.config
-        x_t, v_t = positions[2], positions[2] - positions[1]
+        x_t = positions[2]
         if plan is None:
             if self._knn_plan_steps % KNN_REPLAN_STEPS == 0:
                 self._knn_stages.clear()
@@ -54,10 +55,12 @@ class ObjectCentricNetwork(UNet, DynamicsNetwork):
             overflow = torch.stack([count > cap for count, cap in zip(hierarchy.counts, plan.capacities)]).any()
             plan.flags.bitwise_or_(overflow.int() * plan.FLAG_OVERFLOW)
         out = super().forward(input_features(positions, cfg), hierarchy)
-        predicted = predicted_positions(x_t, v_t, out[:, :3], cfg)
+        num_scenes, m = len(offsets) - 1, membership.shape[1]
+        own = scene_index(offsets, len(x_t)) * m + membership.argmax(1)  # each Gaussian's (scene, object)
+        predicted = predicted_positions(positions, out[:, :3], own, num_scenes * m, cfg)
         if cfg.pose_fitting:
             hard = object_ids.ndim == 1 or cfg.rigid_fit_ids == "argmax"
-            return self._fit_objects(x_t, predicted, membership, offsets, hard)
+            return self._fit_objects(x_t, predicted, membership, offsets, own, hard)
         return predicted, rotation_6d_to_matrix(out[:, 3:] + self._identity_6d.to(out.dtype))
 
     def plan_levels(self, x_t, membership, offsets):
@@ -66,20 +69,20 @@ class ObjectCentricNetwork(UNet, DynamicsNetwork):
         return hierarchy.counts, {pair: stages[pair] for pair in PAIRS}
 
     @staticmethod
-    def _fit_objects(x_t, predicted, ids, offsets, hard: bool):
+    def _fit_objects(x_t, predicted, ids, offsets, own, hard: bool):
         """Best rigid motion of every (scene, object) from the predicted one, weighted by membership.
 
-        Each Gaussian then moves with the rigid motion of its most likely object. ``hard`` fits
+        Each Gaussian then moves with the rigid motion of its most likely object (``own``: its
+        (scene, object) number, scene * M + argmax of its ID vector). ``hard`` fits
         each Gaussian into that object only (for hard ids the same sums, without the zero
         weights; for soft ids ``ModelConfig.rigid_fit_ids="argmax"``).
         """
         num_scenes, m = len(offsets) - 1, ids.shape[1]
-        scene = scene_index(offsets, len(x_t))
-        own = scene * m + ids.argmax(1)
         if hard:
             R, t = ops.fit_rigid(x_t, predicted, own, num_scenes * m)
         else:
             # Every Gaussian enters the fit of each object with its membership as weight.
+            scene = own // m
             segments = (scene[:, None] * m + torch.arange(m, device=x_t.device)).reshape(-1)
             src = x_t[:, None, :].expand(-1, m, -1).reshape(-1, 3)
             dst = predicted[:, None, :].expand(-1, m, -1).reshape(-1, 3)
