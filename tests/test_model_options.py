@@ -228,8 +228,9 @@ def test_rigid_fit_ids(monkeypatch, rule, hard):
     # The argmax fit of soft ids is the hard-id fit of their argmax.
     x, target = positions[2], positions[2] + torch.randn(len(ids), 3) * 0.001
     offsets = torch.tensor([0, len(ids)])
-    a = ObjectCentricNetwork._fit_objects(x, target, soft, offsets, hard=True)
-    b = ObjectCentricNetwork._fit_objects(x, target, torch.eye(3)[soft.argmax(1)], offsets, hard=True)
+    own = soft.argmax(1)  # one scene: (scene, object) numbers are the objects
+    a = ObjectCentricNetwork._fit_objects(x, target, soft, offsets, own, hard=True)
+    b = ObjectCentricNetwork._fit_objects(x, target, torch.eye(3)[own], offsets, own, hard=True)
     assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])
 
 

@@ -83,7 +83,8 @@ def test_a_run_stopped_by_its_time_budget_resumes_mid_epoch_as_if_never_stopped(
 
 def test_training_reduces_the_loss_and_evaluates(tiny_root, tmp_path):
     cfg = tiny_config(tiny_root, evaluate=True, epochs=4, samples_per_scene=8, hard_example_mining=False,
-                      optimizer={"lr": 3e-3, "warmup_epochs": 0.0}, rotation_augmentation=False)
+                      optimizer={"lr": 3e-3, "warmup_epochs": 0.0}, rotation_augmentation=False,
+                      cross_data=str(tiny_root))
     torch.manual_seed(cfg.seed)
     initial = wg.DynamicsModel(cfg.model)  # the run starts from these weights
     trained = train(cfg, tmp_path / "run", progress=False)
@@ -104,6 +105,9 @@ def test_training_reduces_the_loss_and_evaluates(tiny_root, tmp_path):
     assert (tmp_path / "run" / "videos" / "bowling" / "scene_00000.mp4").stat().st_size > 0
     assert (tmp_path / "run" / "plots" / "bowling_position_error_cm_per_frame.png").exists()
     assert any((tmp_path / "run" / "tensorboard").iterdir())
+    # The second test root (the cross-simulator split by default) is reported on its own.
+    assert "cross-simulator split" in (tmp_path / "run" / "cross" / "eval.md").read_text()
+    assert set(json.loads((tmp_path / "run" / "cross" / "eval.json").read_text())) == {"bowling"}
 
 
 def test_resume_refuses_a_different_configuration(tiny_root, tmp_path):

@@ -51,7 +51,10 @@ __all__ = ["generate_scene", "generate_dataset", "generate_benchmark", "BENCHMAR
 
 MIN_MASK_FRACTION = 30 / (640 * 480)  # a pose is estimated only where the mask has >= 30 px at 640x480
 FIRST_FRAME_RANGE = (10, 61)  # a scene's first video frame is drawn from [10, 61), as the release's start mid-video
-VISIBLE_DEPTH_TOLERANCE = 0.015  # [m] a point this close behind a depth image's surface counts as seen
+# A point counts as seen where it lies at most this far behind a depth image's surface: 2 mm plus one
+# pixel's footprint at its depth (a pixel's one depth stands for a slanted patch of surface).
+VISIBLE_DEPTH_TOLERANCE = 0.002  # [m]
+VISIBLE_DEPTH_PIXELS = 1.0
 MIN_UNSEEN_KEPT = 8  # Gaussians an object seen by no camera keeps (its least hidden surface points)
 
 
@@ -123,10 +126,11 @@ def surface_gaussians(meshes, colours, poses, per_object: int, rng, seen=None) -
                      object_ids=torch.from_numpy(np.concatenate(ids)).long())
 
 
-def depth_visibility(cams: Cameras, depth: np.ndarray, tolerance: float = VISIBLE_DEPTH_TOLERANCE):
+def depth_visibility(cams: Cameras, depth: np.ndarray):
     """``seen`` for :func:`surface_gaussians`: how far [m] points lie behind the surface of the depth
     images ``depth`` (C, H, W; 0 = background) of ``cams``, the least over the cameras that hold them in
-    view, less ``tolerance``; points no camera holds in view get +inf."""
+    view, less the tolerance (``VISIBLE_DEPTH_TOLERANCE`` + ``VISIBLE_DEPTH_PIXELS`` footprints);
+    points no camera holds in view get +inf."""
     K, w2c = cams.K.double().numpy(), cams.w2c.double().numpy()
 
     def seen(points: np.ndarray) -> np.ndarray:
@@ -142,6 +146,7 @@ def depth_visibility(cams: Cameras, depth: np.ndarray, tolerance: float = VISIBL
             surface = np.zeros(len(points))
             surface[inside] = depth[v, row[inside], col[inside]]
             inside &= (surface > 0) & np.isfinite(surface)
+            tolerance = VISIBLE_DEPTH_TOLERANCE + VISIBLE_DEPTH_PIXELS * z / K[v, 0, 0]
             behind = np.where(inside, z - surface - tolerance, np.inf)
             best = np.minimum(best, behind)
         return best

@@ -95,7 +95,7 @@ class SceneVariation:
     gaussians_per_object: (low, high) drawn per scene; (n, n) for a fixed count.
     pose_noise: the per-camera pose-estimate errors' sigma (drawn in 1-5 mm and 0.5-2 degrees) times
         a factor drawn per scene in this range.
-    visible_only: Gaussians only on surface a camera sees (within 1.5 cm of its depth image), as a
+    visible_only: Gaussians only on surface a camera sees (within 2 mm and a pixel of its depth image), as a
         Gaussian-splatting fit has none on faces pressed to the table or to another object.
     """
 

@@ -4,7 +4,9 @@ With a prior the network predicts a correction to a prior step instead of the ne
 x_{t+1} = prior(x_{t-1}, x_t) + correction, the correction's last layer starting at zero, so an
 untrained model is the prior. "none" is the paper's formulation (the output is the motion, as
 ``ModelConfig.parameterisation`` decodes it); "still" is x_t; "ballistic" is constant velocity plus
-gravity, each object lifted back onto the table plane (z = 0) where the step would sink it.
+gravity, each object lifted back onto the table plane (z = 0) where the step would sink it. A network
+applies the prior to the points it predicts: GS-Dynamics* to its control particles (voxel means),
+whose lowest lies above an object's lowest Gaussian, so its table clip is coarser.
 """
 
 from __future__ import annotations

@@ -1,0 +1,194 @@
+"""Varied training data, the cross-simulator split and the physics priors."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from warpgs.baselines import REFERENCE_PREDICTORS
+from warpgs.core.cameras import Cameras
+from warpgs.data.default import CROSS_SPEC, DEFAULT_SPEC
+from warpgs.data.generate import depth_visibility, generate_benchmark, surface_gaussians
+from warpgs.data.simulate import SimObject, SimScene, body_poses, sample_scene, simulate
+from warpgs.data.variation import CROSS, VARIED, SceneRanges, SceneVariation, scene_rig, variation_from_spec
+from warpgs.model import DynamicsModel, ModelConfig
+from warpgs.model.priors import GRAVITY_PER_FRAME2
+from warpgs.utils.conventions import FPS
+
+
+def test_default_specs_vary_and_cross_differs_in_engine_rig_and_density():
+    varied, cross = variation_from_spec(DEFAULT_SPEC), variation_from_spec(CROSS_SPEC)
+    assert varied == VARIED and cross == CROSS
+    assert varied.simulator == "xpbd" and cross.simulator == "mujoco"
+    assert CROSS_SPEC["rig"] != DEFAULT_SPEC["rig"] and varied.visible_only and cross.visible_only
+    assert cross.gaussians_per_object[0] > DEFAULT_SPEC["gaussians_per_object"]
+    assert variation_from_spec({}) == SceneVariation()  # no "variation": the fixed scheme
+    json.dumps(DEFAULT_SPEC), json.dumps(CROSS_SPEC)  # the specs are recorded in benchmark.json
+
+
+@pytest.mark.parametrize("value, match", [
+    ({"simulator": "bullet"}, "variation.simulator"),
+    ({"rig_jitter": 2.0}, "variation.rig_jitter"),
+    ({"gaussians_per_object": [50, 10]}, "variation.gaussians_per_object"),
+    ({"scene_ranges": {"pin_radius": [0.02, 0.01]}}, "scene_ranges.pin_radius"),
+    ({"scene_ranges": {"pin_layouts": ["circle"]}}, "scene_ranges.pin_layouts"),
+    ({"scene_ranges": {"cubes": [0, 4]}}, "scene_ranges.cubes"),
+    ({"scene_ranges": {"pins": [3, 40]}}, "at most 21 pins"),
+    ({"scene_ranges": {"colour": 1}}, "colour"),
+])
+def test_bad_variation_names_the_field(value, match):
+    with pytest.raises(ValueError, match=match):
+        variation_from_spec({"variation": value})
+
+
+def test_fixed_ranges_draw_the_fixed_scheme_and_varied_ranges_stay_inside_theirs():
+    for scenario in ("bowling", "cube_stacks"):
+        a, b = sample_scene(scenario, 11), sample_scene(scenario, 11, SceneRanges())
+        assert [(o.size, o.mass, o.position) for o in a.objects] == [(o.size, o.mass, o.position) for o in b.objects]
+    ranges = VARIED.scene_ranges
+    layouts, rolling = set(), 0
+    for seed in range(40):
+        scene = sample_scene("bowling", seed, ranges)
+        pins = [o for o in scene.objects if o.kind == "pin"]
+        ball = scene.objects[0]
+        assert ranges.pins[0] <= len(pins) <= ranges.pins[1]
+        assert ranges.restitution[0] <= scene.restitution <= ranges.restitution[1]
+        jitter = 1 + ranges.pin_size_jitter
+        assert all(ranges.pin_radius[0] / jitter <= p.size[0] <= ranges.pin_radius[1] * jitter for p in pins)
+        # Pins stand on the table and do not overlap.
+        assert all(abs(p.position[2] - (p.size[0] + p.size[1])) < 1e-9 for p in pins)
+        xy = np.array([p.position[:2] for p in pins])
+        gaps = np.linalg.norm(xy[:, None] - xy[None], axis=2) + np.eye(len(pins))
+        assert gaps.min() > 1.9 * min(p.size[0] for p in pins)
+        rolling += np.linalg.norm(ball.spin) > 0
+        if np.linalg.norm(ball.spin):  # rolling without slipping: |w| r = |v|, w across v
+            assert np.linalg.norm(ball.spin) * ball.size[0] == pytest.approx(np.linalg.norm(ball.velocity))
+            assert abs(np.dot(ball.spin, ball.velocity)) < 1e-9
+        layouts.add(len({round(float(np.linalg.norm(p.position[:2] - xy[0])), 4) for p in pins}))
+    assert 5 <= rolling <= 35  # about half the balls roll
+
+
+@pytest.mark.parametrize("simulator", ["xpbd", "mujoco"])
+def test_both_engines_drop_a_cube_at_g_and_rest_it_on_the_table(simulator):
+    cube = SimObject("cube", (0.06,), 0.1, 0.5, (0.5, 0.5, 0.5), (0.0, 0.0, 0.5))
+    z = np.array([state.body_q.numpy()[0, 2] for _, _, state in simulate(SimScene("cube_stacks", 0, [cube], 0.5),
+                                                                          45, simulator=simulator)])
+    t = np.arange(6) / FPS
+    assert z[:6] == pytest.approx(0.5 - 0.5 * 9.81 * t ** 2, abs=2e-3)  # free fall before it lands
+    assert z[-1] == pytest.approx(0.03, abs=2e-3)  # at rest on the table, half an edge up
+
+
+def test_mujoco_spins_a_rolling_ball_like_xpbd():
+    ball = SimObject("ball", (0.035,), 0.3, 0.5, (0.5, 0.5, 0.5), (0.0, 0.0, 0.035), (1.0, 0.0, 0.0),
+                     (0.0, 1.0 / 0.035, 0.0))
+    ends = {}
+    for simulator in ("xpbd", "mujoco"):
+        states = [body_poses(s.body_q.numpy())[0] for _, _, s in simulate(SimScene("bowling", 0, [ball], 0.5), 10,
+                                                                            simulator=simulator)]
+        ends[simulator] = states[-1][:3, 3]
+    for end in ends.values():  # 9 frames at ~1 m/s: rolling keeps its speed
+        assert end[0] == pytest.approx(9 / FPS, rel=0.1) and abs(end[2] - 0.035) < 2e-3
+
+
+def test_visible_only_gaussians_leave_out_the_face_on_the_table():
+    import trimesh
+
+    edge = 0.1
+    cams = Cameras.ring(4, radius=0.6, elevation=0.5, target=(0, 0, 0.05), width=160, height=120)
+    pose = np.eye(4)
+    pose[2, 3] = edge / 2
+    # The depth images of the cube resting on the table (z = 0), ray cast per pixel (slab test).
+    depth = np.zeros((4, 120, 160))
+    v, u = np.mgrid[0:120, 0:160]
+    lo, hi = np.array([-edge / 2, -edge / 2, 0.0]), np.array([edge / 2, edge / 2, edge])
+    for c in range(4):
+        K, c2w = cams.K[c].double().numpy(), cams.c2w[c].double().numpy()
+        rays = np.stack([(u + 0.5 - K[0, 2]) / K[0, 0], (v + 0.5 - K[1, 2]) / K[1, 1], np.ones_like(u, float)], -1)
+        dirs, eye = rays.reshape(-1, 3) @ c2w[:3, :3].T, c2w[:3, 3]  # z-depth = ray parameter for these rays
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t0, t1 = (lo - eye) / dirs, (hi - eye) / dirs
+        near, far = np.minimum(t0, t1).max(1), np.maximum(t0, t1).min(1)
+        table = np.where(dirs[:, 2] < 0, -eye[2] / dirs[:, 2], 0.0)
+        depth[c] = np.where((near <= far) & (near > 0), near, table).reshape(120, 160)
+    rng = np.random.default_rng(0)
+    everything = surface_gaussians([trimesh.creation.box(extents=[edge] * 3)], [(0.5, 0.5, 0.5)], [pose], 400, rng)
+    seen = surface_gaussians([trimesh.creation.box(extents=[edge] * 3)], [(0.5, 0.5, 0.5)], [pose], 400, rng,
+                             depth_visibility(cams, depth))
+    bottom = lambda g, inset=0.0: int(((g.means[:, 2] < 1e-4)  # noqa: E731
+                                       & (g.means[:, :2].abs().amax(1) < edge / 2 - inset)).sum())
+    # The face on the table is left out, but for a rim within the depth images' resolution.
+    assert bottom(everything) > 30 and bottom(seen) < bottom(everything) / 4 and bottom(seen, inset=0.015) == 0
+    assert len(seen) == 400  # enough of the seen surface to keep the count
+    assert float(seen.means[:, 2].max()) == pytest.approx(edge, abs=1e-4)  # the top face is seen
+
+
+def test_scene_rig_jitters_per_scene_within_its_bounds():
+    base = Cameras.from_rig("table4", width=160, height=120)
+    assert torch.equal(scene_rig("table4", 160, 120, 0.0, 5).w2c, base.w2c)
+    a, b = scene_rig("table4", 160, 120, 0.3, 5), scene_rig("table4", 160, 120, 0.3, 6)
+    assert not torch.allclose(a.w2c, b.w2c) and torch.equal(a.w2c, scene_rig("table4", 160, 120, 0.3, 5).w2c)
+    distance = a.centers[:, :2].norm(dim=1)
+    assert ((distance > 0.9 * 0.65) & (distance < 0.9 * 1.65)).all()
+    with pytest.raises(ValueError, match="unknown camera rig"):
+        scene_rig("nowhere", 160, 120, 0.3, 5)
+
+
+def test_cross_scenes_are_mujoco_scenes_on_the_cross_rig(tmp_path):
+    spec = {**CROSS_SPEC, "name": "cross-test", "num_frames": 6, "scenes": {"cube_stacks": {"test": 1}}}
+    (scene,) = generate_benchmark(tmp_path, spec, progress=False)
+    params = json.loads((scene / "gt" / "sim_params.json").read_text())
+    assert params["simulator"].startswith("newton SolverMuJoCo") and params["cameras"] == 3
+    assert params["gaussians_per_object"] == 150 and params["visible_only"]
+    assert len(json.loads((scene / "camera_meta.json").read_text())["cam_id"]) == 3
+
+
+def _window(n_objects=3, per_object=40, falling=True):
+    """Positions (3, N, 3) of cubes moving rigidly: one falling, one resting on the table, one sliding."""
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(-0.02, 0.02, (n_objects, per_object, 3))
+    pts[..., 2] -= pts[..., 2].min(1, keepdims=True)  # on the table
+    pts[0, :, 2] += 0.3  # in the air
+    v = np.zeros((n_objects, 3))
+    v[0, 2] = -0.02 if falling else 0.0
+    v[2, 0] = 0.01
+    x = np.stack([pts + (k - 2) * v[:, None] for k in range(3)]).reshape(3, -1, 3)
+    ids = np.repeat(np.arange(n_objects), per_object)
+    return torch.tensor(x, dtype=torch.float32), torch.from_numpy(ids)
+
+
+@pytest.mark.parametrize("architecture", ["warpgs", "gs_dynamics"])
+def test_an_untrained_model_is_its_prior(architecture):
+    x, ids = _window()
+    q = torch.zeros(len(ids), 4)
+    q[:, 0] = 1
+    still = DynamicsModel(ModelConfig(architecture=architecture, prior="still"))
+    assert torch.allclose(still(x, q, ids)[0], x[2], atol=1e-6)
+    ballistic = DynamicsModel(ModelConfig(architecture=architecture, prior="ballistic"))
+    predicted = ballistic(x, q, ids)[0]
+    expected = REFERENCE_PREDICTORS["constant velocity + gravity"](x, q, ids, 1)[0][0]
+    # GS-Dynamics* lifts its control particles (4 cm voxel means), which lie above an object's lowest
+    # Gaussian: a resting object may sink by up to one frame's gravity.
+    lift_error = 1e-5 if architecture == "warpgs" else GRAVITY_PER_FRAME2 + 1e-4
+    assert torch.allclose(predicted, expected, atol=lift_error)
+    # The falling cube gains g / FPS^2, the resting one is lifted back onto the table, the sliding one slides on.
+    assert float((predicted - x[2])[:40, 2].mean()) == pytest.approx(-0.02 - GRAVITY_PER_FRAME2, abs=1e-5)
+    assert float((predicted - x[2])[40:80].abs().max().detach()) < lift_error
+    assert float((predicted - x[2])[80:, 0].mean()) == pytest.approx(0.01, abs=1e-6)
+    none = DynamicsModel(ModelConfig(architecture=architecture))
+    assert float((none(x, q, ids)[0] - x[2]).abs().max().detach()) > 1e-4  # the paper's model starts anywhere
+
+
+def test_priors_learn_corrections_and_are_checked():
+    model = DynamicsModel(ModelConfig(prior="ballistic"))
+    x, ids = _window()
+    q = torch.zeros(len(ids), 4)
+    q[:, 0] = 1
+    loss = (model(x, q, ids)[0] - x[2]).square().sum()
+    loss.backward()
+    assert float(model.net.head[-1].weight.grad.abs().sum()) > 0  # the zero correction still gets gradients
+    with pytest.raises(ValueError, match="prior"):
+        ModelConfig(prior="gravity")
+    with pytest.raises(ValueError, match="parameterisation 'velocity'"):
+        ModelConfig(prior="still", parameterisation="acceleration")
+    assert ModelConfig.from_dict({k: v for k, v in ModelConfig().to_dict().items() if k != "prior"}).prior == "none"
