@@ -116,8 +116,12 @@ PRESETS = {
     # quick: CPU-sized (README's first command), both scenarios in one run (reported per scenario), on the
     # position loss alone: on 2 cores the rendering term costs a quarter more per step and, measured over the
     # same 192 steps, gave a weaker model on cube stacks (docs/architecture.md, "The default CPU run").
+    # Its network corrects the ballistic prior (constant velocity + gravity, lifted onto the table): of the
+    # priors it learned the most in the budget and carried over best to the cross-simulator split
+    # (docs/results.md, "Physics priors").
     "quick": dict(batch_size=4, epochs=8, samples_per_scene=8, hard_example_mining=False, validation_scenes=1,
-                  loss=dict(lambda_rend=0.0), optimizer=dict(warmup_epochs=0.5, milestones=(0.6, 0.85))),
+                  loss=dict(lambda_rend=0.0), optimizer=dict(warmup_epochs=0.5, milestones=(0.6, 0.85)),
+                  model=dict(prior="ballistic")),
     # paper: one scenario per run (--scenario), the released objective, schedule and augmentation.
     "paper": dict(batch_size=12, epochs=50, samples_per_scene=10, hard_example_mining=True, validation_scenes=2,
                   loader_workers=8,
