@@ -22,3 +22,22 @@ def test_a_bundled_model_is_evaluated_on_any_data_root(tmp_path):
     report = evaluate_checkpoint("default_quick", FIXTURE_ROOT, tmp_path, ["bowling"], progress=False)
     assert "## bowling (1 test scenes)" in report and "default_quick.pt" in report
     assert (tmp_path / "eval.json").is_file() and (tmp_path / "videos" / "bowling" / "scene_00000.mp4").is_file()
+
+
+@pytest.mark.xfail(strict=True, reason="measured 2026-12-21: CD 59.2 vs 16.2 cm, delta_avg 16.5 vs 59.5 %; the "
+                   "fixture's pins rise under the ballistic prior's learned gravity cancelling, and its Gamma noise "
+                   "(<= 0.05 in views that do not see a Gaussian) outvotes the ball's ids (issue 36's closing note)")
+def test_the_default_model_beats_stay_still_on_the_other_engines_fixture_scene():
+    """The vendored fixture was simulated and rendered by another engine (MuJoCo), not by warpgs's generator."""
+    from warpgs.baselines import REFERENCE_PREDICTORS
+    from warpgs.data import SceneDataset
+    from warpgs.eval import evaluate_predictor
+    from warpgs.model import rollout
+
+    model = wg.DynamicsModel.from_pretrained().eval()
+    ds = SceneDataset(FIXTURE_ROOT, "bowling", "test", future=1)
+    trained = evaluate_predictor(lambda x, q, i, s: rollout(model, x, q, i, s), ds, images=False)
+    still = evaluate_predictor(REFERENCE_PREDICTORS["stay still"], ds, images=False)
+    assert trained["CD"] < still["CD"] and trained["delta_avg"] > still["delta_avg"], (trained["CD"], still["CD"],
+                                                                                     trained["delta_avg"],
+                                                                                     still["delta_avg"])
