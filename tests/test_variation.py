@@ -172,9 +172,9 @@ def test_an_untrained_model_is_its_prior(architecture):
     lift_error = 1e-5 if architecture == "warpgs" else GRAVITY_PER_FRAME2 + 1e-4
     assert torch.allclose(predicted, expected, atol=lift_error)
     # The falling cube gains g / FPS^2, the resting one is lifted back onto the table, the sliding one slides on.
-    assert float((predicted - x[2])[:40, 2].mean()) == pytest.approx(-0.02 - GRAVITY_PER_FRAME2, abs=1e-5)
+    assert float((predicted - x[2])[:40, 2].mean().detach()) == pytest.approx(-0.02 - GRAVITY_PER_FRAME2, abs=1e-5)
     assert float((predicted - x[2])[40:80].abs().max().detach()) < lift_error
-    assert float((predicted - x[2])[80:, 0].mean()) == pytest.approx(0.01, abs=1e-6)
+    assert float((predicted - x[2])[80:, 0].mean().detach()) == pytest.approx(0.01, abs=1e-6)
     none = DynamicsModel(ModelConfig(architecture=architecture))
     assert float((none(x, q, ids)[0] - x[2]).abs().max().detach()) > 1e-4  # the paper's model starts anywhere
 
