@@ -253,12 +253,17 @@ class Cameras:
     @classmethod
     def from_rig(cls, name: str = "table4", **overrides) -> "Cameras":
         """A rig shipped in ``assets/rigs/<name>.json`` (arguments of :meth:`ring`), with overrides."""
+        return cls.ring(**{**cls.rig_parameters(name), **overrides})
+
+    @staticmethod
+    def rig_parameters(name: str) -> dict:
+        """The :meth:`ring` arguments of the rig shipped in ``assets/rigs/<name>.json``."""
         rigs = resources.files("warpgs.assets") / "rigs"
         path = rigs / f"{name}.json"
         if not path.is_file():
             known = sorted(p.name[:-5] for p in rigs.iterdir() if p.name.endswith(".json"))
             raise ValueError(f"name: unknown camera rig {name!r}, shipped rigs are {known}")
-        return cls.ring(**{**json.loads(path.read_text()), **overrides})
+        return json.loads(path.read_text())
 
     # -- camera_meta.json ----------------------------------------------------------------
     @classmethod

@@ -220,7 +220,7 @@ def generate_scene(out_dir: Path, scenario: str, seed: int, cams: Cameras, num_f
     if variation.gaussians_per_object is not None:
         low, high = variation.gaussians_per_object
         gaussians_per_object = int(draws.integers(low, high + 1))
-    noise_level = float(draws.uniform(*variation.pose_noise)) if variation.pose_noise != (1.0, 1.0) else 1.0
+    noise_level = float(draws.uniform(*variation.pose_noise))  # exactly 1.0 for the fixed scheme's (1, 1)
     first = first_video_frame(seed)
     m = len(scene.objects)
     w, h, c = cams.width, cams.height, len(cams)
@@ -427,7 +427,7 @@ def generate_benchmark(root: Path, benchmark: str | dict, workers: int = 1, devi
     else:
         raise ValueError(f"benchmark: expected one of {sorted(BENCHMARKS)} or a spec dict, got {benchmark!r}")
     _check_device(device)
-    variation_from_spec(spec)  # a bad "variation" is refused before anything is written
+    variation = variation_from_spec(spec)  # a bad "variation" is refused before anything is written
     manifest = json.loads(json.dumps({**spec, "device": device.split(":")[0]}))
     root = Path(root)
     record = root / "benchmark.json"
@@ -448,7 +448,7 @@ def generate_benchmark(root: Path, benchmark: str | dict, workers: int = 1, devi
     jobs = [job for scenario, splits in spec["scenes"].items() if scenarios is None or scenario in scenarios
             for split, count in splits.items() for job in _scene_jobs(root, scenario, split, count, spec["seed"])]
     settings = {**{key: spec[key] for key in _SCENE_SETTINGS}, "device": device,
-                "variation": variation_from_spec(spec).to_dict()}
+                "variation": variation.to_dict()}
     _run_jobs(jobs, settings, workers, progress, spec["name"])
     return [job[0] for job in jobs]
 

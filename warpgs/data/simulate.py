@@ -205,41 +205,36 @@ def simulate(scene: SimScene, num_frames: int, device: str = "cpu", simulator: s
         # MuJoCo integrates the free joints' coordinates: their velocities are the bodies'.
         s0.joint_qd.assign(qd.reshape(-1))
         solver = newton.solvers.SolverMuJoCo(model, use_mujoco_cpu=not cuda, cone="elliptic", iterations=50)
-
-        def substeps():
-            nonlocal s0, s1
-            for _ in range(SUBSTEPS[simulator]):
-                s0.clear_forces()
-                solver.step(s0, s1, control, None, dt)
-                s0, s1 = s1, s0
-
-        for frame in range(num_frames):
-            if frame:
-                substeps()
-            yield frame, model, s0
-        return
-    solver = newton.solvers.SolverXPBD(model, iterations=6, enable_restitution=scene.restitution > 0,
-                                       angular_damping=scene.angular_damping,
-                                       deterministic=wp.DeterministicMode.GPU_TO_GPU if cuda else None)
-    pipeline = newton.CollisionPipeline(model, deterministic=cuda)
-    contacts = pipeline.contacts()
+        pipeline = contacts = None  # MuJoCo finds its own contacts
+    else:
+        solver = newton.solvers.SolverXPBD(model, iterations=6, enable_restitution=scene.restitution > 0,
+                                           angular_damping=scene.angular_damping,
+                                           deterministic=wp.DeterministicMode.GPU_TO_GPU if cuda else None)
+        pipeline = newton.CollisionPipeline(model, deterministic=cuda)
+        contacts = pipeline.contacts()
 
     def substeps():
         nonlocal s0, s1
         for _ in range(SUBSTEPS[simulator]):
             s0.clear_forces()
-            pipeline.collide(s0, contacts)
+            if pipeline is not None:
+                pipeline.collide(s0, contacts)
             solver.step(s0, s1, control, contacts, dt)
             s0, s1 = s1, s0
 
+    # XPBD's substeps are Warp kernels alone, so a graph can replay them; MuJoCo's C engine runs on the host.
+    capturable = simulator == "xpbd"
     frame_graph = None
     for frame in range(num_frames):
         if frame:
-            if frame_graph is None:
-                with wp.ScopedCapture(device=model.device) as capture:  # records, runs nothing
-                    substeps()
-                frame_graph = capture.graph
-            wp.capture_launch(frame_graph)
+            if not capturable:
+                substeps()
+            else:
+                if frame_graph is None:
+                    with wp.ScopedCapture(device=model.device) as capture:  # records, runs nothing
+                        substeps()
+                    frame_graph = capture.graph
+                wp.capture_launch(frame_graph)
         yield frame, model, s0
 
 

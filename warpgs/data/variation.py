@@ -17,7 +17,6 @@ from __future__ import annotations
 import dataclasses
 import json
 from dataclasses import dataclass, field
-from importlib import resources
 
 import numpy as np
 
@@ -55,7 +54,7 @@ class SceneRanges:
     ball_radius: tuple[float, float] = (0.03, 0.042)
     ball_mass: tuple[float, float] = (0.15, 0.4)
     ball_friction: tuple[float, float] = (0.3, 0.6)
-    ball_distance: tuple[float, float] = (0.12, 0.2)  # from the first pin (rows) or the disc's centre
+    ball_distance: tuple[float, float] = (0.12, 0.2)  # behind the first row (a scattered disc lies ahead of it)
     ball_speed: tuple[float, float] = (1.0, 2.0)
     ball_rolling: float = 0.0  # probability that the ball starts rolling (spin v / r) rather than sliding
     cubes: tuple[int, int] = (2, 10)
@@ -76,8 +75,10 @@ class SceneRanges:
                     raise ValueError(f"scene_ranges.pin_layouts: expected some of {PIN_LAYOUTS}, got {value}")
             elif isinstance(value, tuple):
                 _check_range(f"scene_ranges.{f.name}", value, low=1 if f.name in ("pins", "cubes") else 0.0)
-            elif not (0.0 <= value <= (1.0 if f.name != "cube_offset" else 10.0)):
-                raise ValueError(f"scene_ranges.{f.name}: expected a number in [0, 1], got {value}")
+            else:
+                bound = 10.0 if f.name == "cube_offset" else 1.0
+                if not 0.0 <= value <= bound:
+                    raise ValueError(f"scene_ranges.{f.name}: expected a number in [0, {bound:g}], got {value}")
         if self.pins[1] > 21 or self.cubes[1] > 16:
             raise ValueError(f"scene_ranges: at most 21 pins and 16 cubes (the seg palette), got {self.pins}, "
                              f"{self.cubes}")
@@ -161,19 +162,14 @@ def scene_rig(rig: str, width: int, height: int, jitter: float, seed: int):
     """The cameras of one scene: the shipped ``rig`` (assets/rigs), jittered as ``SceneVariation.rig_jitter`` says."""
     from ..core.cameras import Cameras
 
-    if not jitter:
-        return Cameras.from_rig(rig, width=width, height=height)
-    rigs = resources.files("warpgs.assets") / "rigs"
-    path = rigs / f"{rig}.json"
-    if not path.is_file():
-        Cameras.from_rig(rig)  # its ValueError names the shipped rigs
-    params = {**json.loads(path.read_text()), "width": width, "height": height}
-    rng = np.random.default_rng([seed, 17])
-    params["radius"] *= rng.uniform(1 - jitter, 1 + 2 * jitter)
-    params["elevation"] *= rng.uniform(1 - jitter, 1 + 2 * jitter)
-    params["fov_x_deg"] = float(np.clip(params["fov_x_deg"] * rng.uniform(1 - jitter / 2, 1 + jitter / 2), 30, 120))
-    params["start_angle_deg"] += rng.uniform(0, 360 * jitter)
-    target = np.asarray(params["target"], dtype=float)
-    target[:2] += rng.uniform(-0.05, 0.05, 2) * jitter
-    params["target"] = tuple(float(v) for v in target)
+    params = {**Cameras.rig_parameters(rig), "width": width, "height": height}
+    if jitter:
+        rng = np.random.default_rng([seed, 17])
+        params["radius"] *= rng.uniform(1 - jitter, 1 + 2 * jitter)
+        params["elevation"] *= rng.uniform(1 - jitter, 1 + 2 * jitter)
+        params["fov_x_deg"] = float(np.clip(params["fov_x_deg"] * rng.uniform(1 - jitter / 2, 1 + jitter / 2), 30, 120))
+        params["start_angle_deg"] += rng.uniform(0, 360 * jitter)
+        target = np.asarray(params["target"], dtype=float)
+        target[:2] += rng.uniform(-0.05, 0.05, 2) * jitter
+        params["target"] = tuple(float(v) for v in target)
     return Cameras.ring(**params)
