@@ -24,11 +24,10 @@ def test_a_bundled_model_is_evaluated_on_any_data_root(tmp_path):
     assert (tmp_path / "eval.json").is_file() and (tmp_path / "videos" / "bowling" / "scene_00000.mp4").is_file()
 
 
-@pytest.mark.xfail(strict=True, reason="measured 2026-12-21: CD 59.2 vs 16.2 cm, delta_avg 16.5 vs 59.5 %; the "
-                   "fixture's pins rise under the ballistic prior's learned gravity cancelling, and its Gamma noise "
-                   "(<= 0.05 in views that do not see a Gaussian) outvotes the ball's ids (issue 36's closing note)")
 def test_the_default_model_beats_stay_still_on_the_other_engines_fixture_scene():
-    """The vendored fixture was simulated and rendered by another engine (MuJoCo), not by warpgs's generator."""
+    """The vendored fixture was simulated and rendered by another engine (MuJoCo), not by warpgs's generator.
+
+    Measured with the bundled model: CD 9.99 against 11.42 cm, delta_avg 69.6 against 67.5 %."""
     from warpgs.baselines import REFERENCE_PREDICTORS
     from warpgs.data import SceneDataset
     from warpgs.eval import evaluate_predictor

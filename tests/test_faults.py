@@ -10,6 +10,7 @@ import warpgs.formats.checkpoint
 import warpgs.train.loop
 from warpgs.formats.checkpoint import config_hash, load_checkpoint
 from warpgs.train import train
+from warpgs.utils.locks import LOCK_NAME
 
 
 def _records(run):
@@ -112,6 +113,6 @@ def test_a_failed_checkpoint_write_keeps_the_previous_one(tiny_root, tmp_path, m
     monkeypatch.setattr(warpgs.formats.checkpoint.torch, "save", real_save)
     state = load_checkpoint(tmp_path / "run" / "checkpoint.pt", _digest(tmp_path / "run"))
     assert state["epoch"] == 1
-    assert sorted(p.name for p in (tmp_path / "run").iterdir() if p.name.startswith(".")) == []
+    assert sorted(p.name for p in (tmp_path / "run").iterdir() if p.name.startswith(".")) == [LOCK_NAME]
     resumed = train(cfg, tmp_path / "run", resume=True, progress=False)  # and the run goes on from epoch 1
     assert all(torch.isfinite(p).all() for p in resumed.parameters())

@@ -111,3 +111,39 @@ def test_twins_are_imported_by_tests_only():
             users.add(path.relative_to(ROOT).as_posix())
     assert users <= TWIN_USERS.keys(), f"import {TWIN} outside tests: {sorted(users - TWIN_USERS.keys())}"
     assert TWIN_USERS.keys() <= users, f"stale twin users: {sorted(TWIN_USERS.keys() - users)}"
+
+
+def _cycle(graph: dict[str, set[str]]) -> list[str] | None:
+    """One import cycle of ``graph`` (module -> modules it imports), or None."""
+    state: dict[str, int] = {}  # 1: on the current path, 2: finished
+    path: list[str] = []
+
+    def visit(module: str) -> list[str] | None:
+        state[module] = 1
+        path.append(module)
+        for target in sorted(graph.get(module, ())):
+            if state.get(target) == 1:
+                return path[path.index(target):] + [target]
+            if target not in state and (found := visit(target)):
+                return found
+        path.pop()
+        state[module] = 2
+        return None
+
+    for module in sorted(graph):
+        if module not in state and (found := visit(module)):
+            return found
+    return None
+
+
+def test_no_import_cycles():
+    """Not even through a lazy import inside a function: a cycle makes import order matter."""
+    modules = _package_modules()
+    graph = {module: _imports(path, module, modules) - {module} for module, path in modules.items()}
+    cycle = _cycle(graph)
+    assert cycle is None, " -> ".join(cycle)
+
+
+def test_the_cycle_finder_finds_one():
+    assert _cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": set()}) == ["a", "b", "c", "a"]
+    assert _cycle({"a": {"b"}, "b": set()}) is None

@@ -11,7 +11,7 @@ from test_model import touching_objects
 
 import warpgs as wg
 from warpgs.core import ops
-from warpgs.model.dynamics import StepPlan
+from warpgs.model.plan import StepPlan
 
 step_module = importlib.import_module("warpgs.model.step")  # the package's `step` attribute is the function
 

@@ -272,7 +272,16 @@ def test_vote_ties_abstention_and_soft():
     gamma[0, 0, 0], gamma[0, 1, 1], gamma[0, 2, 1], gamma[0, 3, 0] = 0.9, 0.2, 0.3, 0.4  # 2:2 tie, total 1.3 vs 0.5
     gamma[1, :, 1] = 0.1  # unanimous for object 1
     # gaussian 2: never inside any mask -> -1
-    assert wg.assign_object_ids(gamma).tolist() == [0, 1, -1]
+    assert wg.assign_object_ids(gamma, min_share=0.0).tolist() == [0, 1, -1]
+    # Hidden in three views, a Gaussian still adds a little to the occluder's mask there: those views abstain.
+    hidden = torch.zeros(1, 4, 2)
+    hidden[0, 0, 0], hidden[0, 1:, 1] = 0.8, 0.05
+    assert wg.assign_object_ids(hidden, min_share=0.0).tolist() == [1]  # the paper's vote
+    assert wg.assign_object_ids(hidden).tolist() == [0]
+    assert wg.assign_object_ids(hidden, min_share=0.07).tolist() == [0]
+    assert wg.assign_object_ids(hidden, min_share=0.06).tolist() == [1]  # 0.05 >= 0.06 * 0.8: they vote
+    with pytest.raises(ValueError, match="min_share"):
+        wg.assign_object_ids(hidden, min_share=1.5)
     soft = wg.assign_object_ids(gamma, mode="soft", temperature=0.5)
     assert torch.allclose(soft[0], torch.softmax(torch.tensor([1.3, 0.5]) / 0.5, 0))
     with pytest.raises(ValueError, match="mode"):
@@ -310,3 +319,26 @@ def test_bad_inputs():
 def test_wrong_device_is_refused(device):
     with pytest.raises(ValueError, match="cameras: on device"):
         wg.render(scene("plain").to(device), cameras())
+
+
+def test_denoised_ids_put_stray_gaussians_back_and_keep_patches():
+    gen = torch.Generator().manual_seed(0)
+    a = torch.rand(200, 3, generator=gen) * 0.04  # two 4 cm cubes of Gaussians, 10 cm apart
+    b = torch.rand(200, 3, generator=gen) * 0.04 + torch.tensor([0.1, 0.0, 0.0])
+    lone = torch.tensor([[0.5, 0.5, 0.5]])  # no neighbour within the radius: keeps its id
+    means = torch.cat([a, b, lone])
+    truth = torch.cat([torch.zeros(200), torch.ones(200), torch.full((1,), 2)]).long()
+    noisy = truth.clone()
+    stray = torch.randperm(200, generator=gen)[:12]
+    noisy[stray] = 1  # a few of a's Gaussians voted into b by noisy views
+    assert torch.equal(wg.denoise_object_ids(means, noisy), truth)
+    patch = b[:, 0] < 0.11  # a quarter of b's cube: a coherent region, not noise
+    patched = truth.clone()
+    patched[200:400][patch] = 2
+    kept = wg.denoise_object_ids(means, patched)
+    assert (kept[200:400][patch] == 2).float().mean() > 0.8
+    assert torch.equal(wg.denoise_object_ids(means, truth), truth)
+    with pytest.raises(ValueError, match="object_ids: expected ids >= 0"):
+        wg.denoise_object_ids(means, truth - 1)
+    with pytest.raises(TypeError, match="object_ids"):
+        wg.denoise_object_ids(means, truth.float())

@@ -21,7 +21,7 @@ def test_default_specs_vary_and_cross_differs_in_engine_rig_and_density():
     varied, cross = variation_from_spec(DEFAULT_SPEC), variation_from_spec(CROSS_SPEC)
     assert varied == VARIED and cross == CROSS
     assert varied.simulator == "xpbd" and cross.simulator == "mujoco"
-    assert CROSS_SPEC["rig"] != DEFAULT_SPEC["rig"] and varied.visible_only and cross.visible_only
+    assert CROSS_SPEC["rig"] != DEFAULT_SPEC["rig"] and varied.visible_only == 0.5 and cross.visible_only == 1.0
     assert cross.gaussians_per_object[0] > DEFAULT_SPEC["gaussians_per_object"]
     assert variation_from_spec({}) == SceneVariation()  # no "variation": the fixed scheme
     json.dumps(DEFAULT_SPEC), json.dumps(CROSS_SPEC)  # the specs are recorded in benchmark.json
@@ -30,6 +30,7 @@ def test_default_specs_vary_and_cross_differs_in_engine_rig_and_density():
 @pytest.mark.parametrize("value, match", [
     ({"simulator": "bullet"}, "variation.simulator"),
     ({"rig_jitter": 2.0}, "variation.rig_jitter"),
+    ({"visible_only": 1.5}, "variation.visible_only: expected a share"),
     ({"gaussians_per_object": [50, 10]}, "variation.gaussians_per_object"),
     ({"scene_ranges": {"pin_radius": [0.02, 0.01]}}, "scene_ranges.pin_radius"),
     ({"scene_ranges": {"pin_layouts": ["circle"]}}, "scene_ranges.pin_layouts"),
@@ -53,7 +54,6 @@ def test_fixed_ranges_draw_the_fixed_scheme_and_varied_ranges_stay_inside_theirs
         pins = [o for o in scene.objects if o.kind == "pin"]
         ball = scene.objects[0]
         assert ranges.pins[0] <= len(pins) <= ranges.pins[1]
-        assert ranges.restitution[0] <= scene.restitution <= ranges.restitution[1]
         jitter = 1 + ranges.pin_size_jitter
         assert all(ranges.pin_radius[0] / jitter <= p.size[0] <= ranges.pin_radius[1] * jitter for p in pins)
         # Pins stand on the table and do not overlap.
@@ -79,6 +79,20 @@ def test_both_engines_drop_a_cube_at_g_and_rest_it_on_the_table(simulator):
     assert z[-1] == pytest.approx(0.03, abs=2e-3)  # at rest on the table, half an edge up
 
 
+def test_a_varied_rolling_ball_keeps_its_speed_on_xpbd():
+    """What the training data must not teach: XPBD's restitution pass drags a rolling contact (a lone
+    ball at 1.5 m/s slowed to 0.83 m/s in 20 frames with it on), which MuJoCo and the fixture's ball
+    never do; only the drawn angular damping (up to 0.3 / s) may slow it, by a few per cent."""
+    seeds = [s for s in range(40) if np.linalg.norm(sample_scene("bowling", s, VARIED.scene_ranges).objects[0].spin)]
+    for seed in seeds[:2]:
+        scene = sample_scene("bowling", seed, VARIED.scene_ranges)
+        alone = SimScene("bowling", seed, scene.objects[:1], scene.table_friction,
+                         angular_damping=scene.angular_damping)
+        xy = np.array([s.body_q.numpy()[0, :2].copy() for _, _, s in simulate(alone, 21)])  # numpy() is a view
+        speed = np.linalg.norm(np.diff(xy, axis=0), axis=1)
+        assert speed[-1] > 0.9 * speed[0], (seed, speed[0] * FPS, speed[-1] * FPS)
+
+
 def test_mujoco_spins_a_rolling_ball_like_xpbd():
     ball = SimObject("ball", (0.035,), 0.3, 0.5, (0.5, 0.5, 0.5), (0.0, 0.0, 0.035), (1.0, 0.0, 0.0),
                      (0.0, 1.0 / 0.035, 0.0))
@@ -89,6 +103,14 @@ def test_mujoco_spins_a_rolling_ball_like_xpbd():
         ends[simulator] = states[-1][:3, 3]
     for end in ends.values():  # 9 frames at ~1 m/s: rolling keeps its speed
         assert end[0] == pytest.approx(9 / FPS, rel=0.1) and abs(end[2] - 0.035) < 2e-3
+
+
+def test_visible_only_is_a_share_of_scenes():
+    drawn = [VARIED.scene_visible_only(seed) for seed in range(200)]
+    assert 0.4 < np.mean(drawn) < 0.6  # VARIED: half the scenes, the others cover the whole surface
+    assert not any(SceneVariation().scene_visible_only(seed) for seed in range(50))
+    assert all(CROSS.scene_visible_only(seed) for seed in range(50))
+    assert drawn == [VARIED.scene_visible_only(seed) for seed in range(200)]  # a scene's draw repeats
 
 
 def test_visible_only_gaussians_leave_out_the_face_on_the_table():

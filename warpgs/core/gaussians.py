@@ -16,6 +16,7 @@ Files:
 
 from __future__ import annotations
 
+import math
 import os
 from pathlib import Path
 
@@ -28,9 +29,15 @@ from ..utils.atomic import atomic_write
 from ..utils.checks import as_tensor, check_offsets, values_trusted
 from ..utils.conventions import SH_C0
 
-__all__ = ["Gaussians", "scene_index", "sh_coeffs_for_degree", "sh_degree_for_coeffs"]
+__all__ = ["Gaussians", "LOG_SCALE_RANGE", "LOGIT_OPACITY_BOUND", "scene_index", "sh_coeffs_for_degree",
+           "sh_degree_for_coeffs"]
 
 _SH_COEFFS = {1: 0, 4: 1, 9: 2, 16: 3}  # coefficients per channel -> degree
+# Physical bounds a Gaussian's values are checked against (a hostile or broken file, not a fit): a
+# standard deviation from 1 micrometre to 10 m (larger than any scene), an opacity logit of at most 100
+# in size (past it the Gaussian is fully transparent or opaque to float32's precision).
+LOG_SCALE_RANGE = (math.log(1e-6), math.log(10.0))
+LOGIT_OPACITY_BOUND = 100.0
 
 
 def sh_coeffs_for_degree(degree: int) -> int:
@@ -113,14 +120,27 @@ class Gaussians:
         self._validate_offsets(n)
 
     def _check_values(self) -> None:
-        """NaN / Inf in any field and zero quaternions, in one host read (each read waits for the device)."""
+        """NaN / Inf in any field, zero quaternions, and log-scales or opacity logits outside
+        ``LOG_SCALE_RANGE`` / ``LOGIT_OPACITY_BOUND``, in one host read (each read waits for the device)."""
         fields = [getattr(self, name).detach() for name in self._FLOAT_FIELDS]
-        bad = torch.stack([~torch.isfinite(t).all() for t in fields] + [(fields[1].norm(dim=1) == 0).any()]).tolist()
+        log_scales, logits = fields[2], fields[3]
+        checks = [~torch.isfinite(t).all() for t in fields] + [
+            (fields[1].norm(dim=1) == 0).any(),
+            ((log_scales < LOG_SCALE_RANGE[0]) | (log_scales > LOG_SCALE_RANGE[1])).any(),
+            (logits.abs() > LOGIT_OPACITY_BOUND).any()]
+        bad = torch.stack(checks).tolist()
         for name, is_bad in zip(self._FLOAT_FIELDS, bad):
             if is_bad:
                 raise ValueError(f"{name}: contains NaN or Inf")
-        if bad[-1]:
+        if bad[5]:
             raise ValueError("quats: a quaternion has zero norm, it cannot be normalised to a rotation")
+        if bad[6]:
+            lo, hi = float(log_scales.min()), float(log_scales.max())
+            raise ValueError(f"log_scales: values in {lo:.3g}..{hi:.3g}, expected log standard deviations [log m] in "
+                             f"{LOG_SCALE_RANGE[0]:.3g}..{LOG_SCALE_RANGE[1]:.3g} (1 micrometre to 10 m)")
+        if bad[7]:
+            raise ValueError(f"logit_opacities: |logit| up to {float(logits.abs().max()):.3g}, expected at most "
+                             f"{LOGIT_OPACITY_BOUND:g} (past it the opacity is 0 or 1 to float32's precision)")
 
     def _validate_object_ids(self, n: int) -> None:
         ids = self.object_ids
@@ -315,12 +335,14 @@ class Gaussians:
     def load(cls, path: str | os.PathLike, device=None) -> "Gaussians":
         """Read a ``.ply`` (3DGS) or ``.npz`` (the paper's params_coarse keys)."""
         path = Path(path)
-        if path.suffix == ".ply":
-            g = _from_ply(path)
-        elif path.suffix == ".npz":
-            g = _from_npz(path)
-        else:
+        if path.suffix not in (".ply", ".npz"):
             raise ValueError(f"path: {str(path)!r} has unknown suffix, expected .ply or .npz")
+        try:
+            g = _from_ply(path) if path.suffix == ".ply" else _from_npz(path)
+        except ValueError as e:  # values or shapes out of bounds: say which file
+            if str(path) in str(e):
+                raise
+            raise ValueError(f"{path}: {e}") from e
         return g if device is None else g.to(device)
 
     def save(self, path: str | os.PathLike) -> None:

@@ -330,13 +330,57 @@ def rendering_contributions(gaussians: Gaussians, cameras: Cameras, labels, num_
     return gamma
 
 
-def assign_object_ids(gamma, mode: str = "vote", temperature: float = 1.0) -> torch.Tensor:
+# Neighbourhood majority over hard ids: a Gaussian's id is the commonest among its ID_NEIGHBOURS nearest
+# Gaussians within ID_RADIUS (itself included; ties keep its own). On the other engine's fixture scene it
+# takes the wrong ids from 8.5 % to 0 %, on default-v6 / default-cross-v1 it changes them by < 0.3 %.
+ID_NEIGHBOURS = 15
+ID_RADIUS = 0.05  # [m]
+
+
+def denoise_object_ids(means: torch.Tensor, object_ids: torch.Tensor, k: int = ID_NEIGHBOURS,
+                       radius: float = ID_RADIUS) -> torch.Tensor:
+    """Hard ids (N,) int64 voted again by each Gaussian's ``k`` nearest Gaussians within ``radius``.
+
+    A Gaussian that a few views' noise gave another object's id sits among its own object's
+    Gaussians; moved by the other object's pose (a rolling ball's turn, say) it would land far from
+    both. The majority of its neighbourhood puts it back; an id held by a coherent patch stays.
+    """
+    from .ops import knn
+
+    means = check_tensor("means", means, (None, 3))
+    object_ids = check_tensor("object_ids", object_ids, (len(means),), dtypes=(torch.int64,), device=means.device)
+    if not len(means):
+        return object_ids
+    span = checked_range(object_ids)
+    if span[0] < 0:
+        raise ValueError(f"object_ids: expected ids >= 0, got values in {span[0]}..{span[1]}")
+    idx, _ = knn(means, min(k, len(means)), radius)
+    valid = idx >= 0
+    neighbour_ids = object_ids[idx.clamp_min(0)]
+    m = int(span[1]) + 1
+    counts = torch.zeros(len(means), m, dtype=torch.float32, device=means.device)
+    counts.scatter_add_(1, neighbour_ids, valid.to(torch.float32))
+    counts.scatter_add_(1, object_ids[:, None], torch.full((len(means), 1), 0.5, device=means.device))
+    return counts.argmax(dim=1)
+
+
+# A view votes only where the Gaussian's best Gamma reaches this share of its best over views (measured
+# on true ids: 22 % -> 8.5 % wrong on the other engine's fixture scene, 10.0 % -> 9.5 % on default-cross-v1,
+# 7.0 % -> 7.6 % on default-v5's test scenes).
+VOTE_MIN_SHARE = 0.25
+
+
+def assign_object_ids(gamma, mode: str = "vote", temperature: float = 1.0,
+                      min_share: float = VOTE_MIN_SHARE) -> torch.Tensor:
     """Object IDs from rendering contributions Gamma (N, C, M).
 
-    ``mode="vote"``: each view votes for its argmax object (views where the
-    Gaussian's Gamma is all zero abstain); the majority wins, ties broken by the
-    total score over views. Returns (N,) int64 object index 0..M-1, or -1 for
-    Gaussians no view saw in any mask (background: drop them).
+    ``mode="vote"``: each view votes for its argmax object; the majority wins, ties broken by the
+    total score over views. A view abstains where the Gaussian's best Gamma in it is below
+    ``min_share`` times its best over all views: a Gaussian hidden behind another object still adds
+    a little (its alpha times the occluder's transmittance) to the occluder's mask, and those views
+    would outvote the ones that see it (``min_share=0``: only all-zero views abstain, the paper's
+    vote). Returns (N,) int64 object index 0..M-1, or -1 for Gaussians no view saw in any mask
+    (background: drop them).
 
     ``mode="soft"``: softmax over objects of Gamma summed over views, divided by
     ``temperature``. Returns (N, M).
@@ -348,9 +392,12 @@ def assign_object_ids(gamma, mode: str = "vote", temperature: float = 1.0) -> to
         return torch.softmax(gamma.sum(1) / temperature, dim=1)
     if mode != "vote":
         raise ValueError(f"mode: expected 'vote' or 'soft', got {mode!r}")
+    if not 0.0 <= min_share <= 1.0:
+        raise ValueError(f"min_share: expected a number in [0, 1], got {min_share!r}")
     n, c, m = gamma.shape
     best = gamma.argmax(dim=2)  # (N, C)
-    seen = gamma.amax(dim=2) > 0
+    strength = gamma.amax(dim=2)
+    seen = (strength > 0) & (strength >= min_share * strength.amax(dim=1, keepdim=True))
     votes = torch.zeros(n, m, dtype=gamma.dtype, device=gamma.device)
     votes.scatter_add_(1, best, seen.to(gamma.dtype))
     total = gamma.sum(1)

@@ -38,9 +38,12 @@ from ..core.cameras import Cameras
 from ..core.gaussians import Gaussians
 from ..core.raster import rendering_contributions
 from ..model.rotations import matrix_to_quat
+from ..utils.atomic import atomic_write
 from ..utils.bridge import wxyz_to_xyzw
 from ..utils.checks import check_int
+from ..utils.cli import add_debug_flag, one_line_errors
 from ..utils.conventions import FPS, SH_C0
+from ..utils.locks import LOCK_NAME, hold_folder
 from .layout import EXTRA_IMAGE_FRAMES, SEG_PALETTE, SceneFiles
 from .scene import RELEASE_EXCLUDED_SCENES
 from .simulate import SUBSTEPS, SimScene, body_poses, sample_scene, simulate
@@ -221,6 +224,7 @@ def generate_scene(out_dir: Path, scenario: str, seed: int, cams: Cameras, num_f
         low, high = variation.gaussians_per_object
         gaussians_per_object = int(draws.integers(low, high + 1))
     noise_level = float(draws.uniform(*variation.pose_noise))  # exactly 1.0 for the fixed scheme's (1, 1)
+    visible_only = variation.scene_visible_only(seed)
     first = first_video_frame(seed)
     m = len(scene.objects)
     w, h, c = cams.width, cams.height, len(cams)
@@ -228,89 +232,95 @@ def generate_scene(out_dir: Path, scenario: str, seed: int, cams: Cameras, num_f
     meshes = [object_mesh(o) for o in scene.objects]
     tmp = out_dir.with_name(out_dir.name + f".tmp-{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
-    files = SceneFiles(tmp)
-    poses = np.zeros((total, m, 4, 4))
-    velocities = np.zeros((total, m, 3))
-    labels_all = np.zeros((total, c, h, w), dtype=np.int64)
-    depth_all = np.zeros((total, c, h, w), dtype=np.float32)
-    fy = float(cams.K[0, 1, 1])
-    rays = SensorCamera.compute_camera_rays_pinhole(w, h, camera_fov=2 * np.arctan(h / 2 / fy), device=device)
-    transforms = _camera_transforms(cams, device)
-    sensor = None
-    for frame, model, state in simulate(scene, total, device, variation.simulator):
-        if sensor is None:
-            sensor = SensorCamera(model)
-            sensor.create_default_light()
-            color = sensor.allocate_image_color(c, w, h)
-            depth = sensor.allocate_image_depth(c, w, h)
-            index = sensor.allocate_image_shape_index(c, w, h)
-            world = wp.zeros(c, dtype=wp.int32, device=device)  # every view sees the one simulated world
-        poses[frame] = body_poses(state.body_q.numpy())
-        velocities[frame] = state.body_qd.numpy()[:, :3]
-        model.bvh_refit_shapes(state)
-        sensor.update(state, transforms, rays, color_image=color, forward_depth_image=depth, shape_index_image=index,
-                      world_indices=world)
-        shape = index.numpy().astype(np.int64)
-        label = np.where((shape >= 1) & (shape <= m), shape, 0)  # shape 0 is the table
-        labels_all[frame] = label
-        rgb = color.numpy().view(np.uint8).reshape(c, h, w, 4)[..., :3] * (label > 0)[..., None]
-        if frame == 0:
-            # Gaussian colours as a GS fit would see them: each object's mean shaded colour in the masks.
-            seen = [rgb[label == i + 1] for i in range(m)]
-            observed = [px.mean(0) / 255.0 if len(px) else np.asarray(o.colour) for px, o in zip(seen, scene.objects)]
-        depth_m = depth.numpy()
-        depth_all[frame] = depth_m
+    try:  # a failed or interrupted scene leaves no temp folder behind
+        files = SceneFiles(tmp)
+        poses = np.zeros((total, m, 4, 4))
+        velocities = np.zeros((total, m, 3))
+        labels_all = np.zeros((total, c, h, w), dtype=np.int64)
+        depth_all = np.zeros((total, c, h, w), dtype=np.float32)
+        fy = float(cams.K[0, 1, 1])
+        rays = SensorCamera.compute_camera_rays_pinhole(w, h, camera_fov=2 * np.arctan(h / 2 / fy), device=device)
+        transforms = _camera_transforms(cams, device)
+        sensor = None
+        for frame, model, state in simulate(scene, total, device, variation.simulator):
+            if sensor is None:
+                sensor = SensorCamera(model)
+                sensor.create_default_light()
+                color = sensor.allocate_image_color(c, w, h)
+                depth = sensor.allocate_image_depth(c, w, h)
+                index = sensor.allocate_image_shape_index(c, w, h)
+                world = wp.zeros(c, dtype=wp.int32, device=device)  # every view sees the one simulated world
+            poses[frame] = body_poses(state.body_q.numpy())
+            velocities[frame] = state.body_qd.numpy()[:, :3]
+            model.bvh_refit_shapes(state)
+            sensor.update(state, transforms, rays, color_image=color, forward_depth_image=depth,
+                          shape_index_image=index, world_indices=world)
+            shape = index.numpy().astype(np.int64)
+            label = np.where((shape >= 1) & (shape <= m), shape, 0)  # shape 0 is the table
+            labels_all[frame] = label
+            rgb = color.numpy().view(np.uint8).reshape(c, h, w, 4)[..., :3] * (label > 0)[..., None]
+            if frame == 0:
+                # Gaussian colours as a GS fit would see them: each object's mean shaded colour in the masks.
+                seen = [rgb[label == i + 1] for i in range(m)]
+                observed = [px.mean(0) / 255.0 if len(px) else np.asarray(o.colour)
+                            for px, o in zip(seen, scene.objects)]
+            depth_m = depth.numpy()
+            depth_all[frame] = depth_m
+            for v, name in enumerate(cams.names):
+                files.write_images(name, first + frame, rgb[v], label[v], depth_m[v])
+        files.write_cameras(cams)
+        # Per-frame independent Gaussians, with Gamma from their rendering contributions to the masks.
+        cams_on_device = cams.to(device)
+        for frame in range(num_frames):
+            seen = depth_visibility(cams, depth_all[frame]) if visible_only else None
+            g = surface_gaussians(meshes, observed, poses[frame], gaussians_per_object, rng, seen)
+            labels = torch.from_numpy(labels_all[frame]).to(device)
+            gamma = rendering_contributions(g.to(device), cams_on_device, labels, m).cpu()
+            files.write_gaussians(first + frame, g, gamma.numpy(), cams.names)
+        # Per-camera pose estimates: a few mm and a degree or two of error, differing per camera.
+        noise = {}
         for v, name in enumerate(cams.names):
-            files.write_images(name, first + frame, rgb[v], label[v], depth_m[v])
-    files.write_cameras(cams)
-    # Per-frame independent Gaussians, with Gamma from their rendering contributions to the masks.
-    cams_on_device = cams.to(device)
-    for frame in range(num_frames):
-        seen = depth_visibility(cams, depth_all[frame]) if variation.visible_only else None
-        g = surface_gaussians(meshes, observed, poses[frame], gaussians_per_object, rng, seen)
-        gamma = rendering_contributions(g.to(device), cams_on_device, torch.from_numpy(labels_all[frame]).to(device),
-                                        m).cpu()
-        files.write_gaussians(first + frame, g, gamma.numpy(), cams.names)
-    # Per-camera pose estimates: a few mm and a degree or two of error, differing per camera.
-    noise = {}
-    for v, name in enumerate(cams.names):
-        sigma_t, sigma_r = (0.0, 0.0) if clean else (noise_level * rng.uniform(0.001, 0.005),
-                                                     noise_level * rng.uniform(0.5, 2.0))
-        noise[name] = {"sigma_t_m": sigma_t, "sigma_r_deg": sigma_r}
-        table, errors = {}, {}
-        for i in range(m):
-            table[i], errors[i] = {}, {}
-            for f in range(total):
-                if (labels_all[f, v] == i + 1).mean() >= MIN_MASK_FRACTION:
-                    noisy = _noisy_pose(poses[f, i], sigma_t, sigma_r, rng)
-                    table[i][first + f] = noisy
-                    errors[i][first + f] = float(np.linalg.norm(noisy[:3, 3] - poses[f, i, :3, 3]))
-        files.write_object_poses(name, table, errors)
-    # Ground truth, read only by evaluation.
-    objects = scene.objects
-    arrays = dict(poses=poses, velocities=velocities, kinds=np.array([o.kind for o in objects]),
-                  extents=np.array([o.extents for o in objects]), masses=np.array([o.mass for o in objects]),
-                  frictions=np.array([o.friction for o in objects]), seg_colors=SEG_PALETTE[:m],
-                  times=np.arange(total) / FPS)
-    simulator = {"xpbd": "newton SolverXPBD", "mujoco": "newton SolverMuJoCo (MuJoCo C engine)"}[variation.simulator]
-    params = {"scenario": scenario, "seed": seed, "first_video_frame": first, "simulator": simulator,
-              "fps": FPS, "substeps_per_frame": SUBSTEPS[variation.simulator],
-              "restitution": scene.restitution, "angular_damping": scene.angular_damping,
-              "gaussians_per_object": gaussians_per_object, "visible_only": variation.visible_only,
-              "cameras": len(cams), "n_frames_gs": num_frames, "n_frames_rgb": total,
-              "table_friction": scene.table_friction, "obj_pose_noise": noise, "clean": clean,
-              "objects": [{"kind": o.kind, "size": list(o.size), "mass": o.mass, "friction": o.friction,
-                           "colour": list(o.colour), "velocity": list(o.velocity), "spin": list(o.spin)}
-                          for o in scene.objects],
-              "conventions": {"pose": "4x4 world-from-object", "depth_png": "uint16 z-depth in mm, 0 = background",
-                              "frames": "files are numbered by video frame from first_video_frame (the push); "
-                                        "gt/ rows are offsets 0.. from it; gs/ has 3 frames fewer than rgb/"}}
-    files.write_ground_truth(arrays, meshes, params)
-    if compress:
-        for path in sorted(tmp.rglob("*.npz")):
-            _deflate_npz(path)
-    shutil.rmtree(out_dir, ignore_errors=True)
-    os.replace(tmp, out_dir)
+            sigma_t, sigma_r = (0.0, 0.0) if clean else (noise_level * rng.uniform(0.001, 0.005),
+                                                         noise_level * rng.uniform(0.5, 2.0))
+            noise[name] = {"sigma_t_m": sigma_t, "sigma_r_deg": sigma_r}
+            table, errors = {}, {}
+            for i in range(m):
+                table[i], errors[i] = {}, {}
+                for f in range(total):
+                    if (labels_all[f, v] == i + 1).mean() >= MIN_MASK_FRACTION:
+                        noisy = _noisy_pose(poses[f, i], sigma_t, sigma_r, rng)
+                        table[i][first + f] = noisy
+                        errors[i][first + f] = float(np.linalg.norm(noisy[:3, 3] - poses[f, i, :3, 3]))
+            files.write_object_poses(name, table, errors)
+        # Ground truth, read only by evaluation.
+        objects = scene.objects
+        arrays = dict(poses=poses, velocities=velocities, kinds=np.array([o.kind for o in objects]),
+                      extents=np.array([o.extents for o in objects]), masses=np.array([o.mass for o in objects]),
+                      frictions=np.array([o.friction for o in objects]), seg_colors=SEG_PALETTE[:m],
+                      times=np.arange(total) / FPS)
+        simulator = {"xpbd": "newton SolverXPBD",
+                     "mujoco": "newton SolverMuJoCo (MuJoCo C engine)"}[variation.simulator]
+        params = {"scenario": scenario, "seed": seed, "first_video_frame": first, "simulator": simulator,
+                  "fps": FPS, "substeps_per_frame": SUBSTEPS[variation.simulator],
+                  "angular_damping": scene.angular_damping,
+                  "gaussians_per_object": gaussians_per_object, "visible_only": visible_only,
+                  "cameras": len(cams), "n_frames_gs": num_frames, "n_frames_rgb": total,
+                  "table_friction": scene.table_friction, "obj_pose_noise": noise, "clean": clean,
+                  "objects": [{"kind": o.kind, "size": list(o.size), "mass": o.mass, "friction": o.friction,
+                               "colour": list(o.colour), "velocity": list(o.velocity), "spin": list(o.spin)}
+                              for o in scene.objects],
+                  "conventions": {"pose": "4x4 world-from-object", "depth_png": "uint16 z-depth in mm, 0 = background",
+                                  "frames": "files are numbered by video frame from first_video_frame (the push); "
+                                            "gt/ rows are offsets 0.. from it; gs/ has 3 frames fewer than rgb/"}}
+        files.write_ground_truth(arrays, meshes, params)
+        if compress:
+            for path in sorted(tmp.rglob("*.npz")):
+                _deflate_npz(path)
+        shutil.rmtree(out_dir, ignore_errors=True)
+        os.replace(tmp, out_dir)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
     return params
 
 
@@ -361,10 +371,19 @@ def _one_thread() -> tuple[int, int]:
     return previous
 
 
+def _remove_temp_folders(split_folders: set[Path]) -> None:
+    """Remove the ``scene_*.tmp-<pid>`` folders of builds that died (SIGKILL, power): the caller holds the
+    root's lock, so no live build owns one."""
+    for folder in split_folders:
+        for tmp in folder.glob("scene_*.tmp-*") if folder.is_dir() else ():
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
 def _run_jobs(jobs: list, settings: dict, workers: int, progress: bool, desc: str) -> None:
     """Generate the unfinished scenes of ``jobs``, over ``workers`` processes, with one progress bar."""
     workers = check_int("workers", workers)
     _check_device(settings["device"])
+    _remove_temp_folders({job[0].parent for job in jobs})
     pending = [job for job in jobs if not _is_finished(job[0])]
     processes = min(workers, len(pending))
     with tqdm(total=len(jobs), initial=len(jobs) - len(pending), desc=desc, unit="scene",
@@ -399,10 +418,13 @@ def generate_dataset(root: Path, scenario: str, split: str, scenes: int, seed: i
     if scenes < 1:
         raise ValueError(f"scenes: expected >= 1, got {scenes}")
     Cameras.from_rig(rig, width=width, height=height)  # checks the rig and size before any scene starts
+    check_int("workers", workers)
+    _check_device(device)
     jobs = _scene_jobs(root, scenario, split, scenes, seed)
     settings = {"rig": rig, "width": width, "height": height, "num_frames": num_frames,
                 "gaussians_per_object": gaussians_per_object, "clean": clean, "device": device, "compress": compress}
-    _run_jobs(jobs, settings, workers, progress, f"{scenario}/{split}")
+    with hold_folder(root, "data root"):
+        _run_jobs(jobs, settings, workers, progress, f"{scenario}/{split}")
     return [job[0] for job in jobs]
 
 
@@ -427,34 +449,41 @@ def generate_benchmark(root: Path, benchmark: str | dict, workers: int = 1, devi
     else:
         raise ValueError(f"benchmark: expected one of {sorted(BENCHMARKS)} or a spec dict, got {benchmark!r}")
     _check_device(device)
+    check_int("workers", workers)
     variation = variation_from_spec(spec)  # a bad "variation" is refused before anything is written
     manifest = json.loads(json.dumps({**spec, "device": device.split(":")[0]}))
     root = Path(root)
-    record = root / "benchmark.json"
-    if record.exists():
-        found = json.loads(record.read_text())
-        if found != manifest:
-            raise ValueError(f"{root}: holds {found.get('name')!r} built on {found.get('device')!r}, not "
-                             f"{spec['name']!r} on {manifest['device']!r}; pass another output folder")
-    elif root.is_dir() and any(root.iterdir()):  # scenes of an unknown spec: resuming would keep them
-        raise ValueError(f"{root}: not empty and without benchmark.json (not written by generate_benchmark); "
-                         f"pass an empty or new output folder")
-    else:
-        root.mkdir(parents=True, exist_ok=True)
-        record.write_text(json.dumps(manifest, indent=1))
     unknown = sorted(set(scenarios or ()) - set(spec["scenes"]))
     if unknown:
         raise ValueError(f"scenarios: {unknown} not in {spec['name']!r} (it has {sorted(spec['scenes'])})")
-    jobs = [job for scenario, splits in spec["scenes"].items() if scenarios is None or scenario in scenarios
-            for split, count in splits.items() for job in _scene_jobs(root, scenario, split, count, spec["seed"])]
-    settings = {**{key: spec[key] for key in _SCENE_SETTINGS}, "device": device,
-                "variation": variation.to_dict()}
-    _run_jobs(jobs, settings, workers, progress, spec["name"])
+    existed = root.is_dir() and any(p.name != LOCK_NAME for p in root.iterdir())
+    with hold_folder(root, "data root"):  # one build a root; readers take only finished scene_<digits> folders
+        record = root / "benchmark.json"
+        if record.exists():
+            found = json.loads(record.read_text())
+            if found != manifest:
+                differing = sorted(k for k in set(found) | set(manifest) if found.get(k) != manifest.get(k))
+                raise ValueError(f"{root}: holds {found.get('name')!r} built on {found.get('device')!r}, not "
+                                 f"{spec['name']!r} on {manifest['device']!r} (the specs differ in {differing}); "
+                                 f"pass another output folder")
+        elif existed:  # scenes of an unknown spec: resuming would keep them
+            raise ValueError(f"{root}: not empty and without benchmark.json (not written by generate_benchmark); "
+                             f"pass an empty or new output folder")
+        else:
+            with atomic_write(record) as tmp:
+                tmp.write_text(json.dumps(manifest, indent=1))
+        jobs = [job for scenario, splits in spec["scenes"].items() if scenarios is None or scenario in scenarios
+                for split, count in splits.items()
+                for job in _scene_jobs(root, scenario, split, count, spec["seed"])]
+        settings = {**{key: spec[key] for key in _SCENE_SETTINGS}, "device": device,
+                    "variation": variation.to_dict()}
+        _run_jobs(jobs, settings, workers, progress, spec["name"])
     return [job[0] for job in jobs]
 
 
 def main(argv=None) -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(prog="python -m warpgs.data.generate", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--benchmark", choices=sorted(BENCHMARKS), help="a named benchmark: every scenario and split")
     p.add_argument("--scenario", choices=["bowling", "cube_stacks"])
     p.add_argument("--scenes", type=int)
@@ -471,17 +500,22 @@ def main(argv=None) -> None:
     p.add_argument("--rig", help="camera rig in assets/rigs, default table4")
     p.add_argument("--clean", action="store_true", default=None, help="no pose-estimate noise (debugging)")
     p.add_argument("--compress", action="store_true", default=None, help="deflate the .npz files")
+    add_debug_flag(p)
     a = p.parse_args(argv)
     settings = {key: value for key, value in vars(a).items()
-                if key not in ("benchmark", "scenario", "scenes", "out", "workers", "device") and value is not None}
+                if key not in ("benchmark", "scenario", "scenes", "out", "workers", "device", "debug")
+                and value is not None}
     if a.benchmark:
         if a.scenes is not None or settings:
             p.error("--benchmark fixes the scenes and their settings: pass only --out, --workers, --device and "
                     "--scenario (one of its scenarios) with it")
-        generate_benchmark(a.out, a.benchmark, a.workers, a.device, scenarios=[a.scenario] if a.scenario else None)
+        with one_line_errors(p, a.debug):
+            generate_benchmark(a.out, a.benchmark, a.workers, a.device,
+                               scenarios=[a.scenario] if a.scenario else None)
     elif a.scenario and a.scenes is not None:
-        generate_dataset(a.out, a.scenario, scenes=a.scenes, workers=a.workers, device=a.device,
-                         **{"split": "train", **settings})
+        with one_line_errors(p, a.debug):
+            generate_dataset(a.out, a.scenario, scenes=a.scenes, workers=a.workers, device=a.device,
+                             **{"split": "train", **settings})
     else:
         p.error("expected --benchmark NAME, or --scenario and --scenes")
 

@@ -30,7 +30,7 @@ import torch
 
 from ..core.cameras import Cameras
 from ..core.gaussians import Gaussians
-from ..core.raster import assign_object_ids
+from ..core.raster import assign_object_ids, denoise_object_ids
 from ..formats.imagefile import read_png
 from ..formats.npzfile import load_npz
 from ..model.rotations import matrix_to_quat, quat_multiply
@@ -46,7 +46,7 @@ from .layout import (
     colour_key,
 )
 
-__all__ = ["Scene", "Sample", "SceneDataset", "scene_number", "RELEASE_EXCLUDED_SCENES"]
+__all__ = ["Scene", "Sample", "SceneDataset", "scene_folders", "scene_number", "RELEASE_EXCLUDED_SCENES"]
 
 
 def _is_rigid(pose: np.ndarray, tol: float = 1e-3) -> bool:
@@ -81,6 +81,10 @@ class Sample:
 
 
 # gt/poses.npz key -> the name another generator (the vendored fixture's) gives it.
+# A colour seg PNG may hold a few pixels of colours no object has (anti-aliased mask edges): read as
+# background, reported once per scene. Past this share of a frame's non-black pixels the image is not
+# this scene's mask (another colour map, a photo) and the scene is refused.
+UNKNOWN_SEG_MAX_SHARE = 0.1
 _GT_ALIASES = {"kinds": "object_kinds", "extents": "sizes", "velocities": "lin_vel"}
 
 
@@ -99,6 +103,7 @@ class Scene:
             raise ValueError(f"path: {self.path} is not a scene folder")
         self.name = self.path.name
         self.files = SceneFiles(self.path)
+        self._unknown_seg_reported = False
         self.cameras = Cameras.from_json(self.files.camera_meta)
         self._size = (self.cameras.width, self.cameras.height)
         gs = self.files.gs_frames()
@@ -235,7 +240,8 @@ class Scene:
 
     # -- per-frame data -----------------------------------------------------------------
     def gaussians(self, t: int, id_mode: str = "vote") -> Gaussians:
-        """Frame ``t``'s Gaussians (float32) with object ids (vote: (N,) hard; soft: (N, M)), background dropped.
+        """Frame ``t``'s Gaussians (float32) with object ids (vote: (N,) hard, then denoised by their
+        neighbourhoods, ``denoise_object_ids``; soft: (N, M) as Gamma gives them), background dropped.
 
         Gamma may have more object columns than obj_id_to_color has objects (zero padded, as the
         release pads to its largest object count), never fewer.
@@ -260,7 +266,9 @@ class Scene:
             raise ValueError(f"{path}: every Gaussian has zero scores (all background): the frame has no objects")
         g = g.subset(keep)
         ids = assign_object_ids(gamma[keep], mode=id_mode)
-        return g.replace(object_ids=ids.clamp_min(0) if id_mode == "vote" else ids)
+        if id_mode == "vote":  # every kept Gaussian has a view that saw it, so ids >= 0
+            ids = denoise_object_ids(g.means, ids)
+        return g.replace(object_ids=ids)
 
     def images(self, t: int) -> torch.Tensor:
         """(C, H, W, 3) float RGB in [0, 1] of frame ``t``."""
@@ -284,10 +292,24 @@ class Scene:
                 order = np.argsort(known)
                 at = np.minimum(np.searchsorted(known[order], keys), len(known) - 1)
                 lab = np.where(known[order][at] == keys, order[at] + 1, 0)
+                self._check_unknown_colours(files[t], keys, lab)
             if lab.max() > self.num_objects:
                 raise ValueError(f"{files[t]}: label {lab.max()} > {self.num_objects} objects")
             out.append(lab)
         return torch.from_numpy(np.stack(out))
+
+    def _check_unknown_colours(self, path: Path, keys: np.ndarray, labels: np.ndarray) -> None:
+        foreground = int(np.count_nonzero(keys))
+        unknown = int(np.count_nonzero((keys != 0) & (labels == 0)))
+        if not unknown:
+            return
+        if unknown > UNKNOWN_SEG_MAX_SHARE * foreground:
+            raise ValueError(f"{path}: {unknown} of its {foreground} non-black pixels have colours no object of "
+                             f"obj_id_to_color has (more than {UNKNOWN_SEG_MAX_SHARE:.0%}: not this scene's mask)")
+        if not self._unknown_seg_reported:
+            self._unknown_seg_reported = True
+            warnings.warn(f"{path}: {unknown} of {foreground} non-black seg pixels have colours no object has; "
+                          f"read as background (reported once for {self.name})", stacklevel=3)
 
     def depth(self, t: int) -> torch.Tensor | None:
         """(C, H, W) camera depth [m] (0 = none) of frame ``t`` when depth/ exists, else None."""
@@ -353,6 +375,12 @@ def scene_number(path: Path) -> int | None:
     return int(number) if head == "scene" and number.isdigit() else None
 
 
+def scene_folders(folder: Path) -> list[Path]:
+    """The scene folders of a split folder, by name: the release's ``scene_<digits>`` only (never a build's
+    ``scene_XXXXX.tmp-<pid>``, nor other files)."""
+    return sorted(p for p in Path(folder).glob("scene_*") if scene_number(p) is not None and p.is_dir())
+
+
 class SceneDataset(torch.utils.data.Dataset):
     """Training / evaluation windows over every scene of ``root/scenario/split``.
 
@@ -385,9 +413,9 @@ class SceneDataset(torch.utils.data.Dataset):
         future = check_int("future", future)
         min_gs_frames = check_int("min_gs_frames", future if min_gs_frames is None else min_gs_frames, future,
                                   why="at least future")
-        paths = sorted(p for p in folder.glob("scene_*") if p.is_dir())
+        paths = scene_folders(folder)
         if not paths:
-            raise ValueError(f"root: no scene_* folders in {folder}")
+            raise ValueError(f"root: no scene_<digits> folders in {folder}")
         excluded = set() if include_excluded else RELEASE_EXCLUDED_SCENES.get(scenario, frozenset())
         kept = [p for p in paths if scene_number(p) not in excluded]
         self.skipped: dict[str, str] = {p.name: "excluded by the paper" for p in paths if p not in kept}

@@ -61,7 +61,6 @@ class SimScene:
     seed: int
     objects: list[SimObject]
     table_friction: float
-    restitution: float = 0.0  # of every contact (XPBD's restitution pass runs where it is > 0)
     angular_damping: float = 0.0  # XPBD's angular damping
     notes: dict = field(default_factory=dict)
 
@@ -72,7 +71,7 @@ def _pastel(rng) -> tuple:
 
 def sample_scene(scenario: str, seed: int, ranges: SceneRanges | None = None) -> SimScene:
     """Random objects and initial conditions of one scene, drawn from ``ranges`` (default: the fixed
-    scheme). Draws beyond the fixed scheme's (layouts, spin, restitution, damping, per-pin sizes) come
+    scheme). Draws beyond the fixed scheme's (layouts, spin, damping, per-pin sizes) come
     from a second generator, so scenes of the fixed scheme stay as they were."""
     ranges = SceneRanges() if ranges is None else ranges
     rng = np.random.default_rng(seed)
@@ -126,7 +125,7 @@ def sample_scene(scenario: str, seed: int, ranges: SceneRanges | None = None) ->
     else:
         raise ValueError(f"scenario: expected 'bowling' or 'cube_stacks', got {scenario!r}")
     table_friction = float(rng.uniform(*ranges.table_friction))
-    return SimScene(scenario, seed, objects, table_friction, restitution=float(extra.uniform(*ranges.restitution)),
+    return SimScene(scenario, seed, objects, table_friction,
                     angular_damping=float(extra.uniform(*ranges.angular_damping)))
 
 
@@ -163,7 +162,7 @@ def build_model(scene: SimScene, device: str = "cpu"):
     builder = newton.ModelBuilder()
     builder.add_ground_plane(cfg=newton.ModelBuilder.ShapeConfig(mu=scene.table_friction), color=(0.5, 0.5, 0.5))
     for o in scene.objects:
-        cfg = newton.ModelBuilder.ShapeConfig(density=o.mass / o.volume, mu=o.friction, restitution=scene.restitution)
+        cfg = newton.ModelBuilder.ShapeConfig(density=o.mass / o.volume, mu=o.friction)
         body = builder.add_body(xform=wp.transform(wp.vec3(*o.position), wp.quat_identity()))
         if o.kind == "ball":
             builder.add_shape_sphere(body, radius=o.size[0], cfg=cfg, color=o.colour)
@@ -207,8 +206,7 @@ def simulate(scene: SimScene, num_frames: int, device: str = "cpu", simulator: s
         solver = newton.solvers.SolverMuJoCo(model, use_mujoco_cpu=not cuda, cone="elliptic", iterations=50)
         pipeline = contacts = None  # MuJoCo finds its own contacts
     else:
-        solver = newton.solvers.SolverXPBD(model, iterations=6, enable_restitution=scene.restitution > 0,
-                                           angular_damping=scene.angular_damping,
+        solver = newton.solvers.SolverXPBD(model, iterations=6, angular_damping=scene.angular_damping,
                                            deterministic=wp.DeterministicMode.GPU_TO_GPU if cuda else None)
         pipeline = newton.CollisionPipeline(model, deterministic=cuda)
         contacts = pipeline.contacts()

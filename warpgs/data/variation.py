@@ -64,7 +64,6 @@ class SceneRanges:
     cube_friction: tuple[float, float] = (0.3, 0.8)
     push_speed: tuple[float, float] = (1.5, 3.0)
     table_friction: tuple[float, float] = (0.4, 0.8)
-    restitution: tuple[float, float] = (0.0, 0.0)  # per scene; 0 leaves XPBD's restitution pass off
     angular_damping: tuple[float, float] = (0.0, 0.0)  # per scene (XPBD)
 
     def __post_init__(self) -> None:
@@ -96,8 +95,11 @@ class SceneVariation:
     gaussians_per_object: (low, high) drawn per scene; (n, n) for a fixed count.
     pose_noise: the per-camera pose-estimate errors' sigma (drawn in 1-5 mm and 0.5-2 degrees) times
         a factor drawn per scene in this range.
-    visible_only: Gaussians only on surface a camera sees (within 2 mm and a pixel of its depth image), as a
-        Gaussian-splatting fit has none on faces pressed to the table or to another object.
+    visible_only: the share of scenes (drawn per scene) whose Gaussians lie only on surface a camera sees
+        (within 2 mm and a pixel of its depth image), as a Gaussian-splatting fit has none on faces pressed
+        to the table or to another object; the other scenes cover the whole surface, as a fit that fills
+        in the hidden faces (or another generator) does. A model trained on one of the two learns where
+        an object's lowest Gaussian sits and fails on the other.
     """
 
     scene_ranges: SceneRanges = field(default_factory=SceneRanges)
@@ -105,7 +107,7 @@ class SceneVariation:
     rig_jitter: float = 0.0
     gaussians_per_object: tuple[int, int] | None = None  # None: the spec's fixed count
     pose_noise: tuple[float, float] = (1.0, 1.0)
-    visible_only: bool = False
+    visible_only: float = 0.0
 
     def __post_init__(self) -> None:
         if self.simulator not in SIMULATORS:
@@ -115,14 +117,21 @@ class SceneVariation:
         if self.gaussians_per_object is not None:
             _check_range("variation.gaussians_per_object", self.gaussians_per_object, low=1)
         _check_range("variation.pose_noise", self.pose_noise)
+        if not 0.0 <= self.visible_only <= 1.0:
+            raise ValueError(f"variation.visible_only: expected a share of scenes in [0, 1], got {self.visible_only}")
 
     def to_dict(self) -> dict:
         return json.loads(json.dumps(dataclasses.asdict(self)))
 
+    def scene_visible_only(self, seed: int) -> bool:
+        """Whether scene ``seed`` keeps Gaussians only where a camera sees the surface (``visible_only``'s share)."""
+        return bool(np.random.default_rng([seed, 29]).random() < self.visible_only)
+
 
 # The default data's training distribution: wide ranges around the fixed scheme's, both pin layouts,
-# rolling and sliding balls, bouncier and damped contacts, a jittered rig, 60-160 Gaussians an object,
-# noise from half to twice the fixed level, and Gaussians only where a camera sees the surface.
+# rolling and sliding balls, damped spin, a jittered rig, 60-160 Gaussians an object,
+# noise from half to twice the fixed level, and half the scenes with Gaussians only where a camera sees
+# the surface.
 VARIED = SceneVariation(
     scene_ranges=SceneRanges(pins=(2, 10), pin_radius=(0.01, 0.028), pin_half_height=(0.025, 0.05),
                              pin_size_jitter=0.05, pin_spacing=(2.2, 4.0), pin_layouts=("rows", "scattered"),
@@ -130,9 +139,9 @@ VARIED = SceneVariation(
                              ball_mass=(0.1, 0.5), ball_friction=(0.2, 0.7), ball_distance=(0.1, 0.45),
                              ball_speed=(0.8, 2.5), ball_rolling=0.5, cubes=(2, 10), cube_edge=(0.04, 0.12),
                              cube_offset=0.12, cube_density=(200.0, 1000.0), cube_friction=(0.2, 0.9),
-                             push_speed=(1.0, 3.5), table_friction=(0.3, 0.9), restitution=(0.0, 0.5),
+                             push_speed=(1.0, 3.5), table_friction=(0.3, 0.9),
                              angular_damping=(0.0, 0.3)),
-    rig_jitter=0.3, gaussians_per_object=(60, 160), pose_noise=(0.5, 2.0), visible_only=True)
+    rig_jitter=0.3, gaussians_per_object=(60, 160), pose_noise=(0.5, 2.0), visible_only=0.5)
 
 # The cross-simulator test split: MuJoCo's engine and contact model, its own contact parameters,
 # pins drawn as the vendored fixture's independent generator draws them (larger, scattered, a rolling
@@ -145,7 +154,7 @@ CROSS = SceneVariation(
                              ball_rolling=1.0, cubes=(3, 8), cube_edge=(0.05, 0.1), cube_offset=0.1,
                              cube_density=(400.0, 900.0), cube_friction=(0.3, 0.6), push_speed=(1.5, 3.0),
                              table_friction=(0.4, 0.7)),
-    simulator="mujoco", rig_jitter=0.1, gaussians_per_object=(150, 150), pose_noise=(0.7, 1.5), visible_only=True)
+    simulator="mujoco", rig_jitter=0.1, gaussians_per_object=(150, 150), pose_noise=(0.7, 1.5), visible_only=1.0)
 
 
 def variation_from_spec(spec: dict) -> SceneVariation:

@@ -2,6 +2,7 @@
 
 from .evaluate import (
     EVAL_MIN_GS_FRAMES,
+    check_references,
     evaluate_checkpoint,
     evaluate_model,
     evaluate_predictor,
@@ -10,5 +11,5 @@ from .evaluate import (
     summarize_runs,
 )
 
-__all__ = ["evaluate_predictor", "evaluate_model", "evaluate_run", "evaluate_checkpoint", "markdown_table",
-           "summarize_runs", "EVAL_MIN_GS_FRAMES"]
+__all__ = ["check_references", "evaluate_predictor", "evaluate_model", "evaluate_run", "evaluate_checkpoint",
+           "markdown_table", "summarize_runs", "EVAL_MIN_GS_FRAMES"]

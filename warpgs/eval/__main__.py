@@ -5,12 +5,14 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from ..baselines import REFERENCE_PREDICTORS
 from ..data import cross_dataset_root
 from ..model import bundled_checkpoints
 from ..utils.atomic import atomic_write
+from ..utils.cli import add_debug_flag, one_line_errors
 from ..utils.distributed import resolve_device
 from . import evaluate
-from .evaluate import evaluate_checkpoint, evaluate_run, summarize_runs
+from .evaluate import check_references, evaluate_checkpoint, evaluate_run, summarize_runs
 
 __all__ = ["main"]
 
@@ -34,8 +36,33 @@ def main(argv=None) -> None:
     p.add_argument("--device", default="auto", help="auto (CUDA if available), cpu or cuda[:N]")
     p.add_argument("--out", type=Path, default=None, help="also write the (summary) report to this markdown file")
     p.add_argument("--reuse", action="store_true", help="use a run's existing eval.json instead of evaluating again")
+    p.add_argument("--no-videos", action="store_true", help="write no videos (the metrics and plots only)")
+    p.add_argument("--metrics-only", action="store_true",
+                   help="render nothing: CD, δ_avg and the outcomes only (no PSNR / SSIM, no videos)")
+    p.add_argument("--references", default="all", metavar="NAMES",
+                   help=f"reference predictors beside the model: all, none or a comma-separated list of "
+                        f"{', '.join(REFERENCE_PREDICTORS)}")
+    add_debug_flag(p)
     a = p.parse_args(argv)
+    with one_line_errors(p, a.debug):
+        report = _evaluate(p, a)
+        print(report)
+        if a.out is not None:
+            with atomic_write(a.out) as tmp:
+                tmp.write_text(report + "\n")
+
+
+def _references(value: str) -> tuple[str, ...]:
+    if value == "all":
+        return tuple(REFERENCE_PREDICTORS)
+    if value == "none":
+        return ()
+    return check_references(name.strip() for name in value.split(",") if name.strip())
+
+
+def _evaluate(p: argparse.ArgumentParser, a: argparse.Namespace) -> str:
     device = resolve_device(a.device)
+    options = dict(videos=not a.no_videos, images=not a.metrics_only, references=_references(a.references))
     split = None
     if a.cross:
         if a.data is not None:
@@ -44,32 +71,19 @@ def main(argv=None) -> None:
     if a.checkpoint is not None:
         if a.data is None:
             p.error("--checkpoint needs --data (a dataset root in the scene layout)")
-        try:
-            report = evaluate_checkpoint(a.checkpoint, a.data, a.out_dir, a.scenario, device=device, split=split)
-        except ValueError as e:
-            p.exit(2, f"{p.prog}: error: {e}\n")
-        print(report)
-        return
+        return evaluate_checkpoint(a.checkpoint, a.data, a.out_dir, a.scenario, device=device, split=split, **options)
     reports = []
-    try:
-        for run in a.run:
-            if a.reuse and (run / ("cross" if a.cross else "") / "eval.json").is_file():  # evaluated before
-                continue
-            if not (run / "config.json").is_file() or not (run / "model.pt").is_file():
-                raise ValueError(f"--run: {run} is not a finished run folder (it needs config.json and model.pt)")
-            reports.append(evaluate_run(run, a.data, device=device, out_dir=run / "cross" if a.cross else None,
-                                        split=split))
-        folder = "cross" if a.cross else ""
-        if len(a.run) > 1:
-            report = summarize_runs(a.run, folder)
-        else:
-            report = reports[0] if reports else (a.run[0] / folder / "eval.md").read_text()
-    except (ValueError, OSError) as e:  # a bad run folder or data root: one line, not a traceback
-        p.exit(2, f"{p.prog}: error: {e}\n")
-    print(report)
-    if a.out is not None:
-        with atomic_write(a.out) as tmp:
-            tmp.write_text(report + "\n")
+    for run in a.run:
+        if a.reuse and (run / ("cross" if a.cross else "") / "eval.json").is_file():  # evaluated before
+            continue
+        if not (run / "config.json").is_file() or not (run / "model.pt").is_file():
+            raise ValueError(f"--run: {run} is not a finished run folder (it needs config.json and model.pt)")
+        reports.append(evaluate_run(run, a.data, device=device, out_dir=run / "cross" if a.cross else None,
+                                    split=split, **options))
+    folder = "cross" if a.cross else ""
+    if len(a.run) > 1:
+        return summarize_runs(a.run, folder)
+    return reports[0] if reports else (a.run[0] / folder / "eval.md").read_text()
 
 
 if __name__ == "__main__":

@@ -33,8 +33,8 @@ from ..data import SceneDataset
 from ..model import DynamicsModel, resolve_checkpoint, rollout
 from ..utils.atomic import atomic_write
 
-__all__ = ["evaluate_predictor", "evaluate_model", "evaluate_run", "evaluate_checkpoint", "markdown_table",
-           "summarize_runs", "EVAL_MIN_GS_FRAMES"]
+__all__ = ["check_references", "evaluate_predictor", "evaluate_model", "evaluate_run", "evaluate_checkpoint",
+           "markdown_table", "summarize_runs", "EVAL_MIN_GS_FRAMES"]
 
 EVAL_MIN_GS_FRAMES = 4  # three input frames and at least one predicted frame with gs/ Gaussians
 
@@ -90,17 +90,17 @@ def _video(path: Path, frames: list) -> None:
 
 
 def evaluate_predictor(predict, dataset: SceneDataset, progress: bool = False, video_dir: Path | None = None,
-                       device: str | torch.device = "cpu", images: bool = True) -> dict:
+                       device: str | torch.device = "cpu", images: bool = True, desc: str = "eval") -> dict:
     """Metrics of ``predict(positions, quats, ids, steps)`` over every scene of ``dataset``.
 
     Rollouts and rendering run on ``device``. Also per rollout frame: PSNR and, for simulated
     scenes, object-level errors; with ``video_dir`` an mp4 per scene of ground truth (top row)
     above the prediction (bottom row), one column per view. ``images=False`` renders nothing
-    (CD, delta_avg and the object metrics only; PSNR and SSIM are None).
+    (CD, delta_avg and the object metrics only; PSNR and SSIM are None). ``desc`` labels the progress bar.
     """
     psnrs, ssims, chamfers, curves, objects, scene_deltas = [], [], [], [], [], []
     counts, total = torch.zeros(3, dtype=torch.int64), 0
-    for scene in tqdm(dataset.scenes, desc="eval", disable=not progress):
+    for scene in tqdm(dataset.scenes, desc=desc, disable=not progress):
         g = scene.gaussians(0, dataset.id_mode)
         last_gs = scene.num_gs_frames - 1  # the rollout ends on the scene's last gs/ frame
         x, q = scene.moved(g, 0, range(last_gs + 1))
@@ -204,24 +204,39 @@ def _model_description(run_dir: Path) -> str:
     return text
 
 
+def check_references(references) -> tuple[str, ...]:
+    """``references`` as reference predictor names (``REFERENCE_PREDICTORS``), each known."""
+    references = tuple(references)
+    unknown = [name for name in references if name not in REFERENCE_PREDICTORS]
+    if unknown:
+        raise ValueError(f"references: unknown {unknown}; expected some of {list(REFERENCE_PREDICTORS)}")
+    return references
+
+
 def evaluate_model(model: DynamicsModel, description: str, scenarios, id_mode: str, root: Path, out_dir: Path,
                    progress: bool = True, device: str | torch.device = "cpu", videos: bool = True,
-                   references: bool = True, split: str | None = None) -> str:
-    """Evaluate ``model`` (and, with ``references``, the reference predictors) on the test split of every
+                   references=tuple(REFERENCE_PREDICTORS), split: str | None = None, images: bool = True) -> str:
+    """Evaluate ``model`` and the reference predictors named in ``references`` on the test split of every
     scenario under ``root``; writes eval.md / eval.json, plots/ and (with ``videos``) an mp4 per test
-    scene into ``out_dir``. ``description`` says in the report which model "warpgs (trained)" is;
-    ``split`` names the test split in the headings (e.g. "cross-simulator split")."""
+    scene into ``out_dir``. ``images=False``: the metrics that need no rendering only (CD, delta_avg,
+    outcomes; no PSNR / SSIM, no videos). ``description`` says in the report which model "warpgs
+    (trained)" is; ``split`` names the test split in the headings (e.g. "cross-simulator split")."""
+    references = check_references(references)
     out_dir = Path(out_dir)
     model = model.eval().to(device)
     results, text = {}, []
     for scenario in scenarios:
         ds = SceneDataset(root, scenario, "test", future=1, id_mode=id_mode, min_gs_frames=EVAL_MIN_GS_FRAMES)
-        video_dir = out_dir / "videos" / scenario if videos else None
+        video_dir = out_dir / "videos" / scenario if videos and images else None
         rows = {"warpgs (trained)": evaluate_predictor(lambda x, q, i, s: rollout(model, x, q, i, s), ds, progress,
-                                                       video_dir=video_dir, device=device)}
-        for name, fn in REFERENCE_PREDICTORS.items() if references else ():
-            rows[name] = evaluate_predictor(fn, ds, device=device)
+                                                       video_dir=video_dir, device=device, images=images,
+                                                       desc=f"{scenario}: warpgs")}
+        for name in references:
+            rows[name] = evaluate_predictor(REFERENCE_PREDICTORS[name], ds, progress, device=device, images=images,
+                                            desc=f"{scenario}: {name}")
         results[scenario] = rows
+        if progress:
+            print(f"{scenario}: plots into {out_dir / 'plots'}", flush=True)
         for key, label in [("psnr_per_frame", "PSNR [dB]"),
                            ("position_error_cm_per_frame", "object position error [cm]"),
                            ("rotation_error_deg_per_frame", "object rotation error [deg]")]:
@@ -244,8 +259,8 @@ def evaluate_model(model: DynamicsModel, description: str, scenarios, id_mode: s
 
 
 def evaluate_run(run_dir: Path, data_root: Path | None = None, progress: bool = True,
-                 device: str | torch.device = "cpu", videos: bool = True, references: bool = True,
-                 out_dir: Path | None = None, split: str | None = None) -> str:
+                 device: str | torch.device = "cpu", videos: bool = True, references=tuple(REFERENCE_PREDICTORS),
+                 out_dir: Path | None = None, split: str | None = None, images: bool = True) -> str:
     """Evaluate a run folder's final model on every test split of its scenarios (see :func:`evaluate_model`),
     into ``out_dir`` (default: the run folder)."""
     run_dir = Path(run_dir)
@@ -253,11 +268,12 @@ def evaluate_run(run_dir: Path, data_root: Path | None = None, progress: bool = 
     root = Path(data_root or config["data"])
     model = DynamicsModel.load(run_dir / "model.pt")
     return evaluate_model(model, _model_description(run_dir), config["scenarios"], config["id_mode"], root,
-                          out_dir or run_dir, progress, device, videos, references, split)
+                          out_dir or run_dir, progress, device, videos, references, split, images)
 
 
 def evaluate_checkpoint(checkpoint: str, data_root: Path, out_dir: Path, scenarios=None, progress: bool = True,
-                        device: str | torch.device = "cpu", split: str | None = None) -> str:
+                        device: str | torch.device = "cpu", split: str | None = None, videos: bool = True,
+                        references=tuple(REFERENCE_PREDICTORS), images: bool = True) -> str:
     """Evaluate a bundled model (by name: ``bundled_checkpoints()``) or a model file on ``data_root``.
 
     A bundled model is evaluated on its own scenario unless ``scenarios`` says otherwise."""
@@ -265,7 +281,7 @@ def evaluate_checkpoint(checkpoint: str, data_root: Path, out_dir: Path, scenari
     scenarios = list(scenarios or info.get("scenarios") or ["bowling", "cube_stacks"])
     description = f"{path}" + (f" ({info['description']})" if info.get("description") else "")
     return evaluate_model(DynamicsModel.load(path), description, scenarios, info.get("id_mode", "vote"),
-                          Path(data_root), out_dir, progress, device, split=split)
+                          Path(data_root), out_dir, progress, device, videos, references, split, images)
 
 
 SUMMARY_KEYS = ("PSNR", "SSIM", "LPIPS", "CD", "delta_avg", "outcome_accuracy")

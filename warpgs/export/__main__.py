@@ -15,8 +15,10 @@ from pathlib import Path
 
 from ..data import Scene
 from ..model import DynamicsModel
+from ..utils.cli import add_debug_flag, one_line_errors
 from .ply import export_ply_frames
 from .rollout import Rollout
+from .usd import SUFFIXES as USD_SUFFIXES
 from .usd import export_usd
 
 
@@ -46,15 +48,31 @@ def main(argv=None) -> None:
     p.add_argument("--fps", type=float, default=30.0)
     p.add_argument("--steps", type=int, default=None, help="predicted frames (default: the scene's length - 3)")
     p.add_argument("--ply-dir", type=Path, default=None, help="also write <dir>/<scene>/frame_XXXX.ply")
+    add_debug_flag(p)
     a = p.parse_args(argv)
+    with one_line_errors(p, a.debug):
+        _export(a)
+
+
+def _export(a) -> None:
+    if a.steps is not None and a.steps < 1:
+        raise ValueError(f"--steps: expected an int >= 1 (predicted frames), got {a.steps}")
+    if a.out.suffix.lower() not in USD_SUFFIXES:
+        raise ValueError(f"--out: {a.out}: expected a {', '.join(USD_SUFFIXES)} file")
     config_path = a.run / "config.json"
     if not config_path.is_file():
-        p.error(f"--run: {a.run} has no config.json (not a warpgs run folder)")
+        raise ValueError(f"--run: {a.run} has no config.json (not a warpgs run folder)")
     config = json.loads(config_path.read_text())
     root = Path(a.data or config["data"])
     model = load_run_model(a.run)
-    rollouts = [Rollout.predict(model, find_scene(root, config["scenarios"], name), config["id_mode"], a.steps)
-                for name in a.scene]
+    rollouts = []
+    for name in a.scene:
+        scene = find_scene(root, config["scenarios"], name)
+        past = (a.steps or 0) + 3 - scene.num_frames
+        if past > 0:
+            print(f"note: --steps {a.steps} runs {past} frames past the last of {name}'s {scene.num_frames} frames "
+                  f"(predictions with no data to compare)")
+        rollouts.append(Rollout.predict(model, scene, config["id_mode"], a.steps))
     start = time.perf_counter()
     export_usd(rollouts, a.out, fps=a.fps)
     frames = sum(r.num_frames for r in rollouts)

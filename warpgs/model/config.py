@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 from ..kernels.neighbors import KNN_MAX_K
 from ..utils.checks import check_int
 from .priors import PRIORS
+from .registry import NETWORKS
 
 __all__ = ["ModelConfig"]
 
@@ -114,8 +115,6 @@ class ModelConfig:
     extra: dict = field(default_factory=dict)  # free-form notes kept with checkpoints
 
     def __post_init__(self) -> None:
-        from .networks import NETWORKS  # here, not at the top: the networks import this module
-
         if self.architecture not in NETWORKS:
             raise ValueError(f"architecture: expected one of {sorted(NETWORKS)}, got {self.architecture!r}")
         if self.parameterisation not in ("velocity", "acceleration"):

@@ -12,7 +12,6 @@ from __future__ import annotations
 import json
 import math
 import os
-from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
@@ -34,9 +33,10 @@ from ..utils.checks import (
 )
 from .config import ModelConfig
 from .networks import NETWORKS
+from .plan import StepPlan
 from .rotations import matrix_to_quat, quat_multiply
 
-__all__ = ["DynamicsModel", "StepPlan", "rollout", "membership", "PRETRAINED", "bundled_checkpoints",
+__all__ = ["DynamicsModel", "rollout", "membership", "PRETRAINED", "bundled_checkpoints",
            "resolve_checkpoint"]
 
 PRETRAINED = "default_quick"  # assets/checkpoints: trained by `python -m warpgs.train` (quick preset)
@@ -67,41 +67,6 @@ def membership(object_ids: torch.Tensor, num_gaussians: int, object_centric: boo
 
 PLAN_HEADROOM = 2.0  # a planned coarse level holds this many times the clusters it had when planned
 PLAN_MIN_SPARE = 64  # ... and at least this many more
-
-
-@dataclass
-class StepPlan:
-    """What a step with fixed shapes needs (see :meth:`DynamicsModel.plan`): with it,
-    :meth:`DynamicsModel.forward` reads nothing back to the host, so it can be captured in a
-    CUDA graph. Inputs that would be refused with an error are instead recorded in ``flags``.
-
-    num_objects: width M of the ID vectors (a hard id outside [0, M) sets a flag).
-    capacities: rows of the 2 cm and 5 cm levels; clusters past them are dropped (and flagged).
-    knn_stages: the search stages of every level pair.
-    offsets: (B+1,) scene boundaries for inputs given without offsets.
-    flags: () int32 on the device, an OR of the ``FLAG_*`` bits over the steps run with the
-        plan since it was last zeroed.
-    """
-
-    FLAG_OVERFLOW = 1  # a coarse level had more clusters than its capacity
-    FLAG_BAD_IDS = 2  # a hard id outside [0, M), or a negative / non-finite soft id
-    FLAG_NON_FINITE = 4  # NaN or Inf in positions or rotations
-    FLAG_OUT_OF_GRID = 8  # a position beyond the cells a voxel key holds
-
-    num_objects: int
-    capacities: tuple[int, ...]
-    knn_stages: dict
-    offsets: torch.Tensor
-    flags: torch.Tensor
-
-    def problems(self, flags: int) -> list[str]:
-        """What the bits of ``flags`` (an int read from ``self.flags``) say, in words."""
-        words = {self.FLAG_OVERFLOW: f"a voxel level overflowed its capacity {self.capacities}",
-                 self.FLAG_BAD_IDS: f"object ids outside [0, {self.num_objects}) (hard) "
-                                    "or negative / non-finite (soft)",
-                 self.FLAG_NON_FINITE: "NaN or Inf in positions or rotations",
-                 self.FLAG_OUT_OF_GRID: "positions beyond the voxel grid's reach"}
-        return [text for bit, text in words.items() if flags & bit]
 
 
 class DynamicsModel(nn.Module):

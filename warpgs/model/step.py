@@ -23,7 +23,8 @@ import warp as wp
 from ..core.arrays import tape_call
 from ..core.gaussians import Gaussians
 from ..utils.bridge import active_tape, torch_on_warp_stream, warp_device, wxyz_to_xyzw, xyzw_to_wxyz
-from .dynamics import DynamicsModel, StepPlan
+from .dynamics import DynamicsModel
+from .plan import StepPlan
 
 __all__ = ["State", "step", "GRAPH_CHECK_STEPS"]
 

@@ -10,6 +10,7 @@ import argparse
 import dataclasses
 from pathlib import Path
 
+from ..utils.cli import add_debug_flag, one_line_errors
 from .pipeline import PrepareConfig, prepare_scene
 
 __all__ = ["main"]
@@ -24,7 +25,13 @@ def main(argv=None) -> None:
     for f in dataclasses.fields(PrepareConfig):
         p.add_argument("--" + f.name.replace("_", "-"), type=type(f.default), default=f.default,
                        help=f"PrepareConfig.{f.name} (default {f.default})")
+    add_debug_flag(p)
     a = p.parse_args(argv)
+    with one_line_errors(p, a.debug):
+        _prepare(a)
+
+
+def _prepare(a) -> None:
     config = PrepareConfig(**{f.name: getattr(a, f.name) for f in dataclasses.fields(PrepareConfig)})
     report = prepare_scene(a.raw_scene, a.out, config, progress=not a.quiet)
     print(f"{a.out}: {report['objects']} objects, {report['frames']} frames, {len(report['warnings'])} warnings")

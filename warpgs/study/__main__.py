@@ -23,6 +23,7 @@ from pathlib import Path
 
 from ..train import TrainConfig
 from ..utils.atomic import atomic_write
+from ..utils.cli import add_debug_flag, one_line_errors
 from ..utils.typed_config import merge, parse_override
 from .report import _scaling_plot, learning_curves_plot, study_report
 from .runner import ROW_SETS, SCALES, finished_runs, run_folder, run_study, scaling_rows
@@ -50,7 +51,13 @@ def main(argv=None) -> None:
                    help="budget of this call: running runs checkpoint and stop, the rest wait; rerun to go on")
     p.add_argument("--report", action="store_true",
                    help="train nothing: report the finished runs under --runs (rows may have fewer seeds)")
+    add_debug_flag(p)
     a = p.parse_args(argv)
+    with one_line_errors(p, a.debug):
+        _study(a)
+
+
+def _study(a) -> None:
     if a.scaling:
         rows = scaling_rows(a.scaling)
     elif a.rows in ROW_SETS:
@@ -59,23 +66,18 @@ def main(argv=None) -> None:
         try:
             rows = json.loads(Path(a.rows).read_text())
         except (OSError, json.JSONDecodeError) as e:
-            p.error(f"--rows: {a.rows!r} is neither a row set ({', '.join(ROW_SETS)}) nor a readable JSON file ({e})")
+            raise ValueError(f"--rows: {a.rows!r} is neither a row set ({', '.join(ROW_SETS)}) nor a readable "
+                             f"JSON file ({e})") from e
     base = dict(SCALES[a.scale])
-    try:
-        for pair in a.set:
-            base = merge(base, parse_override(TrainConfig, pair))
-    except ValueError as e:
-        p.error(str(e))
+    for pair in a.set:
+        base = merge(base, parse_override(TrainConfig, pair))
     if a.report:
         results = finished_runs(rows, a.scenarios, a.seeds, a.runs)
         if not results:
-            p.exit(2, f"{p.prog}: error: --report: no finished run under {a.runs}\n")
+            raise ValueError(f"--report: no finished run under {a.runs}")
     else:
-        try:
-            results = run_study(rows, base, a.scenarios, a.seeds, a.runs, a.data, parallel=a.parallel,
-                                stop_after_minutes=a.stop_after_minutes)
-        except ValueError as e:
-            p.exit(2, f"{p.prog}: error: {e}\n")
+        results = run_study(rows, base, a.scenarios, a.seeds, a.runs, a.data, parallel=a.parallel,
+                            stop_after_minutes=a.stop_after_minutes)
         if sum(len(evals) for per_row in results.values() for evals in per_row.values()) < \
                 len(a.scenarios) * len(rows) * len(a.seeds):
             print("the report is written once every run has finished (or pass --report)")

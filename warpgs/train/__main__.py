@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from ..utils.cli import add_debug_flag, one_line_errors
 from .config import config_from_args
 from .loop import train
 
@@ -31,7 +32,9 @@ __all__ = ["main"]
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(prog="python -m warpgs.train", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--preset", default="quick", help="quick (CPU-sized, default) or paper (one scenario per run)")
+    p.add_argument("--preset", default="quick",
+                   help="quick (CPU-sized, default), medium (CPU, 3x the scenes, under 30 min) or paper (one "
+                        "scenario per run)")
     p.add_argument("--scenario", default=None, help="train on this scenario only (bowling, cube_stacks)")
     p.add_argument("--config", type=Path, default=None, help="JSON file of TrainConfig fields (nested mappings)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
@@ -44,15 +47,11 @@ def main(argv=None) -> None:
     group.add_argument("--overwrite", action="store_true", help="start again in a run folder that holds a checkpoint")
     p.add_argument("--stop-after-minutes", type=float, default=None, metavar="M",
                    help="checkpoint and stop after the first step past M minutes (--resume goes on from there)")
-    p.add_argument("--debug", action="store_true", help="show the traceback of a configuration or data error")
+    add_debug_flag(p)
     a = p.parse_args(argv)
-    try:
+    with one_line_errors(p, a.debug):
         cfg = config_from_args(a.preset, a.config, a.set, a.data, a.scenario)
         train(cfg, a.run, resume=a.resume, overwrite=a.overwrite, stop_after_minutes=a.stop_after_minutes)
-    except (ValueError, OSError) as e:  # bad configuration or data, a full disk: one line, not a traceback
-        if a.debug:
-            raise
-        p.exit(2, f"{p.prog}: error: {e}\n")
 
 
 if __name__ == "__main__":

@@ -3,6 +3,7 @@ learning-rate schedule, checkpoints and resuming, hard-example mining, validatio
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
@@ -22,6 +23,7 @@ from ..formats.checkpoint import config_hash, digest, load_checkpoint, save_chec
 from ..model import DynamicsModel, rollout
 from ..utils.atomic import atomic_write
 from ..utils.distributed import World, init_world
+from ..utils.locks import hold_folder
 from .config import OptimizerConfig, TrainConfig
 from .curves import plot_learning_curve
 from .loss import batch_loss, rotate_sample, some_views
@@ -217,20 +219,28 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, stop_after_step
     stopped): a run split over time-limited jobs. The final model and evaluation come only with the
     last epoch.
 
-    Everything is checked (configuration, data, the run folder) before anything is written. Under
-    torchrun every rank trains on its share of each global batch of ``batch_size`` windows
-    (gradients averaged by DDP), and only rank 0 writes into ``run_dir``.
+    The run folder is locked for the call (``utils.locks.hold_folder``: a second process is refused,
+    naming the holder). Everything is checked (configuration, data, the run folder) before anything
+    else is written. Under torchrun every rank trains on its share of each global batch of
+    ``batch_size`` windows (gradients averaged by DDP), and only rank 0 writes into ``run_dir``.
     """
     deadline = deadline_after(stop_after_minutes)
     world = init_world(cfg.device)
     run_dir = Path(run_dir)
-    progress = progress and world.is_main
+    with hold_folder(run_dir, "--run") if world.is_main else contextlib.nullcontext():  # rank 0 holds it
+        return _train(cfg, run_dir, world, resume, overwrite, progress and world.is_main, deadline,
+                      stop_after_steps=stop_after_steps, stop_after_minutes=stop_after_minutes)
+
+
+def _train(cfg: TrainConfig, run_dir: Path, world: World, resume: bool, overwrite: bool, progress: bool,
+           deadline: float | None, **stops) -> DynamicsModel:
+    """:func:`train` once the run folder is held."""
     root, resolved, config_digest = _check_run(cfg, run_dir, world, resume, overwrite, progress)
     datasets, val_sets = _datasets(root, cfg, verbose=world.is_main)
     validating = any(v is not None for v in val_sets)
     max_cameras = _max_cameras(datasets, cfg)
-    run = _start_run(cfg, world, run_dir, config_digest, datasets, resume, progress=progress,
-                     stop_after_steps=stop_after_steps, stop_after_minutes=stop_after_minutes, deadline=deadline)
+    run = _start_run(cfg, world, run_dir, config_digest, datasets, resume, progress=progress, deadline=deadline,
+                     **stops)
     if world.is_main:  # everything checked: now the run folder is written
         _open_run_folder(run_dir, resolved, run.step)
         if validating and run.step == 0:
@@ -319,7 +329,7 @@ def _check_run(cfg: TrainConfig, run_dir: Path, world: World, resume: bool, over
                          f"the global batch must give every rank at least one window")
     if not world.is_main:
         world.barrier()  # rank 0 builds the default dataset (if missing) first
-    root = Path(cfg.data) if cfg.data else default_dataset_root(progress=progress)
+    root = Path(cfg.data) if cfg.data else default_dataset_root(progress=progress, name=cfg.embedded_data)
     if world.is_main:
         world.barrier()
     resolved = {**dataclasses.asdict(cfg), "data": str(root)}

@@ -13,6 +13,7 @@ import argparse
 import webbrowser
 from pathlib import Path
 
+from ..utils.cli import add_debug_flag, one_line_errors
 from .server import RunData, make_server
 
 
@@ -24,14 +25,16 @@ def main(argv=None) -> None:
     p.add_argument("--data", type=Path, default=None, help="dataset root (default: the run's)")
     p.add_argument("--port", type=int, default=8765)
     p.add_argument("--no-browser", action="store_true", help="do not open a browser tab")
+    add_debug_flag(p)
     a = p.parse_args(argv)
-    try:
+    with one_line_errors(p, a.debug):
         data = RunData(a.run, a.data)
-    except ValueError as e:
-        p.error(str(e))
-    if a.scene is not None and a.scene not in {n for _, n in data.scenes}:
-        p.error(f"--scene: {a.scene!r} is not a test scene of this run")
-    server = make_server(data, a.port)
+        if a.scene is not None and a.scene not in {n for _, n in data.scenes}:
+            raise ValueError(f"--scene: {a.scene!r} is not a test scene of this run")
+        try:
+            server = make_server(data, a.port)
+        except OSError as e:  # the port is taken, or not ours to bind
+            raise OSError(f"--port: cannot listen on 127.0.0.1:{a.port} ({e.strerror or e})") from e
     url = f"http://127.0.0.1:{server.server_address[1]}/" + (f"#{a.scene}" if a.scene else "")
     print(f"warpgs viewer for {a.run} at {url} (Ctrl-C to stop)")
     if not a.no_browser:

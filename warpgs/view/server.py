@@ -30,7 +30,7 @@ from urllib.parse import unquote, urlparse
 
 import torch
 
-from ..data import Scene
+from ..data import Scene, scene_folders
 from ..export import Rollout
 from ..model import DynamicsModel
 from .frames import encode_rollout
@@ -59,7 +59,7 @@ class RunData:
         self.scenes: dict[tuple[str, str], Scene] = {}
         for scenario in self.config["scenarios"]:
             folder = root / scenario / "test"
-            for path in sorted(folder.glob("scene_*")):
+            for path in scene_folders(folder):
                 self.scenes[(scenario, path.name)] = Scene(path)
         if not self.scenes:
             raise ValueError(f"run: no test scenes under {root}/<{','.join(self.config['scenarios'])}>/test")

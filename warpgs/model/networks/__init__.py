@@ -18,26 +18,14 @@ import torch
 from torch import nn
 
 from ..priors import prior_step
+from ..registry import NETWORKS, register_network
 
 if TYPE_CHECKING:
     from ..config import ModelConfig
-    from ..dynamics import StepPlan
+    from ..plan import StepPlan
 
 __all__ = ["NETWORKS", "DynamicsNetwork", "input_features", "predicted_positions", "register_network",
            "start_at_prior"]
-
-NETWORKS: dict[str, type[DynamicsNetwork]] = {}
-
-
-def register_network(architecture: str):
-    """Class decorator: ``ModelConfig(architecture=architecture)`` builds this network."""
-    def register(cls: type[DynamicsNetwork]) -> type[DynamicsNetwork]:
-        if architecture in NETWORKS:
-            raise ValueError(f"architecture {architecture!r}: already names {NETWORKS[architecture].__name__}")
-        NETWORKS[architecture] = cls
-        return cls
-    return register
-
 
 class DynamicsNetwork(nn.Module):
     """What :class:`DynamicsModel` runs: ``cls(config)`` builds it; its weights are the model's ``net.*``.

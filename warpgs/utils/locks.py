@@ -1,0 +1,62 @@
+"""One owner per folder: an OS file lock held for a run's (or a build's) life.
+
+The lock is ``fcntl.flock`` (POSIX) on ``<folder>/.lock``. The OS drops it
+when the process exits however it exits (a crash, SIGKILL), so a lock is never stale; the file
+itself stays and names the last holder's PID, which only the refusal message reads.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from collections.abc import Iterator
+from pathlib import Path
+
+__all__ = ["LOCK_NAME", "FolderInUse", "hold_folder"]
+
+LOCK_NAME = ".lock"
+
+
+class FolderInUse(ValueError):
+    """Another process holds the folder's lock (a ValueError, so every command reports it in one line)."""
+
+
+def _try_lock(fd: int) -> bool:
+    import fcntl
+
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return False
+    return True
+
+
+@contextlib.contextmanager
+def hold_folder(folder: str | os.PathLike, what: str) -> Iterator[Path]:
+    """Hold ``folder`` (created if missing) exclusively for the ``with`` block.
+
+    ``what`` names the folder in the refusal: "--run", "data root". A second holder, in this
+    process or another, gets :class:`FolderInUse` naming the holder's PID. A folder this call
+    created and left holding nothing but the lock file is removed again on the way out, so a
+    refused configuration leaves no empty run folder behind.
+    """
+    folder = Path(folder)
+    created = not folder.exists()
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / LOCK_NAME
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        if not _try_lock(fd):
+            holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
+            raise FolderInUse(f"{what}: {folder} is in use by process {holder} (one process at a time: wait for "
+                              f"it to end or pick another folder)")
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        try:
+            yield folder
+        finally:
+            if created and [p.name for p in folder.iterdir()] == [LOCK_NAME]:
+                path.unlink()
+                folder.rmdir()
+    finally:
+        os.close(fd)
