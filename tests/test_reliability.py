@@ -21,7 +21,7 @@ from test_train import tiny_config, tiny_root  # noqa: F401  (the module-scoped 
 import warpgs as wg
 from warpgs.data import SceneDataset, scene_folders
 from warpgs.data.generate import generate_dataset
-from warpgs.data.scene import UNKNOWN_SEG_MAX_SHARE, Scene
+from warpgs.data.scene import UNKNOWN_SEG_MAX_SHARE, UNKNOWN_SEG_MIN_PIXELS, Scene
 from warpgs.train import train
 from warpgs.utils.locks import LOCK_NAME, FolderInUse, hold_folder
 
@@ -83,9 +83,11 @@ def test_two_trainings_into_one_run_folder_cannot_mix(tiny_root, tmp_path):  # n
             train(cfg, run, progress=False)
         assert [p.name for p in run.iterdir()] == [LOCK_NAME]  # the second read and wrote nothing
     train(cfg, run, progress=False)
+    checkpoint = (run / "checkpoint.pt").read_bytes()
     with hold_folder(run, "--run"):
         with pytest.raises(FolderInUse):
             train(cfg, run, progress=False, overwrite=True)
+    assert (run / "checkpoint.pt").read_bytes() == checkpoint and (run / "model.pt").is_file()
 
 
 # -- 2. builds that clean up after themselves ----------------------------------------------------------
@@ -102,6 +104,20 @@ def test_a_killed_builds_temp_folder_is_never_read_and_the_next_build_removes_it
     generate_dataset(root, "bowling", "train", scenes=1, seed=5, width=64, height=48, num_frames=8,
                      gaussians_per_object=60, progress=False)
     assert not stale.exists() and scene.is_dir()
+
+
+def test_a_complete_data_root_is_read_without_its_lock_and_a_second_build_is_refused(tmp_path, monkeypatch):
+    from warpgs.data.generate import generate_benchmark
+
+    spec = {"name": "tiny-v1", "seed": 3, "rig": "table4", "width": 32, "height": 24, "num_frames": 4,
+            "gaussians_per_object": 20, "clean": False, "compress": False, "scenes": {"bowling": {"test": 1}}}
+    root = tmp_path / "data"
+    (scene,) = generate_benchmark(root, spec, progress=False)
+    with hold_folder(root, "data root"):  # a build of another scenario, say, in progress
+        assert generate_benchmark(root, spec, progress=False) == [scene]  # complete: read, not locked
+        bigger = {**spec, "scenes": {"bowling": {"test": 2}}, "name": "tiny-v1"}
+        with pytest.raises(FolderInUse, match="data root: .* is in use by process"):
+            generate_benchmark(root, bigger, progress=False)
 
 
 def test_a_failed_scene_leaves_no_temp_folder(tmp_path, monkeypatch):
@@ -127,8 +143,7 @@ def test_absurd_scales_and_opacities_are_refused_naming_the_file(tmp_path, field
                      torch.zeros(4), torch.zeros(4, 1, 3))
     values = {name: getattr(g, name).clone() for name in ("means", "quats", "log_scales", "logit_opacities", "sh")}
     values[field].fill_(value)
-    with pytest.raises(ValueError, match=match):
-        wg.Gaussians(**values)
+    wg.Gaussians(**values)  # a fit in progress may pass through such values: only files are refused
     path = tmp_path / "params_coarse.npz"
     arrays = {key: values[name][None].numpy() for key, name in (("means3D", "means"), ("unnorm_rotations", "quats"),
                                                                 ("log_scales", "log_scales"))}
@@ -150,12 +165,12 @@ def test_seg_colours_no_object_has_are_reported_once_and_refused_past_the_share(
     odd = seg.reshape(-1, seg.shape[-1]).copy()
     odd[foreground[:3]] = (1, 2, 3)  # three anti-aliased edge pixels
     cv2.imwrite(str(first), odd.reshape(seg.shape))
-    with pytest.warns(UserWarning, match="3 of .* non-black seg pixels have colours no object has"):
+    with pytest.warns(UserWarning, match=r"\b3 of .* non-black seg pixels have colours no object has"):
         scene.labels(0)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         scene.labels(0)  # reported once a scene
-    many = int(UNKNOWN_SEG_MAX_SHARE * len(foreground)) + 1
+    many = max(int(UNKNOWN_SEG_MAX_SHARE * len(foreground)), UNKNOWN_SEG_MIN_PIXELS) + 1
     odd[foreground[:many]] = (1, 2, 3)
     cv2.imwrite(str(first), odd.reshape(seg.shape))
     with pytest.raises(ValueError, match=f"{first}: {many} of its {len(foreground)} non-black pixels"):
@@ -241,15 +256,28 @@ def test_a_full_disk_while_training_is_one_line_and_keeps_the_last_checkpoint(ti
     assert (run / "checkpoint.pt").read_bytes() == before
 
 
-def test_a_bug_keeps_its_traceback(capsys, monkeypatch):
+@pytest.mark.parametrize("bug", [RuntimeError("an internal error"), KeyError("data"), AttributeError("x")])
+def test_a_bug_keeps_its_traceback(monkeypatch, bug):
     import warpgs.export.__main__ as export_main
 
-    def bug(a):
-        raise RuntimeError("an internal error")
+    def broken(a):
+        raise bug
 
-    monkeypatch.setattr(export_main, "_export", bug)
-    with pytest.raises(RuntimeError, match="an internal error"):
+    monkeypatch.setattr(export_main, "_export", broken)
+    with pytest.raises(type(bug)):
         export_main.main(["--run", "r", "--scene", "s", "--out", "o.usd"])
+
+
+def test_a_hand_edited_run_config_and_an_odd_port_are_one_line(tmp_path, capsys):
+    from warpgs.export.__main__ import main as export_main
+    from warpgs.view.__main__ import main as view_main
+
+    run = make_fixture_run(tmp_path / "run")
+    (run / "config.json").write_text(json.dumps({"scenarios": ["bowling"]}))
+    assert "expected a run's resolved configuration" in _one_line_exit(
+        capsys, export_main, ["--run", str(run), "--scene", "scene_00000", "--out", str(tmp_path / "a.usd")])
+    assert "--port: expected a port in 0..65535" in _one_line_exit(
+        capsys, view_main, ["--run", str(run), "--port", "70000", "--no-browser"])
 
 
 @pytest.mark.parametrize("command", ["warpgs.train", "warpgs.eval", "warpgs.export", "warpgs.view", "warpgs.study",
@@ -266,7 +294,8 @@ def test_eval_metrics_only_without_references_renders_nothing(tmp_path, capsys):
 
     run = make_fixture_run(tmp_path / "run")
     main(["--run", str(run), "--metrics-only", "--references", "none"])
-    report = json.loads((run / "eval.json").read_text())["bowling"]
+    assert not (run / "eval.json").exists()  # a full evaluation's file is never replaced by one without PSNR
+    report = json.loads((run / "eval_metrics.json").read_text())["bowling"]
     assert list(report) == ["warpgs (trained)"] and report["warpgs (trained)"]["PSNR"] is None
     assert report["warpgs (trained)"]["CD"] > 0 and not (run / "videos").exists()
     main(["--run", str(run), "--no-videos", "--references", "stay still"])

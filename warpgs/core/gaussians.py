@@ -120,27 +120,28 @@ class Gaussians:
         self._validate_offsets(n)
 
     def _check_values(self) -> None:
-        """NaN / Inf in any field, zero quaternions, and log-scales or opacity logits outside
-        ``LOG_SCALE_RANGE`` / ``LOGIT_OPACITY_BOUND``, in one host read (each read waits for the device)."""
+        """NaN / Inf in any field and zero quaternions, in one host read (each read waits for the device)."""
         fields = [getattr(self, name).detach() for name in self._FLOAT_FIELDS]
-        log_scales, logits = fields[2], fields[3]
-        checks = [~torch.isfinite(t).all() for t in fields] + [
-            (fields[1].norm(dim=1) == 0).any(),
-            ((log_scales < LOG_SCALE_RANGE[0]) | (log_scales > LOG_SCALE_RANGE[1])).any(),
-            (logits.abs() > LOGIT_OPACITY_BOUND).any()]
-        bad = torch.stack(checks).tolist()
+        bad = torch.stack([~torch.isfinite(t).all() for t in fields] + [(fields[1].norm(dim=1) == 0).any()]).tolist()
         for name, is_bad in zip(self._FLOAT_FIELDS, bad):
             if is_bad:
                 raise ValueError(f"{name}: contains NaN or Inf")
-        if bad[5]:
+        if bad[-1]:
             raise ValueError("quats: a quaternion has zero norm, it cannot be normalised to a rotation")
-        if bad[6]:
-            lo, hi = float(log_scales.min()), float(log_scales.max())
+
+    def _check_bounds(self) -> None:
+        """Log-scales and opacity logits inside ``LOG_SCALE_RANGE`` / ``LOGIT_OPACITY_BOUND`` (checked on
+        reading a file: a fit in progress may pass through odd values, a file must not hold them)."""
+        log_scales, logits = self.log_scales.detach(), self.logit_opacities.detach()
+        if not len(log_scales):
+            return
+        lo, hi, top = (float(v) for v in torch.stack([log_scales.min(), log_scales.max(), logits.abs().max()]))
+        if lo < LOG_SCALE_RANGE[0] or hi > LOG_SCALE_RANGE[1]:
             raise ValueError(f"log_scales: values in {lo:.3g}..{hi:.3g}, expected log standard deviations [log m] in "
                              f"{LOG_SCALE_RANGE[0]:.3g}..{LOG_SCALE_RANGE[1]:.3g} (1 micrometre to 10 m)")
-        if bad[7]:
-            raise ValueError(f"logit_opacities: |logit| up to {float(logits.abs().max()):.3g}, expected at most "
-                             f"{LOGIT_OPACITY_BOUND:g} (past it the opacity is 0 or 1 to float32's precision)")
+        if top > LOGIT_OPACITY_BOUND:
+            raise ValueError(f"logit_opacities: |logit| up to {top:.3g}, expected at most {LOGIT_OPACITY_BOUND:g} "
+                             f"(past it the opacity is 0 or 1 to float32's precision)")
 
     def _validate_object_ids(self, n: int) -> None:
         ids = self.object_ids
@@ -333,12 +334,14 @@ class Gaussians:
     # -- files --------------------------------------------------------------------
     @classmethod
     def load(cls, path: str | os.PathLike, device=None) -> "Gaussians":
-        """Read a ``.ply`` (3DGS) or ``.npz`` (the paper's params_coarse keys)."""
+        """Read a ``.ply`` (3DGS) or ``.npz`` (the paper's params_coarse keys); values outside the physical
+        bounds (``LOG_SCALE_RANGE``, ``LOGIT_OPACITY_BOUND``) are refused, naming the file."""
         path = Path(path)
         if path.suffix not in (".ply", ".npz"):
             raise ValueError(f"path: {str(path)!r} has unknown suffix, expected .ply or .npz")
         try:
             g = _from_ply(path) if path.suffix == ".ply" else _from_npz(path)
+            g._check_bounds()
         except ValueError as e:  # values or shapes out of bounds: say which file
             if str(path) in str(e):
                 raise

@@ -331,8 +331,9 @@ def rendering_contributions(gaussians: Gaussians, cameras: Cameras, labels, num_
 
 
 # Neighbourhood majority over hard ids: a Gaussian's id is the commonest among its ID_NEIGHBOURS nearest
-# Gaussians within ID_RADIUS (itself included; ties keep its own). On the other engine's fixture scene it
-# takes the wrong ids from 8.5 % to 0 %, on default-v6 / default-cross-v1 it changes them by < 0.3 %.
+# Gaussians within ID_RADIUS (itself included; ties keep its own). Against the objects' boxes in gt/, it
+# takes the other engine's fixture scene from 8.5 % wrong ids to 0 % and moves default-v6's and
+# default-cross-v2's test scenes by < 0.3 points (7.9 -> 8.2 %, 9.5 -> 9.3 %).
 ID_NEIGHBOURS = 15
 ID_RADIUS = 0.05  # [m]
 
@@ -364,9 +365,9 @@ def denoise_object_ids(means: torch.Tensor, object_ids: torch.Tensor, k: int = I
     return counts.argmax(dim=1)
 
 
-# A view votes only where the Gaussian's best Gamma reaches this share of its best over views (measured
-# on true ids: 22 % -> 8.5 % wrong on the other engine's fixture scene, 10.0 % -> 9.5 % on default-cross-v1,
-# 7.0 % -> 7.6 % on default-v5's test scenes).
+# A view votes only where the Gaussian's best Gamma reaches this share of its best over views. Against the
+# objects' boxes in gt/: 22 % -> 8.5 % wrong ids on the other engine's fixture scene, 10.0 % -> 9.5 % on
+# default-cross-v2's test scenes, 7.5 % -> 7.9 % on default-v6's.
 VOTE_MIN_SHARE = 0.25
 
 

@@ -38,7 +38,8 @@ def _cache(cache: str | os.PathLike | None) -> Path:
 
 def _built(spec: dict, cache, progress: bool) -> Path:
     root = _cache(cache) / spec["name"]
-    generate_benchmark(root, spec, workers=max(1, min(4, os.cpu_count() or 1)), progress=progress)
+    # Several processes may ask at once (a study's runs, torchrun's ranks): they wait for the one building.
+    generate_benchmark(root, spec, workers=max(1, min(4, os.cpu_count() or 1)), progress=progress, wait=True)
     return root
 
 

@@ -191,6 +191,9 @@ def _check_device(device: str) -> None:
         raise ValueError(f"device: expected 'cpu', 'cuda' or 'cuda:N', got {device!r}")
     if device != "cpu" and not wp.is_cuda_available():
         raise ValueError(f"device: {device!r} requested, but Warp finds no CUDA device here")
+    index = device.partition(":")[2]
+    if index and not (index.isdigit() and int(index) < wp.get_cuda_device_count()):
+        raise ValueError(f"device: {device!r} requested, but Warp finds {wp.get_cuda_device_count()} CUDA device(s)")
 
 
 def first_video_frame(seed: int) -> int:
@@ -373,7 +376,8 @@ def _one_thread() -> tuple[int, int]:
 
 def _remove_temp_folders(split_folders: set[Path]) -> None:
     """Remove the ``scene_*.tmp-<pid>`` folders of builds that died (SIGKILL, power): the caller holds the
-    root's lock, so no live build owns one."""
+    root's lock, so no live build owns one (a killed build's pool workers may still finish a scene: it is
+    built again, alike, since a scene depends on its seed alone)."""
     for folder in split_folders:
         for tmp in folder.glob("scene_*.tmp-*") if folder.is_dir() else ():
             shutil.rmtree(tmp, ignore_errors=True)
@@ -429,7 +433,7 @@ def generate_dataset(root: Path, scenario: str, split: str, scenes: int, seed: i
 
 
 def generate_benchmark(root: Path, benchmark: str | dict, workers: int = 1, device: str = "cpu",
-                       progress: bool = True, scenarios: list[str] | None = None) -> list[Path]:
+                       progress: bool = True, scenarios: list[str] | None = None, wait: bool = False) -> list[Path]:
     """Write every scenario and split of a benchmark under ``root`` (finished scenes are kept).
 
     ``scenarios``: only these of the benchmark's scenarios (None: all); the same scenes as a full build,
@@ -438,6 +442,8 @@ def generate_benchmark(root: Path, benchmark: str | dict, workers: int = 1, devi
     ``benchmark``: a name of ``BENCHMARKS``, or a spec with the same keys (timings, tests).
     ``root/benchmark.json`` records the spec and the device kind; a root that holds another benchmark,
     version or device kind, or files but no record, is refused, since resuming into it would mix two datasets.
+    A build holds the root's lock (another build into it is refused, or with ``wait`` waited for); a root
+    already complete is only read.
     """
     if isinstance(benchmark, dict):
         missing = sorted({"name", "seed", "scenes", *_SCENE_SETTINGS} - set(benchmark))
@@ -456,9 +462,13 @@ def generate_benchmark(root: Path, benchmark: str | dict, workers: int = 1, devi
     unknown = sorted(set(scenarios or ()) - set(spec["scenes"]))
     if unknown:
         raise ValueError(f"scenarios: {unknown} not in {spec['name']!r} (it has {sorted(spec['scenes'])})")
+    jobs = [job for scenario, splits in spec["scenes"].items() if scenarios is None or scenario in scenarios
+            for split, count in splits.items() for job in _scene_jobs(root, scenario, split, count, spec["seed"])]
+    record = root / "benchmark.json"
+    if record.is_file() and json.loads(record.read_text()) == manifest and all(_is_finished(j[0]) for j in jobs):
+        return [job[0] for job in jobs]  # complete: nothing to write, nothing to lock (a read-only cache too)
     existed = root.is_dir() and any(p.name != LOCK_NAME for p in root.iterdir())
-    with hold_folder(root, "data root"):  # one build a root; readers take only finished scene_<digits> folders
-        record = root / "benchmark.json"
+    with hold_folder(root, "data root", wait=wait):  # one build a root; readers take only scene_<digits> folders
         if record.exists():
             found = json.loads(record.read_text())
             if found != manifest:
@@ -472,9 +482,6 @@ def generate_benchmark(root: Path, benchmark: str | dict, workers: int = 1, devi
         else:
             with atomic_write(record) as tmp:
                 tmp.write_text(json.dumps(manifest, indent=1))
-        jobs = [job for scenario, splits in spec["scenes"].items() if scenarios is None or scenario in scenarios
-                for split, count in splits.items()
-                for job in _scene_jobs(root, scenario, split, count, spec["seed"])]
         settings = {**{key: spec[key] for key in _SCENE_SETTINGS}, "device": device,
                     "variation": variation.to_dict()}
         _run_jobs(jobs, settings, workers, progress, spec["name"])

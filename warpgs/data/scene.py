@@ -85,6 +85,7 @@ class Sample:
 # background, reported once per scene. Past this share of a frame's non-black pixels the image is not
 # this scene's mask (another colour map, a photo) and the scene is refused.
 UNKNOWN_SEG_MAX_SHARE = 0.1
+UNKNOWN_SEG_MIN_PIXELS = 50  # ... and more than this many (a view of a small sliver is mostly edges)
 _GT_ALIASES = {"kinds": "object_kinds", "extents": "sizes", "velocities": "lin_vel"}
 
 
@@ -303,9 +304,10 @@ class Scene:
         unknown = int(np.count_nonzero((keys != 0) & (labels == 0)))
         if not unknown:
             return
-        if unknown > UNKNOWN_SEG_MAX_SHARE * foreground:
+        if unknown > max(UNKNOWN_SEG_MAX_SHARE * foreground, UNKNOWN_SEG_MIN_PIXELS):
             raise ValueError(f"{path}: {unknown} of its {foreground} non-black pixels have colours no object of "
-                             f"obj_id_to_color has (more than {UNKNOWN_SEG_MAX_SHARE:.0%}: not this scene's mask)")
+                             f"obj_id_to_color has (more than {UNKNOWN_SEG_MAX_SHARE:.0%} and "
+                             f"{UNKNOWN_SEG_MIN_PIXELS}: not this scene's mask)")
         if not self._unknown_seg_reported:
             self._unknown_seg_reported = True
             warnings.warn(f"{path}: {unknown} of {foreground} non-black seg pixels have colours no object has; "

@@ -8,8 +8,9 @@ from .evaluate import (
     evaluate_predictor,
     evaluate_run,
     markdown_table,
+    read_run_config,
     summarize_runs,
 )
 
-__all__ = ["check_references", "evaluate_predictor", "evaluate_model", "evaluate_run", "evaluate_checkpoint",
-           "markdown_table", "summarize_runs", "EVAL_MIN_GS_FRAMES"]
+__all__ = ["check_references", "read_run_config", "evaluate_predictor", "evaluate_model", "evaluate_run",
+           "evaluate_checkpoint", "markdown_table", "summarize_runs", "EVAL_MIN_GS_FRAMES"]

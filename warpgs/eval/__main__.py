@@ -38,7 +38,8 @@ def main(argv=None) -> None:
     p.add_argument("--reuse", action="store_true", help="use a run's existing eval.json instead of evaluating again")
     p.add_argument("--no-videos", action="store_true", help="write no videos (the metrics and plots only)")
     p.add_argument("--metrics-only", action="store_true",
-                   help="render nothing: CD, δ_avg and the outcomes only (no PSNR / SSIM, no videos)")
+                   help="render nothing: CD, δ_avg and the outcomes only (no PSNR / SSIM, no videos), into "
+                        "eval_metrics.md / .json beside a full evaluation's eval.md / .json")
     p.add_argument("--references", default="all", metavar="NAMES",
                    help=f"reference predictors beside the model: all, none or a comma-separated list of "
                         f"{', '.join(REFERENCE_PREDICTORS)}")
@@ -73,6 +74,9 @@ def _evaluate(p: argparse.ArgumentParser, a: argparse.Namespace) -> str:
             p.error("--checkpoint needs --data (a dataset root in the scene layout)")
         return evaluate_checkpoint(a.checkpoint, a.data, a.out_dir, a.scenario, device=device, split=split, **options)
     reports = []
+    if a.metrics_only and (a.reuse or len(a.run) > 1):
+        raise ValueError("--metrics-only: evaluates one run afresh (the summaries over runs and --reuse read "
+                         "full evaluations)")
     for run in a.run:
         if a.reuse and (run / ("cross" if a.cross else "") / "eval.json").is_file():  # evaluated before
             continue

@@ -33,8 +33,8 @@ from ..data import SceneDataset
 from ..model import DynamicsModel, resolve_checkpoint, rollout
 from ..utils.atomic import atomic_write
 
-__all__ = ["check_references", "evaluate_predictor", "evaluate_model", "evaluate_run", "evaluate_checkpoint",
-           "markdown_table", "summarize_runs", "EVAL_MIN_GS_FRAMES"]
+__all__ = ["check_references", "read_run_config", "evaluate_predictor", "evaluate_model", "evaluate_run",
+           "evaluate_checkpoint", "markdown_table", "summarize_runs", "EVAL_MIN_GS_FRAMES"]
 
 EVAL_MIN_GS_FRAMES = 4  # three input frames and at least one predicted frame with gs/ Gaussians
 
@@ -205,7 +205,10 @@ def _model_description(run_dir: Path) -> str:
 
 
 def check_references(references) -> tuple[str, ...]:
-    """``references`` as reference predictor names (``REFERENCE_PREDICTORS``), each known."""
+    """``references`` as reference predictor names (``REFERENCE_PREDICTORS``), each known; True / False:
+    all / none."""
+    if isinstance(references, bool):
+        return tuple(REFERENCE_PREDICTORS) if references else ()
     references = tuple(references)
     unknown = [name for name in references if name not in REFERENCE_PREDICTORS]
     if unknown:
@@ -219,7 +222,9 @@ def evaluate_model(model: DynamicsModel, description: str, scenarios, id_mode: s
     """Evaluate ``model`` and the reference predictors named in ``references`` on the test split of every
     scenario under ``root``; writes eval.md / eval.json, plots/ and (with ``videos``) an mp4 per test
     scene into ``out_dir``. ``images=False``: the metrics that need no rendering only (CD, delta_avg,
-    outcomes; no PSNR / SSIM, no videos). ``description`` says in the report which model "warpgs
+    outcomes; no PSNR / SSIM, no videos), into eval_metrics.md / eval_metrics.json, so that a full
+    evaluation's eval.json (which ``--reuse`` and the summaries over runs read) is never replaced by one
+    without PSNR. ``description`` says in the report which model "warpgs
     (trained)" is; ``split`` names the test split in the headings (e.g. "cross-simulator split")."""
     references = check_references(references)
     out_dir = Path(out_dir)
@@ -239,7 +244,7 @@ def evaluate_model(model: DynamicsModel, description: str, scenarios, id_mode: s
             print(f"{scenario}: plots into {out_dir / 'plots'}", flush=True)
         for key, label in [("psnr_per_frame", "PSNR [dB]"),
                            ("position_error_cm_per_frame", "object position error [cm]"),
-                           ("rotation_error_deg_per_frame", "object rotation error [deg]")]:
+                           ("rotation_error_deg_per_frame", "object rotation error [deg]")][0 if images else 1:]:
             _plot(out_dir / "plots" / f"{scenario}_{key}.png", rows, key, label)
         where = f", {split}" if split else ""
         text += [f"## {scenario} ({len(ds.scenes)} test scenes{where})", "", markdown_table(rows), ""]
@@ -251,11 +256,31 @@ def evaluate_model(model: DynamicsModel, description: str, scenarios, id_mode: s
                 f"offline). ± is the std over test scenes.")
     report = "\n".join(text)
     out_dir.mkdir(parents=True, exist_ok=True)
-    with atomic_write(out_dir / "eval.md") as tmp:
+    stem = "eval" if images else "eval_metrics"
+    with atomic_write(out_dir / f"{stem}.md") as tmp:
         tmp.write_text(report + "\n")
-    with atomic_write(out_dir / "eval.json") as tmp:
+    with atomic_write(out_dir / f"{stem}.json") as tmp:
         tmp.write_text(json.dumps(results, indent=1))
     return report
+
+
+def read_run_config(run_dir: Path) -> dict:
+    """A run folder's config.json, checked for what evaluation, export and the viewer read from it
+    (``data``, ``scenarios``, ``id_mode``: "vote" where a hand-written file leaves it out)."""
+    path = Path(run_dir) / "config.json"
+    if not path.is_file():
+        raise ValueError(f"run: {run_dir} has no config.json (not a warpgs run folder)")
+    try:
+        config = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: not a JSON file ({e})") from e
+    if isinstance(config, dict):
+        config.setdefault("id_mode", "vote")
+    if not isinstance(config, dict) or not isinstance(config.get("data"), str) or \
+            not isinstance(config.get("scenarios"), list) or config.get("id_mode") not in ("vote", "soft"):
+        raise ValueError(f"{path}: expected a run's resolved configuration (an object with data: str, "
+                         f"scenarios: list and id_mode: 'vote' or 'soft')")
+    return config
 
 
 def evaluate_run(run_dir: Path, data_root: Path | None = None, progress: bool = True,
@@ -264,7 +289,7 @@ def evaluate_run(run_dir: Path, data_root: Path | None = None, progress: bool = 
     """Evaluate a run folder's final model on every test split of its scenarios (see :func:`evaluate_model`),
     into ``out_dir`` (default: the run folder)."""
     run_dir = Path(run_dir)
-    config = json.loads((run_dir / "config.json").read_text())
+    config = read_run_config(run_dir)
     root = Path(data_root or config["data"])
     model = DynamicsModel.load(run_dir / "model.pt")
     return evaluate_model(model, _model_description(run_dir), config["scenarios"], config["id_mode"], root,

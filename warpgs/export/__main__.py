@@ -9,11 +9,11 @@ With --ply-dir every frame is also written as a standard 3DGS .ply.
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
 from ..data import Scene
+from ..eval import read_run_config
 from ..model import DynamicsModel
 from ..utils.cli import add_debug_flag, one_line_errors
 from .ply import export_ply_frames
@@ -59,10 +59,7 @@ def _export(a) -> None:
         raise ValueError(f"--steps: expected an int >= 1 (predicted frames), got {a.steps}")
     if a.out.suffix.lower() not in USD_SUFFIXES:
         raise ValueError(f"--out: {a.out}: expected a {', '.join(USD_SUFFIXES)} file")
-    config_path = a.run / "config.json"
-    if not config_path.is_file():
-        raise ValueError(f"--run: {a.run} has no config.json (not a warpgs run folder)")
-    config = json.loads(config_path.read_text())
+    config = read_run_config(a.run)
     root = Path(a.data or config["data"])
     model = load_run_model(a.run)
     rollouts = []

@@ -41,7 +41,7 @@ def one_line_errors(parser: argparse.ArgumentParser, debug: bool) -> Iterator[No
             raise
         if debug:
             raise
-        parser.exit(2, f"{parser.prog}: error: {_one_line(e)}\n")
+        parser.exit(2, f"{parser.prog}: error: {_one_line(e)} (--debug shows the traceback)\n")
     except KeyboardInterrupt:
         if debug:
             raise

@@ -36,6 +36,8 @@ def resolve_device(name: str) -> torch.device:
         raise ValueError(f"device: {name!r} asked for, but torch sees no CUDA device")
     if device.type not in ("cpu", "cuda"):
         raise ValueError(f"device: expected 'auto', 'cpu' or 'cuda[:N]', got {name!r}")
+    if device.type == "cuda" and device.index is not None and device.index >= torch.cuda.device_count():
+        raise ValueError(f"device: {name!r} asked for, but torch sees {torch.cuda.device_count()} CUDA device(s)")
     return device
 
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import sys
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -21,24 +22,29 @@ class FolderInUse(ValueError):
     """Another process holds the folder's lock (a ValueError, so every command reports it in one line)."""
 
 
-def _try_lock(fd: int) -> bool:
+def _lock(fd: int, wait: bool) -> bool:
     import fcntl
 
     try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        fcntl.flock(fd, fcntl.LOCK_EX | (0 if wait else fcntl.LOCK_NB))
     except BlockingIOError:
         return False
     return True
 
 
+def _holder(fd: int) -> str:
+    return os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
+
+
 @contextlib.contextmanager
-def hold_folder(folder: str | os.PathLike, what: str) -> Iterator[Path]:
+def hold_folder(folder: str | os.PathLike, what: str, wait: bool = False) -> Iterator[Path]:
     """Hold ``folder`` (created if missing) exclusively for the ``with`` block.
 
     ``what`` names the folder in the refusal: "--run", "data root". A second holder, in this
-    process or another, gets :class:`FolderInUse` naming the holder's PID. A folder this call
-    created and left holding nothing but the lock file is removed again on the way out, so a
-    refused configuration leaves no empty run folder behind.
+    process or another, gets :class:`FolderInUse` naming the holder's PID, or with ``wait`` waits
+    for it (saying so once on stderr). A folder this call created and left holding nothing but the
+    lock file is removed again on the way out, so a refused configuration leaves no empty run
+    folder behind.
     """
     folder = Path(folder)
     created = not folder.exists()
@@ -46,17 +52,20 @@ def hold_folder(folder: str | os.PathLike, what: str) -> Iterator[Path]:
     path = folder / LOCK_NAME
     fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
     try:
-        if not _try_lock(fd):
-            holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
-            raise FolderInUse(f"{what}: {folder} is in use by process {holder} (one process at a time: wait for "
-                              f"it to end or pick another folder)")
+        if not _lock(fd, wait=False):
+            if not wait:
+                raise FolderInUse(f"{what}: {folder} is in use by process {_holder(fd)} (one process at a time: "
+                                  f"wait for it to end or pick another folder)")
+            print(f"{what}: {folder} is in use by process {_holder(fd)}; waiting for it", file=sys.stderr, flush=True)
+            _lock(fd, wait=True)
         os.ftruncate(fd, 0)
         os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
         try:
             yield folder
         finally:
             if created and [p.name for p in folder.iterdir()] == [LOCK_NAME]:
-                path.unlink()
-                folder.rmdir()
+                with contextlib.suppress(OSError):  # another process took the folder meanwhile: keep it
+                    path.unlink()
+                    folder.rmdir()
     finally:
         os.close(fd)

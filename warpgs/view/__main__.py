@@ -28,6 +28,8 @@ def main(argv=None) -> None:
     add_debug_flag(p)
     a = p.parse_args(argv)
     with one_line_errors(p, a.debug):
+        if not 0 <= a.port <= 65535:
+            raise ValueError(f"--port: expected a port in 0..65535, got {a.port}")
         data = RunData(a.run, a.data)
         if a.scene is not None and a.scene not in {n for _, n in data.scenes}:
             raise ValueError(f"--scene: {a.scene!r} is not a test scene of this run")

@@ -31,6 +31,7 @@ from urllib.parse import unquote, urlparse
 import torch
 
 from ..data import Scene, scene_folders
+from ..eval import read_run_config
 from ..export import Rollout
 from ..model import DynamicsModel
 from .frames import encode_rollout
@@ -49,12 +50,9 @@ class RunData:
 
     def __init__(self, run_dir: Path, data_root: Path | None = None, cache: int = 4):
         self.run_dir = Path(run_dir)
-        config_path = self.run_dir / "config.json"
-        if not config_path.is_file():
-            raise ValueError(f"run: {self.run_dir} has no config.json (not a warpgs run folder)")
+        self.config = read_run_config(self.run_dir)
         if not (self.run_dir / "model.pt").is_file():
             raise ValueError(f"run: {self.run_dir} has no model.pt (has training finished?)")
-        self.config = json.loads(config_path.read_text())
         root = Path(data_root or self.config["data"])
         self.scenes: dict[tuple[str, str], Scene] = {}
         for scenario in self.config["scenarios"]:
