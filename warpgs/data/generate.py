@@ -134,24 +134,22 @@ def depth_visibility(cams: Cameras, depth: np.ndarray):
     images ``depth`` (C, H, W; 0 = background) of ``cams``, the least over the cameras that hold them in
     view, less the tolerance (``VISIBLE_DEPTH_TOLERANCE`` + ``VISIBLE_DEPTH_PIXELS`` footprints);
     points no camera holds in view get +inf."""
-    K, w2c = cams.K.double().numpy(), cams.w2c.double().numpy()
+    cams = cams.to(dtype=torch.float64)
+    fx = cams.K[:, 0, 0].numpy()
 
     def seen(points: np.ndarray) -> np.ndarray:
+        uv, z = (t.numpy() for t in cams.project(torch.from_numpy(points)))  # (C, P, 2), (C, P); NaN behind
         best = np.full(len(points), np.inf)
         for v in range(len(cams)):
-            local = points @ w2c[v, :3, :3].T + w2c[v, :3, 3]
-            z = local[:, 2]
-            front = z > 1e-6
-            u = np.where(front, K[v, 0, 0] * local[:, 0] / np.where(front, z, 1) + K[v, 0, 2], -1)
-            w = np.where(front, K[v, 1, 1] * local[:, 1] / np.where(front, z, 1) + K[v, 1, 2], -1)
-            col, row = np.floor(u).astype(np.int64), np.floor(w).astype(np.int64)
+            front = z[v] > 0
+            col = np.floor(np.where(front, uv[v, :, 0], -1)).astype(np.int64)
+            row = np.floor(np.where(front, uv[v, :, 1], -1)).astype(np.int64)
             inside = front & (col >= 0) & (col < cams.width) & (row >= 0) & (row < cams.height)
             surface = np.zeros(len(points))
             surface[inside] = depth[v, row[inside], col[inside]]
             inside &= (surface > 0) & np.isfinite(surface)
-            tolerance = VISIBLE_DEPTH_TOLERANCE + VISIBLE_DEPTH_PIXELS * z / K[v, 0, 0]
-            behind = np.where(inside, z - surface - tolerance, np.inf)
-            best = np.minimum(best, behind)
+            tolerance = VISIBLE_DEPTH_TOLERANCE + VISIBLE_DEPTH_PIXELS * z[v] / fx[v]
+            best = np.minimum(best, np.where(inside, z[v] - surface - tolerance, np.inf))
         return best
 
     return seen

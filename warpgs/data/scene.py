@@ -80,12 +80,12 @@ class Sample:
     cameras: Cameras
 
 
-# gt/poses.npz key -> the name another generator (the vendored fixture's) gives it.
 # A colour seg PNG may hold a few pixels of colours no object has (anti-aliased mask edges): read as
 # background, reported once per scene. Past this share of a frame's non-black pixels the image is not
 # this scene's mask (another colour map, a photo) and the scene is refused.
 UNKNOWN_SEG_MAX_SHARE = 0.1
 UNKNOWN_SEG_MIN_PIXELS = 50  # ... and more than this many (a view of a small sliver is mostly edges)
+# gt/poses.npz key -> the name another generator (the vendored fixture's) gives it.
 _GT_ALIASES = {"kinds": "object_kinds", "extents": "sizes", "velocities": "lin_vel"}
 
 

@@ -54,10 +54,8 @@ def main(argv=None) -> None:
 
 
 def _references(value: str) -> tuple[str, ...]:
-    if value == "all":
-        return tuple(REFERENCE_PREDICTORS)
-    if value == "none":
-        return ()
+    if value in ("all", "none"):
+        return check_references(value == "all")
     return check_references(name.strip() for name in value.split(",") if name.strip())
 
 

@@ -10,7 +10,6 @@ import multiprocessing as mp
 import time
 from pathlib import Path
 
-from ..baselines import REFERENCE_PREDICTORS
 from ..eval import evaluate_run
 from ..train import PRESETS, TrainConfig, train
 from ..train.loop import deadline_after
@@ -74,8 +73,7 @@ def _train_and_evaluate(values: dict, run: str, references: bool, minutes: float
         train(cfg, run, resume=(run / "config.json").is_file(), progress=progress, stop_after_minutes=minutes)
         if (run / "model.pt").is_file():  # the last epoch is done (a stopped run has none yet)
             # The reference predictors are deterministic: evaluated by one run a scenario.
-            evaluate_run(run, progress=False, device=resolve_device(cfg.device), videos=False,
-                         references=tuple(REFERENCE_PREDICTORS) if references else ())
+            evaluate_run(run, progress=False, device=resolve_device(cfg.device), videos=False, references=references)
 
 
 def run_study(rows: dict[str, dict], base: dict, scenarios: list[str], seeds: list[int], runs: Path,
