@@ -147,22 +147,10 @@ def test_config_presets_files_and_overrides(tmp_path):
     with pytest.raises(ValueError, match="samples_per_scene: expected an int >= 1, got 0"):
         config_from_args("quick", None, ["samples_per_scene=0"], None)
     medium, quick = config_from_args("medium", None, [], None), config_from_args("quick", None, [], None)
-    assert medium.embedded_data == "medium" and quick.embedded_data == "default" and medium.model == quick.model
-    assert (medium.epochs, medium.validation_scenes, medium.loss) == (10, 2, quick.loss)
-    with pytest.raises(ValueError, match="embedded_data: expected one of"):
-        config_from_args("quick", None, ["embedded_data=huge"], None)
-
-
-def test_the_medium_data_extends_the_default_data():
-    from warpgs.data.default import DEFAULT_SPEC, MEDIUM_SPEC, default_dataset_root
-
-    assert {k: v for k, v in MEDIUM_SPEC.items() if k not in ("name", "scenes")} == \
-        {k: v for k, v in DEFAULT_SPEC.items() if k not in ("name", "scenes")}  # same seeds and settings
-    for scenario, splits in MEDIUM_SPEC["scenes"].items():
-        assert splits["train"] == 3 * DEFAULT_SPEC["scenes"][scenario]["train"]
-        assert splits["test"] == DEFAULT_SPEC["scenes"][scenario]["test"]
-    with pytest.raises(ValueError, match="embedded_data: expected one of"):
-        default_dataset_root(name="huge")
+    assert medium.model == quick.model and quick.model.prior == "rigid" and medium.data is quick.data is None
+    assert (medium.epochs, medium.samples_per_scene, medium.validation_scenes, medium.loss) == (10, 8, 2, quick.loss)
+    with pytest.raises(ValueError, match="unknown TrainConfig field"):
+        config_from_args("quick", None, ["embedded_data=medium"], None)
 
 
 def test_cli_errors_are_one_line_with_exit_code_2(capsys):

@@ -201,6 +201,43 @@ def test_an_untrained_model_is_its_prior(architecture):
     assert float((none(x, q, ids)[0] - x[2]).abs().max().detach()) > 1e-4  # the paper's model starts anywhere
 
 
+def _rolling_ball(turn_deg: float, step: float, n: int = 2000):
+    """Three frames (3, n, 3) of a ball of radius 3.5 cm on the table rolling along x, turning ``turn_deg``
+    a frame about y, and the true next frame (n, 3); half its points form a second, resting ball."""
+    rng = np.random.default_rng(3)
+    p = rng.normal(size=(n, 3))
+    p = 0.035 * p / np.linalg.norm(p, axis=1, keepdims=True)
+    p -= p.mean(0)
+    ids = np.arange(n) >= n // 2
+
+    def frame(k):
+        a = np.radians(turn_deg) * k
+        turn = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+        moved = p @ turn.T + [step * k, 0, 0.035]  # centre at the radius: touching the table
+        rest = p + [0.3, 0, 0.035]
+        return np.where(ids[:, None], rest, moved)
+    x = torch.tensor(np.stack([frame(k) for k in range(3)]), dtype=torch.float32)
+    return x, torch.tensor(frame(3), dtype=torch.float32), torch.from_numpy(ids.astype(np.int64))
+
+
+@pytest.mark.parametrize("architecture", ["warpgs", "gs_dynamics"])
+def test_the_rigid_prior_keeps_a_rolling_ball_turning(architecture):
+    """A ball rolling 5 cm a frame turns ~80 degrees a frame: "ballistic" extrapolates every point along its
+    chord (cm off), "rigid" repeats the object's last motion (exact but for gravity, which the table takes)."""
+    x, truth, ids = _rolling_ball(turn_deg=np.degrees(0.05 / 0.035), step=0.05)
+    q = torch.zeros(len(ids), 4)
+    q[:, 0] = 1
+    rigid = DynamicsModel(ModelConfig(architecture=architecture, prior="rigid"))(x, q, ids)[0]
+    ballistic = DynamicsModel(ModelConfig(architecture=architecture, prior="ballistic"))(x, q, ids)[0]
+    rolling = ids == 0
+    assert float((ballistic - truth)[rolling].norm(dim=1).mean()) > 0.02  # 2.5 cm after the pose fit
+    # Off by the lift's sub-mm (the lowest sampled point is not exactly on the table); GS-Dynamics* turns its
+    # control particles, voxel means, which are not the same material points from frame to frame (~4 mm).
+    assert float((rigid - truth).norm(dim=1).max()) < (1e-3 if architecture == "warpgs" else 6e-3)
+    with pytest.raises(ValueError, match="prior"):
+        ModelConfig(prior="rigid", parameterisation="acceleration")
+
+
 def test_priors_learn_corrections_and_are_checked():
     model = DynamicsModel(ModelConfig(prior="ballistic"))
     x, ids = _window()

@@ -51,7 +51,8 @@ class ModelConfig:
         prior: the step the network corrects (warpgs.model.priors): "none" (the paper's: the output
             is the motion, decoded by ``parameterisation``), "still" (x_t + correction) or
             "ballistic" (constant velocity + gravity, each object lifted onto the table, +
-            correction); with a prior the correction starts at zero and ``parameterisation``
+            correction) or "rigid" (each object's last rigid motion repeated, + gravity, lifted,
+            + correction); with a prior the correction starts at zero and ``parameterisation``
             must be "velocity".
         object_centric: Object / Relational PointConv split by object IDs; False = one conv
             over all neighbours, every Gaussian one object (the ablation), which also

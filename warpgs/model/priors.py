@@ -4,7 +4,10 @@ With a prior the network predicts a correction to a prior step instead of the ne
 x_{t+1} = prior(x_{t-1}, x_t) + correction, the correction's last layer starting at zero, so an
 untrained model is the prior. "none" is the paper's formulation (the output is the motion, as
 ``ModelConfig.parameterisation`` decodes it); "still" is x_t; "ballistic" is constant velocity plus
-gravity, each object lifted back onto the table plane (z = 0) where the step would sink it. A network
+gravity, each object lifted back onto the table plane (z = 0) where the step would sink it; "rigid" is
+the same for each object as a rigid body: its last motion (the rigid fit from t-1 to t, turning about its
+centre) once more, plus gravity, lifted. Per point, "ballistic" moves a turning object along chords: a
+rolling ball turns ~80 degrees a frame, and its points land centimetres off. A network
 applies the prior to the points it predicts: GS-Dynamics* to its control particles (voxel means),
 whose lowest lies above an object's lowest Gaussian, so its table clip is coarser.
 """
@@ -13,11 +16,12 @@ from __future__ import annotations
 
 import torch
 
+from ..core import ops
 from ..utils.conventions import FPS, GRAVITY
 
 __all__ = ["PRIORS", "GRAVITY_PER_FRAME2", "prior_step", "lift_onto_table"]
 
-PRIORS = ("none", "still", "ballistic")
+PRIORS = ("none", "still", "ballistic", "rigid")
 GRAVITY_PER_FRAME2 = GRAVITY / FPS**2  # [m / frame^2]; one step is one video frame
 
 
@@ -31,13 +35,23 @@ def lift_onto_table(x: torch.Tensor, group: torch.Tensor, num_groups: int) -> to
 
 def prior_step(prior: str, x_prev: torch.Tensor, x_t: torch.Tensor, group: torch.Tensor,
                num_groups: int) -> torch.Tensor:
-    """(N, 3) positions at t+1 by ``prior`` ("still" or "ballistic") from positions (N, 3) at t-1 and t;
-    ``group`` (N,) numbers each point's (scene, object), rigidly lifted onto the table by "ballistic"."""
+    """(N, 3) positions at t+1 by ``prior`` ("still", "ballistic" or "rigid") from positions (N, 3) at t-1
+    and t; ``group`` (N,) numbers each point's (scene, object): the bodies "rigid" fits and both lift."""
     if prior == "still":
         return x_t
-    if prior != "ballistic":
-        raise ValueError(f"prior: expected 'still' or 'ballistic', got {prior!r}")
+    if prior not in ("ballistic", "rigid"):
+        raise ValueError(f"prior: expected 'still', 'ballistic' or 'rigid', got {prior!r}")
     gravity = torch.tensor([0.0, 0.0, GRAVITY_PER_FRAME2], dtype=x_t.dtype, device=x_t.device)
-    x = 2 * x_t - x_prev - gravity
+    if prior == "ballistic":
+        x = 2 * x_t - x_prev - gravity
+    else:
+        # Each object's motion from t-1 to t again, turning about its centre: constant linear and
+        # angular velocity (a rolling ball turns ~80 degrees a frame, which "ballistic" extrapolates as chords).
+        R, _ = ops.fit_rigid(x_prev, x_t, group, num_groups)
+        count = torch.zeros(num_groups, dtype=x_t.dtype, device=x_t.device).index_add_(
+            0, group, torch.ones_like(x_t[:, 0])).clamp_min(1)[:, None]
+        c_t = torch.zeros(num_groups, 3, dtype=x_t.dtype, device=x_t.device).index_add_(0, group, x_t) / count
+        c_prev = torch.zeros(num_groups, 3, dtype=x_t.dtype, device=x_t.device).index_add_(0, group, x_prev) / count
+        x = torch.einsum("nij,nj->ni", R[group], x_t - c_t[group]) + (2 * c_t - c_prev)[group] - gravity
     lift = lift_onto_table(x, group, num_groups)
     return x + torch.stack([torch.zeros_like(lift), torch.zeros_like(lift), lift], 1)

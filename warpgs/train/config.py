@@ -7,7 +7,6 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ..data.default import EMBEDDED_SPECS
 from ..model import ModelConfig
 from ..utils.typed_config import build, merge, parse_override
 
@@ -62,7 +61,7 @@ class LossConfig:
 
 @dataclass(kw_only=True)
 class TrainConfig:
-    """Training configuration; ``data=None`` means an embedded dataset (``embedded_data``).
+    """Training configuration; ``data=None`` means the embedded default dataset.
 
     validation_scenes: training scenes per scenario (the last ones) held back and evaluated
         after every epoch (CD, delta_avg into metrics.jsonl and the learning-curve plot).
@@ -72,7 +71,6 @@ class TrainConfig:
     """
 
     data: str | None = None
-    embedded_data: str = "default"  # with data None: which embedded dataset (data.default.EMBEDDED_SPECS)
     cross_data: str | None = "auto"
     scenarios: tuple[str, ...] = ("bowling", "cube_stacks")
     future: int = 3  # K
@@ -111,26 +109,25 @@ class TrainConfig:
             raise ValueError("scenarios: expected at least one scenario")
         if self.id_mode not in ("vote", "soft"):
             raise ValueError(f"id_mode: expected 'vote' or 'soft', got {self.id_mode!r}")
-        if self.embedded_data not in EMBEDDED_SPECS:
-            raise ValueError(f"embedded_data: expected one of {sorted(EMBEDDED_SPECS)}, got {self.embedded_data!r}")
 
 
 # quick: CPU-sized (README's first command), both scenarios in one run (reported per scenario), on the
 # position loss alone: on 2 cores the rendering term costs a quarter more per step and, measured over the
 # same 192 steps, gave a weaker model on cube stacks (docs/architecture.md, "The default CPU run").
-# Its network corrects the ballistic prior (constant velocity + gravity, lifted onto the table): of the
-# priors it learned the most in the budget and carried over best to the cross-simulator split
-# (docs/results.md, "Generalisation").
-_QUICK = dict(batch_size=4, epochs=8, samples_per_scene=8, hard_example_mining=False, validation_scenes=1,
+# Its network corrects the rigid prior (each object's last rigid motion again, + gravity, lifted onto the
+# table): of the priors it learned the most in the budget and carried over best to the cross-simulator
+# split (docs/results.md, "Generalisation"). 7 epochs of 3 windows a scene: 252 steps over the default
+# data's 46 training scenes.
+_QUICK = dict(batch_size=4, epochs=7, samples_per_scene=3, hard_example_mining=False, validation_scenes=1,
               loss=dict(lambda_rend=0.0), optimizer=dict(warmup_epochs=0.5, milestones=(0.6, 0.85)),
-              model=dict(prior="ballistic"))
+              model=dict(prior="rigid"))
 # Presets are TrainConfig overrides (nested mappings); TrainConfig's own defaults are the released code's.
 PRESETS = {
     "quick": _QUICK,
-    # medium: the quick preset on three times the scenes (the embedded "medium" data: 22 training scenes a
-    # scenario after 2 held back), 10 epochs, 880 steps: under 30 minutes a seed on 2 cores with its data
-    # and both evaluations, for results over seeds a user can trust without a GPU (docs/results.md).
-    "medium": {**_QUICK, "epochs": 10, "validation_scenes": 2, "embedded_data": "medium"},
+    # medium: the quick preset for 3.5 times the steps (10 epochs of 8 windows a scene, 2 scenes a scenario
+    # held back: 880 steps), under 30 minutes a seed on 2 cores with the data and both evaluations, for
+    # results over seeds a user can trust without a GPU (docs/results.md).
+    "medium": {**_QUICK, "epochs": 10, "samples_per_scene": 8, "validation_scenes": 2},
     # paper: one scenario per run (--scenario), the released objective, schedule and augmentation.
     "paper": dict(batch_size=12, epochs=50, samples_per_scene=10, hard_example_mining=True, validation_scenes=2,
                   loader_workers=8,

@@ -329,7 +329,7 @@ def _check_run(cfg: TrainConfig, run_dir: Path, world: World, resume: bool, over
                          f"the global batch must give every rank at least one window")
     if not world.is_main:
         world.barrier()  # rank 0 builds the default dataset (if missing) first
-    root = Path(cfg.data) if cfg.data else default_dataset_root(progress=progress, name=cfg.embedded_data)
+    root = Path(cfg.data) if cfg.data else default_dataset_root(progress=progress)
     if world.is_main:
         world.barrier()
     resolved = {**dataclasses.asdict(cfg), "data": str(root)}
