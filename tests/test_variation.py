@@ -230,10 +230,10 @@ def test_the_rigid_prior_keeps_a_rolling_ball_turning(architecture):
     rigid = DynamicsModel(ModelConfig(architecture=architecture, prior="rigid"))(x, q, ids)[0]
     ballistic = DynamicsModel(ModelConfig(architecture=architecture, prior="ballistic"))(x, q, ids)[0]
     rolling = ids == 0
-    assert float((ballistic - truth)[rolling].norm(dim=1).mean()) > 0.02  # 2.5 cm after the pose fit
+    assert float((ballistic - truth)[rolling].norm(dim=1).mean().detach()) > 0.02  # 2.5 cm after the pose fit
     # Off by the lift's sub-mm (the lowest sampled point is not exactly on the table); GS-Dynamics* turns its
     # control particles, voxel means, which are not the same material points from frame to frame (~4 mm).
-    assert float((rigid - truth).norm(dim=1).max()) < (1e-3 if architecture == "warpgs" else 6e-3)
+    assert float((rigid - truth).norm(dim=1).max().detach()) < (1e-3 if architecture == "warpgs" else 6e-3)
     with pytest.raises(ValueError, match="prior"):
         ModelConfig(prior="rigid", parameterisation="acceleration")
 
