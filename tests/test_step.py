@@ -114,6 +114,23 @@ def test_captured_steps_replay_the_eager_steps():
 
 @pytest.mark.gpu
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+@pytest.mark.parametrize("prior", ["ballistic", "rigid"])
+def test_captured_steps_with_a_prior_replay_the_eager_steps(prior):
+    """The priors' work (the rigid prior's fit, both lifts) reads nothing back to the host, so it captures."""
+    torch.manual_seed(0)
+    model = wg.DynamicsModel(wg.ModelConfig(prior=prior)).eval().to("cuda")
+    positions, quats, ids = [t.to("cuda") for t in touching_objects(200)]
+    eager_a, graph_a = wg.State.from_torch(positions, quats, ids), wg.State.from_torch(positions, quats, ids)
+    eager_b, graph_b = eager_a.zeros_like(), graph_a.zeros_like()
+    for _ in range(4):
+        wg.step(model, eager_a, eager_b)
+        wg.step(model, graph_a, graph_b, graph=True)
+        eager_a, eager_b, graph_a, graph_b = eager_b, eager_a, graph_b, graph_a
+        assert torch.allclose(wp.to_torch(graph_a.positions), wp.to_torch(eager_a.positions), atol=1e-5)
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
 def test_captured_step_reports_its_flags(monkeypatch):
 
     monkeypatch.setattr(step_module, "GRAPH_CHECK_STEPS", 2)
