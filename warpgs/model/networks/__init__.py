@@ -68,7 +68,7 @@ def predicted_positions(positions: torch.Tensor, output: torch.Tensor, group: to
     """Predicted positions at t+1 from (3, P, 3) positions and a network's normalised output (P, 3):
     the prior step plus the output as a correction (``config.prior``), or without a prior the output
     decoded by ``config.parameterisation``. ``group`` (P,) numbers each point's (scene, object) in
-    [0, num_groups), which the ballistic prior lifts onto the table as one."""
+    [0, num_groups), which the priors lift onto the table (and "rigid" fits) as one."""
     x_prev, x_t = positions[1], positions[2]
     motion = output * config.velocity_scale
     if config.prior != "none":
