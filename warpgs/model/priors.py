@@ -48,10 +48,7 @@ def prior_step(prior: str, x_prev: torch.Tensor, x_t: torch.Tensor, group: torch
         # Each object's motion from t-1 to t again, turning about its centre: constant linear and
         # angular velocity (a rolling ball turns ~80 degrees a frame, which "ballistic" extrapolates as chords).
         R, _ = ops.fit_rigid(x_prev, x_t, group, num_groups)
-        count = torch.zeros(num_groups, dtype=x_t.dtype, device=x_t.device).index_add_(
-            0, group, torch.ones_like(x_t[:, 0])).clamp_min(1)[:, None]
-        c_t = torch.zeros(num_groups, 3, dtype=x_t.dtype, device=x_t.device).index_add_(0, group, x_t) / count
-        c_prev = torch.zeros(num_groups, 3, dtype=x_t.dtype, device=x_t.device).index_add_(0, group, x_prev) / count
+        c_prev, c_t = ops.voxel_pool(torch.cat([x_prev, x_t], 1), group, num_groups).split(3, 1)
         x = torch.einsum("nij,nj->ni", R[group], x_t - c_t[group]) + (2 * c_t - c_prev)[group] - gravity
     lift = lift_onto_table(x, group, num_groups)
     return x + torch.stack([torch.zeros_like(lift), torch.zeros_like(lift), lift], 1)
