@@ -13,7 +13,8 @@ from warpgs.data.generate import depth_visibility, generate_benchmark, surface_g
 from warpgs.data.simulate import SimObject, SimScene, body_poses, sample_scene, simulate
 from warpgs.data.variation import CROSS, VARIED, SceneRanges, SceneVariation, scene_rig, variation_from_spec
 from warpgs.model import DynamicsModel, ModelConfig
-from warpgs.model.priors import GRAVITY_PER_FRAME2
+from warpgs.model.networks import input_features, input_width
+from warpgs.model.priors import GRAVITY_PER_FRAME2, contact_slip
 from warpgs.utils.conventions import FPS
 
 
@@ -236,6 +237,31 @@ def test_the_rigid_prior_keeps_a_rolling_ball_turning(architecture):
     assert float((rigid - truth).norm(dim=1).max().detach()) < (1e-3 if architecture == "warpgs" else 6e-3)
     with pytest.raises(ValueError, match="prior"):
         ModelConfig(prior="rigid", parameterisation="acceleration")
+
+
+@pytest.mark.parametrize("architecture", ["warpgs", "gs_dynamics"])
+def test_the_contact_slip_tells_a_rolling_ball_from_a_sliding_one(architecture):
+    """The velocity at the table below the centre: ~0 for a ball rolling 5 cm a frame (80 degrees a frame)
+    and for a resting one, 5 cm a frame for the same ball sliding without turning; finite gradients at
+    a turn of 0; the network's inputs carry it."""
+    rolling, _, ids = _rolling_ball(turn_deg=np.degrees(0.05 / 0.035), step=0.05)
+    sliding, _, _ = _rolling_ball(turn_deg=0.0, step=0.05)
+    assert float(contact_slip(rolling[1], rolling[2], ids, 2).norm(dim=1).max()) < 1e-3  # 2 % of its speed
+    slide = contact_slip(sliding[1], sliding[2], ids, 2)
+    assert torch.allclose(slide, torch.tensor([[0.05, 0.0, 0.0], [0.0, 0.0, 0.0]]), atol=1e-5)
+    x = sliding.clone().requires_grad_(True)
+    contact_slip(x[1], x[2], ids, 2).square().sum().backward()
+    assert bool(torch.isfinite(x.grad).all()) and float(x.grad.abs().max()) > 0
+    cfg = ModelConfig(architecture=architecture, prior="rigid", contact_slip=True)
+    features = input_features(sliding, cfg, ids, 2)
+    assert features.shape == (len(ids), input_width(cfg)) == (len(ids), 11)
+    assert float(features[ids == 0, 8].mean()) == pytest.approx(0.05 / cfg.velocity_scale, abs=1e-3)
+    q = torch.zeros(len(ids), 4)
+    q[:, 0] = 1
+    # An untrained model is its prior, with or without the extra inputs.
+    with_slip = DynamicsModel(cfg)(rolling, q, ids)[0]
+    without = DynamicsModel(ModelConfig(architecture=architecture, prior="rigid"))(rolling, q, ids)[0]
+    assert torch.allclose(with_slip, without, atol=1e-6)
 
 
 def test_priors_learn_corrections_and_are_checked():

@@ -54,6 +54,12 @@ class ModelConfig:
             correction) or "rigid" (each object's last rigid motion repeated, + gravity, lifted,
             + correction); with a prior the correction starts at zero and ``parameterisation``
             must be "velocity".
+        contact_slip: each point's inputs also hold its object's slip at the table
+            (warpgs.model.priors.contact_slip: the velocity of the body's point at the table below
+            its centre over the last frame, from the rigid fit t-1 -> t): near zero for a rolling
+            ball, its sliding speed for a ball pushed without spin. Not in the paper, whose inputs
+            are the velocities and heights alone; without it a model cannot tell a ball that will
+            slow (sliding) from one that rolls on.
         object_centric: Object / Relational PointConv split by object IDs; False = one conv
             over all neighbours, every Gaussian one object (the ablation), which also
             disables pose fitting.
@@ -95,6 +101,7 @@ class ModelConfig:
     architecture: str = "warpgs"
     parameterisation: str = "velocity"
     prior: str = "none"
+    contact_slip: bool = False
     object_centric: bool = True
     pose_fitting: bool = True
     k: tuple[int, int, int] = (16, 16, 16)

@@ -19,7 +19,7 @@ import torch
 from ..core import ops
 from ..utils.conventions import FPS, GRAVITY
 
-__all__ = ["PRIORS", "GRAVITY_PER_FRAME2", "prior_step", "lift_onto_table"]
+__all__ = ["PRIORS", "GRAVITY_PER_FRAME2", "prior_step", "lift_onto_table", "rigid_motion", "contact_slip"]
 
 PRIORS = ("none", "still", "ballistic", "rigid")
 GRAVITY_PER_FRAME2 = GRAVITY / FPS**2  # [m / frame^2]; one step is one video frame
@@ -31,6 +31,35 @@ def lift_onto_table(x: torch.Tensor, group: torch.Tensor, num_groups: int) -> to
     lowest = torch.full((num_groups,), float("inf"), dtype=x.dtype, device=x.device).scatter_reduce(
         0, group, x[:, 2], reduce="amin")
     return (-lowest).clamp_min(0)[group]
+
+
+def rigid_motion(x_prev: torch.Tensor, x_t: torch.Tensor, group: torch.Tensor,
+                 num_groups: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Each group's (object's) last rigid motion: the rotation (G, 3, 3) that best takes its points
+    from t-1 to t about their centres, and the centres (G, 3) at t-1 and t."""
+    R, _ = ops.fit_rigid(x_prev, x_t, group, num_groups)
+    c_prev, c_t = ops.voxel_pool(torch.cat([x_prev, x_t], 1), group, num_groups).split(3, 1)
+    return R, c_prev, c_t
+
+
+def contact_slip(x_prev: torch.Tensor, x_t: torch.Tensor, group: torch.Tensor, num_groups: int) -> torch.Tensor:
+    """(G, 3) [m / frame] each group's velocity over the last frame at the table point below its centre:
+    v + omega x (q - c_t), with v the centre's motion, omega the rotation's axis times angle (per
+    frame) and q the centre dropped to z = 0. Zero for a ball rolling without slipping (at any
+    speed: a ball of 3.5 cm radius at 5 cm a frame turns 80 degrees a frame) and for a resting
+    object; the sliding velocity for a ball pushed without spin or a sliding cube.
+    """
+    R, c_prev, c_t = rigid_motion(x_prev, x_t, group, num_groups)
+    # omega = axis * angle from R's antisymmetric part (= axis * sin(angle)); the factor
+    # angle / sin(angle) is held constant in the backward pass (acos has no gradient at angle 0).
+    axis_sin = 0.5 * torch.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], 1)
+    with torch.no_grad():
+        sin = axis_sin.norm(dim=1)
+        cos = 0.5 * (R.diagonal(dim1=1, dim2=2).sum(1) - 1)
+        scale = torch.where(sin > 1e-6, torch.atan2(sin, cos) / sin.clamp_min(1e-6), torch.ones_like(sin))
+    omega = axis_sin * scale[:, None]
+    down = torch.stack([torch.zeros_like(c_t[:, 2]), torch.zeros_like(c_t[:, 2]), -c_t[:, 2]], 1)
+    return (c_t - c_prev) + torch.cross(omega, down, dim=1)
 
 
 def prior_step(prior: str, x_prev: torch.Tensor, x_t: torch.Tensor, group: torch.Tensor,
@@ -47,8 +76,7 @@ def prior_step(prior: str, x_prev: torch.Tensor, x_t: torch.Tensor, group: torch
     else:
         # Each object's motion from t-1 to t again, turning about its centre: constant linear and
         # angular velocity (a rolling ball turns ~80 degrees a frame, which "ballistic" extrapolates as chords).
-        R, _ = ops.fit_rigid(x_prev, x_t, group, num_groups)
-        c_prev, c_t = ops.voxel_pool(torch.cat([x_prev, x_t], 1), group, num_groups).split(3, 1)
+        R, c_prev, c_t = rigid_motion(x_prev, x_t, group, num_groups)
         x = torch.einsum("nij,nj->ni", R[group], x_t - c_t[group]) + (2 * c_t - c_prev)[group] - gravity
     lift = lift_onto_table(x, group, num_groups)
     return x + torch.stack([torch.zeros_like(lift), torch.zeros_like(lift), lift], 1)

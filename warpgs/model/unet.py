@@ -20,21 +20,21 @@ _DECODER = (5, 6)  # blocks that take the skip of their level
 
 
 class UNet(nn.Module):
-    """Input MLP 8 -> 32; encoder 32 (dense), 64 (2 cm), 128 (5 cm); bottleneck 2 x 128;
+    """Input MLP in_dim (8, 11 with the contact slip) -> 32; encoder 32 (dense), 64 (2 cm), 128 (5 cm); bottleneck 2 x 128;
     decoder 64 (2 cm), 32 (dense), 32 (dense, no relational conv); head 32 -> head_hidden -> out_dim.
 
     Decoder blocks take the encoder output of the same level (``config.block`` says how).
     """
 
-    def __init__(self, config: ModelConfig, out_dim: int):
+    def __init__(self, config: ModelConfig, in_dim: int, out_dim: int):
         super().__init__()
         c0, c1, c2 = config.widths
         width = (c0, c1, c2)
         bottleneck = config.block == "bottleneck"
         if bottleneck:
-            self.input = mlp((8, c0, c0), lambda: nn.LeakyReLU(SLOPE), batch_norm=True, activate_last=True)
+            self.input = mlp((in_dim, c0, c0), lambda: nn.LeakyReLU(SLOPE), batch_norm=True, activate_last=True)
         else:
-            self.input = mlp((8, c0, c0), nn.GELU)
+            self.input = mlp((in_dim, c0, c0), nn.GELU)
         self.blocks = nn.ModuleList()
         prev = c0
         for q, s, rel in _BLOCKS:

@@ -17,14 +17,14 @@ from typing import TYPE_CHECKING
 import torch
 from torch import nn
 
-from ..priors import prior_step
+from ..priors import contact_slip, prior_step
 from ..registry import NETWORKS, register_network
 
 if TYPE_CHECKING:
     from ..config import ModelConfig
     from ..plan import StepPlan
 
-__all__ = ["NETWORKS", "DynamicsNetwork", "input_features", "predicted_positions", "register_network",
+__all__ = ["NETWORKS", "DynamicsNetwork", "input_features", "input_width", "predicted_positions", "register_network",
            "start_at_prior"]
 
 class DynamicsNetwork(nn.Module):
@@ -56,11 +56,22 @@ class DynamicsNetwork(nn.Module):
         raise NotImplementedError
 
 
-def input_features(positions: torch.Tensor, config: ModelConfig) -> torch.Tensor:
-    """Per-point inputs [v_{t-1}, v_t, z_{t-1}, z_t] (normalised) from (3, P, 3) positions."""
+def input_width(config: ModelConfig) -> int:
+    """How many inputs :func:`input_features` gives a point."""
+    return 8 + (3 if config.contact_slip else 0)
+
+
+def input_features(positions: torch.Tensor, config: ModelConfig, group: torch.Tensor,
+                   num_groups: int) -> torch.Tensor:
+    """Per-point inputs [v_{t-1}, v_t, z_{t-1}, z_t] (normalised) from (3, P, 3) positions, then with
+    ``config.contact_slip`` the slip (normalised like the velocities) of the point's group, ``group``
+    (P,) numbering each point's (scene, object) in [0, num_groups)."""
     x_prev2, x_prev, x_t = positions
-    return torch.cat([(x_prev - x_prev2) / config.velocity_scale, (x_t - x_prev) / config.velocity_scale,
-                      x_prev[:, 2:] / config.height_scale, x_t[:, 2:] / config.height_scale], dim=1)
+    features = [(x_prev - x_prev2) / config.velocity_scale, (x_t - x_prev) / config.velocity_scale,
+                x_prev[:, 2:] / config.height_scale, x_t[:, 2:] / config.height_scale]
+    if config.contact_slip:
+        features.append(contact_slip(x_prev, x_t, group, num_groups)[group] / config.velocity_scale)
+    return torch.cat(features, dim=1)
 
 
 def predicted_positions(positions: torch.Tensor, output: torch.Tensor, group: torch.Tensor, num_groups: int,

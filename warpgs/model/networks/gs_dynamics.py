@@ -28,7 +28,7 @@ from ...core.gaussians import scene_index
 from ...kernels.neighbors import KNN_MAX_K
 from ...utils.checks import check_int
 from ..config import ModelConfig
-from . import DynamicsNetwork, input_features, predicted_positions, register_network, start_at_prior
+from . import DynamicsNetwork, input_features, input_width, predicted_positions, register_network, start_at_prior
 
 __all__ = ["GSDynamicsConfig", "GSDynamicsNet"]
 
@@ -67,7 +67,7 @@ class GSDynamicsNet(DynamicsNetwork):
         self.model_config = config
         self.config = GSDynamicsConfig(**config.gs_dynamics)
         h = self.config.hidden
-        self.node_encoder = _mlp(8, h, h)
+        self.node_encoder = _mlp(input_width(config), h, h)
         self.edge_encoder = _mlp(3 + 1 + 1 + 3, h, h)  # offset / radius, distance, same object, relative velocity
         self.message = nn.ModuleList(_mlp(3 * h, h, h) for _ in range(self.config.steps))
         self.update = nn.ModuleList(_mlp(2 * h, h, h) for _ in range(self.config.steps))
@@ -96,7 +96,7 @@ class GSDynamicsNet(DynamicsNetwork):
         same = (control_group[sender] == control_group[receiver]).to(x_t.dtype)[:, None]
         edge = self.edge_encoder(torch.cat([offset, offset.norm(dim=1, keepdim=True), same,
                                             (v_t[sender] - v_t[receiver]) / cfg.radius], 1))
-        h = self.node_encoder(input_features(control, self.model_config))
+        h = self.node_encoder(input_features(control, self.model_config, control_group, (len(offsets) - 1) * m))
         counts = torch.bincount(control_group, minlength=int(control_group.max()) + 1).clamp_min(1).to(h.dtype)
         for message, update, root in zip(self.message, self.update, self.root):
             effect = message(torch.cat([h[receiver], h[sender], edge], 1))

@@ -11,7 +11,7 @@ from ..config import ModelConfig
 from ..hierarchy import PAIRS, build_hierarchy
 from ..rotations import rotation_6d_to_matrix
 from ..unet import UNet
-from . import DynamicsNetwork, input_features, predicted_positions, register_network, start_at_prior
+from . import DynamicsNetwork, input_features, input_width, predicted_positions, register_network, start_at_prior
 
 __all__ = ["KNN_REPLAN_STEPS", "ObjectCentricNetwork"]
 
@@ -29,7 +29,7 @@ class ObjectCentricNetwork(UNet, DynamicsNetwork):
     def __init__(self, config: ModelConfig):
         # Rotation from a per-Gaussian 6D head wherever it is not given by pose fitting.
         rotation_head = not config.pose_fitting
-        super().__init__(config, 3 + (6 if rotation_head else 0))
+        super().__init__(config, input_width(config), 3 + (6 if rotation_head else 0))
         self.config = config
         self.rotation_head = rotation_head
         # The 6D rotation head predicts an offset from the identity; a buffer, so a step makes no
@@ -54,9 +54,9 @@ class ObjectCentricNetwork(UNet, DynamicsNetwork):
                                         self.training)
             overflow = torch.stack([count > cap for count, cap in zip(hierarchy.counts, plan.capacities)]).any()
             plan.flags.bitwise_or_(overflow.int() * plan.FLAG_OVERFLOW)
-        out = super().forward(input_features(positions, cfg), hierarchy)
         num_scenes, m = len(offsets) - 1, membership.shape[1]
         own = scene_index(offsets, len(x_t)) * m + membership.argmax(1)  # each Gaussian's (scene, object)
+        out = super().forward(input_features(positions, cfg, own, num_scenes * m), hierarchy)
         predicted = predicted_positions(positions, out[:, :3], own, num_scenes * m, cfg)
         if cfg.pose_fitting:
             hard = object_ids.ndim == 1 or cfg.rigid_fit_ids == "argmax"
