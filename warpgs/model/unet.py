@@ -20,8 +20,9 @@ _DECODER = (5, 6)  # blocks that take the skip of their level
 
 
 class UNet(nn.Module):
-    """Input MLP in_dim (8, 11 with the contact slip) -> 32; encoder 32 (dense), 64 (2 cm), 128 (5 cm); bottleneck 2 x 128;
-    decoder 64 (2 cm), 32 (dense), 32 (dense, no relational conv); head 32 -> head_hidden -> out_dim.
+    """Input MLP in_dim (8; 11 with the contact slip) -> 32; encoder 32 (dense), 64 (2 cm), 128 (5 cm);
+    bottleneck 2 x 128; decoder 64 (2 cm), 32 (dense), 32 (dense, no relational conv); head 32 ->
+    head_hidden -> out_dim.
 
     Decoder blocks take the encoder output of the same level (``config.block`` says how).
     """
