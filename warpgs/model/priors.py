@@ -51,7 +51,7 @@ def contact_slip(x_prev: torch.Tensor, x_t: torch.Tensor, group: torch.Tensor, n
     """
     R, c_prev, c_t = rigid_motion(x_prev, x_t, group, num_groups)
     # omega = axis * angle from R's antisymmetric part (= axis * sin(angle)); the factor
-    # angle / sin(angle) is held constant in the backward pass (acos has no gradient at angle 0).
+    # angle / sin(angle) is held constant in the backward pass (the angle's gradient is singular at 0).
     axis_sin = 0.5 * torch.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], 1)
     with torch.no_grad():
         sin = axis_sin.norm(dim=1)
