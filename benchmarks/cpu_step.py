@@ -27,7 +27,6 @@ def measure(steps: int, warmup: int) -> dict:
     """Train ``warmup`` then ``steps`` steps in a temporary run folder; wall time and kernel time."""
     import warp as wp
 
-    from warpgs.kernels import launch as launch_module
     from warpgs.train import config_from_args, train
 
     seconds: dict[str, float] = defaultdict(float)
@@ -39,7 +38,7 @@ def measure(steps: int, warmup: int) -> dict:
         seconds[kernel.key] += time.perf_counter() - start
         return out
 
-    launch_module.wp.launch = timed
+    wp.launch = timed  # warpgs's launches go through warp's module attribute
     cfg = config_from_args("quick", None, ["evaluate=false", "validation_scenes=0"], None)
     with tempfile.TemporaryDirectory() as tmp:
         train(cfg, Path(tmp) / "warm", stop_after_steps=warmup, progress=False)
