@@ -11,6 +11,8 @@ from .evaluate import (
     read_run_config,
     summarize_runs,
 )
+from .motion import speed_change_table, speed_changes
 
 __all__ = ["check_references", "read_run_config", "evaluate_predictor", "evaluate_model", "evaluate_run",
-           "evaluate_checkpoint", "markdown_table", "summarize_runs", "EVAL_MIN_GS_FRAMES"]
+           "evaluate_checkpoint", "markdown_table", "summarize_runs", "EVAL_MIN_GS_FRAMES",
+           "speed_changes", "speed_change_table"]

@@ -6,13 +6,21 @@ import argparse
 from pathlib import Path
 
 from ..baselines import REFERENCE_PREDICTORS
-from ..data import cross_dataset_root
-from ..model import bundled_checkpoints
+from ..data import SceneDataset, cross_dataset_root
+from ..model import DynamicsModel, bundled_checkpoints, resolve_checkpoint
 from ..utils.atomic import atomic_write
 from ..utils.cli import add_debug_flag, one_line_errors
 from ..utils.distributed import resolve_device
 from . import evaluate
-from .evaluate import check_references, evaluate_checkpoint, evaluate_run, summarize_runs
+from .evaluate import (
+    EVAL_MIN_GS_FRAMES,
+    check_references,
+    evaluate_checkpoint,
+    evaluate_run,
+    read_run_config,
+    summarize_runs,
+)
+from .motion import speed_change_table, speed_changes
 
 __all__ = ["main"]
 
@@ -40,6 +48,10 @@ def main(argv=None) -> None:
     p.add_argument("--metrics-only", action="store_true",
                    help="render nothing: CD, δ_avg and the outcomes only (no PSNR / SSIM, no videos), into "
                         "eval_metrics.md / .json beside a full evaluation's eval.md / .json")
+    p.add_argument("--speed-change", action="store_true",
+                   help="instead of the rollouts: how the model changes each moving object's speed in one step "
+                        "against the pseudo labels, by contact slip (does it tell a rolling ball from a sliding "
+                        "pin?), on the test split of each scenario")
     p.add_argument("--references", default="all", metavar="NAMES",
                    help=f"reference predictors beside the model: all, none or a comma-separated list of "
                         f"{', '.join(REFERENCE_PREDICTORS)}")
@@ -67,6 +79,8 @@ def _evaluate(p: argparse.ArgumentParser, a: argparse.Namespace) -> str:
         if a.data is not None:
             p.error("--cross is a dataset of its own: pass --cross or --data, not both")
         a.data, split = cross_dataset_root(), "cross-simulator split"
+    if a.speed_change:
+        return _speed_change(p, a, device)
     if a.checkpoint is not None:
         if a.data is None:
             p.error("--checkpoint needs --data (a dataset root in the scene layout)")
@@ -86,6 +100,29 @@ def _evaluate(p: argparse.ArgumentParser, a: argparse.Namespace) -> str:
     if len(a.run) > 1:
         return summarize_runs(a.run, folder)
     return reports[0] if reports else (a.run[0] / folder / "eval.md").read_text()
+
+
+def _speed_change(p: argparse.ArgumentParser, a: argparse.Namespace, device) -> str:
+    if a.checkpoint is not None:
+        if a.data is None:
+            p.error("--checkpoint needs --data (a dataset root in the scene layout)")
+        path, info = resolve_checkpoint(a.checkpoint)
+        models = [(str(path), path, a.scenario or info.get("scenarios") or ["bowling", "cube_stacks"],
+                   info.get("id_mode", "vote"), a.data)]
+    else:
+        models = []
+        for run in a.run:
+            config = read_run_config(run)
+            models.append((str(run), run / "model.pt", a.scenario or config["scenarios"], config["id_mode"],
+                           a.data or Path(config["data"])))
+    text = []
+    for name, path, scenarios, id_mode, root in models:
+        model = DynamicsModel.load(path)
+        for scenario in scenarios:
+            ds = SceneDataset(Path(root), scenario, "test", future=1, id_mode=id_mode, min_gs_frames=EVAL_MIN_GS_FRAMES)
+            text += [f"## {name}: {scenario}, one-step speed change on {root} (test split) [cm / frame]", "",
+                     speed_change_table(speed_changes(model, ds, device, progress=True)), ""]
+    return "\n".join(text)
 
 
 if __name__ == "__main__":
