@@ -32,7 +32,7 @@ def speed_changes(model: DynamicsModel, dataset: SceneDataset, device: str | tor
     the last input frame (centre motion in the table plane): ``speed`` [cm / frame], ``slip`` (the
     horizontal contact slip from s + 1 to s + 2, ``model.priors.contact_slip``) [cm / frame], the labels'
     ``target`` and the model's ``predicted`` change of the speed along the last motion [cm / frame],
-    and ``kind`` (gt/ kinds of simulated scenes, else "object").
+    ``kind`` (gt/ kinds of simulated scenes, else "object"), ``scene`` (its name) and ``start`` (s).
     """
     if not isinstance(model, DynamicsModel):
         raise TypeError(f"model: expected a warpgs.DynamicsModel, got {type(model).__name__}")
