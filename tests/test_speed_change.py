@@ -36,6 +36,28 @@ def test_an_untrained_rigid_prior_keeps_every_moving_objects_speed(fixture_datas
     expected = 100 * (float((c[3] - c[2]) @ last / last.norm()) - float(last.norm()))
     assert len(first) == 1 and first[0]["target"] == pytest.approx(expected, abs=1e-3)
     assert first[0]["speed"] == pytest.approx(100 * float(last.norm()), abs=1e-3)
+    # Every window the poses cover, as training windows are (the last input frame is the fourth from the end).
+    assert max(r["start"] for r in rows) == len(scene.poses) - 4
+
+
+def test_the_rows_are_in_centimetres_a_frame_and_the_fixture_ball_rolls(fixture_dataset):
+    torch.manual_seed(0)
+    rows = speed_changes(wg.DynamicsModel(wg.ModelConfig(widths=[8, 16, 16], k=8, prior="rigid")), fixture_dataset)
+    ball = [r for r in rows if r["kind"] == "ball"]
+    # The other engine's ball rolls without slipping at 2.7-4.9 cm a frame; a struck pin slides.
+    assert len(ball) == 20 and all(r["speed"] > 2.5 and r["slip"] < 1.0 for r in ball)
+    assert max(r["slip"] for r in rows if r["kind"] == "pin") > 2.5
+
+
+def test_soft_ids_give_the_labels_of_the_hard_ids(fixture_dataset):
+    torch.manual_seed(0)
+    model = wg.DynamicsModel(wg.ModelConfig(widths=[8, 16, 16], k=8, prior="rigid"))
+    hard = speed_changes(model, fixture_dataset)
+    soft = speed_changes(model, SceneDataset(FIXTURE_ROOT, "bowling", "test", future=1, id_mode="soft"))
+    # Centres and slips come from each object's own (denoised hard) Gaussians, whatever ids the model reads.
+    assert [(r["start"], r["kind"]) for r in soft] == [(r["start"], r["kind"]) for r in hard]
+    for key in ("speed", "slip", "target"):
+        assert [r[key] for r in soft] == pytest.approx([r[key] for r in hard], abs=1e-4)
 
 
 def test_the_table_averages_rows_by_kind_and_slip():
@@ -58,5 +80,10 @@ def test_the_command_prints_the_table_of_a_bundled_model(capsys):
     eval_main(["--checkpoint", "default_quick", "--data", str(FIXTURE_ROOT), "--scenario", "bowling", "--speed-change"])
     out = capsys.readouterr().out
     assert "bowling, one-step speed change" in out and "| ball | 0 – 1 |" in out
-    with pytest.raises(SystemExit):
-        eval_main(["--checkpoint", "default_quick", "--speed-change"])  # no --data
+    for args, message in ((["--checkpoint", "default_quick", "--speed-change"], "--checkpoint needs --data"),
+                          (["--checkpoint", "default_quick", "--data", str(FIXTURE_ROOT), "--speed-change", "--reuse"],
+                           "--reuse do not apply"),
+                          (["--run", str(FIXTURE_ROOT), "--scenario", "bowling"], "--scenario: with --run only")):
+        with pytest.raises(SystemExit):
+            eval_main(args)
+        assert message in capsys.readouterr().err

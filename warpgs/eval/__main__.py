@@ -38,7 +38,8 @@ def main(argv=None) -> None:
                    help="evaluate on the embedded cross-simulator test split (built if missing) instead; a run's "
                         "report goes into RUN/cross/")
     p.add_argument("--scenario", action="append", default=None,
-                   help="with --checkpoint: the scenarios to evaluate on (default: the model's own)")
+                   help="with --checkpoint, or --run with --speed-change: the scenarios to evaluate on (default: "
+                        "the model's own)")
     p.add_argument("--out-dir", type=Path, default=Path("runs") / "eval",
                    help="with --checkpoint: where eval.md, eval.json, plots/ and videos/ go")
     p.add_argument("--device", default="auto", help="auto (CUDA if available), cpu or cuda[:N]")
@@ -73,6 +74,15 @@ def _references(value: str) -> tuple[str, ...]:
 
 def _evaluate(p: argparse.ArgumentParser, a: argparse.Namespace) -> str:
     device = resolve_device(a.device)
+    if a.speed_change:
+        given = [flag for flag, on in (("--reuse", a.reuse), ("--metrics-only", a.metrics_only),
+                                       ("--no-videos", a.no_videos), ("--references", a.references != "all"))
+                 if on]
+        if given:
+            p.error(f"--speed-change renders nothing and compares no references: {', '.join(given)} "
+                    f"do not apply to it")
+    elif a.run is not None and a.scenario:
+        p.error("--scenario: with --run only for --speed-change (a run is evaluated on its own scenarios)")
     options = dict(videos=not a.no_videos, images=not a.metrics_only, references=_references(a.references))
     split = None
     if a.cross:
@@ -80,7 +90,7 @@ def _evaluate(p: argparse.ArgumentParser, a: argparse.Namespace) -> str:
             p.error("--cross is a dataset of its own: pass --cross or --data, not both")
         a.data, split = cross_dataset_root(), "cross-simulator split"
     if a.speed_change:
-        return _speed_change(p, a, device)
+        return _speed_change(p, a, device, split or "test split")
     if a.checkpoint is not None:
         if a.data is None:
             p.error("--checkpoint needs --data (a dataset root in the scene layout)")
@@ -102,7 +112,7 @@ def _evaluate(p: argparse.ArgumentParser, a: argparse.Namespace) -> str:
     return reports[0] if reports else (a.run[0] / folder / "eval.md").read_text()
 
 
-def _speed_change(p: argparse.ArgumentParser, a: argparse.Namespace, device) -> str:
+def _speed_change(p: argparse.ArgumentParser, a: argparse.Namespace, device, split: str) -> str:
     if a.checkpoint is not None:
         if a.data is None:
             p.error("--checkpoint needs --data (a dataset root in the scene layout)")
@@ -112,6 +122,8 @@ def _speed_change(p: argparse.ArgumentParser, a: argparse.Namespace, device) -> 
     else:
         models = []
         for run in a.run:
+            if not (run / "model.pt").is_file():
+                raise ValueError(f"--run: {run} is not a finished run folder (it needs config.json and model.pt)")
             config = read_run_config(run)
             models.append((str(run), run / "model.pt", a.scenario or config["scenarios"], config["id_mode"],
                            a.data or Path(config["data"])))
@@ -120,7 +132,7 @@ def _speed_change(p: argparse.ArgumentParser, a: argparse.Namespace, device) -> 
         model = DynamicsModel.load(path)
         for scenario in scenarios:
             ds = SceneDataset(Path(root), scenario, "test", future=1, id_mode=id_mode, min_gs_frames=EVAL_MIN_GS_FRAMES)
-            text += [f"## {name}: {scenario}, one-step speed change on {root} (test split) [cm / frame]", "",
+            text += [f"## {name}: {scenario}, one-step speed change on {root} ({split}) [cm / frame]", "",
                      speed_change_table(speed_changes(model, ds, device, progress=True)), ""]
     return "\n".join(text)
 

@@ -28,11 +28,16 @@ def speed_changes(model: DynamicsModel, dataset: SceneDataset, device: str | tor
     """One row per moving object and window start of every scene of ``dataset``.
 
     Each window is the three frames s .. s + 2 of the scene's pseudo labels (its Gaussians of frame 0
-    moved by the object poses) and the label of s + 3. Per object moving at least ``MIN_SPEED_CM`` over
-    the last input frame (centre motion in the table plane): ``speed`` [cm / frame], ``slip`` (the
-    horizontal contact slip from s + 1 to s + 2, ``model.priors.contact_slip``) [cm / frame], the labels'
-    ``target`` and the model's ``predicted`` change of the speed along the last motion [cm / frame],
-    ``kind`` (gt/ kinds of simulated scenes, else "object"), ``scene`` (its name) and ``start`` (s).
+    moved by the object poses, over every frame the poses cover, as training windows are) and the label
+    of s + 3. Objects are the hard (vote, denoised) ids also when the dataset reads soft ones: the model
+    gets the soft ids, the centres and slips are each object's own Gaussians (a soft id's argmax puts a
+    few stray Gaussians far from their object). ``model`` is moved to ``device`` and set to eval mode.
+
+    Per object moving at least ``MIN_SPEED_CM`` over the last input frame (centre motion in the table
+    plane): ``speed`` [cm / frame], ``slip`` (the horizontal contact slip from s + 1 to s + 2,
+    ``model.priors.contact_slip``) [cm / frame], the labels' ``target`` and the model's ``predicted``
+    change of the speed along the last motion [cm / frame], ``kind`` (gt/ kinds of simulated scenes, else
+    "object"), ``scene`` (its name) and ``start`` (s).
     """
     if not isinstance(model, DynamicsModel):
         raise TypeError(f"model: expected a warpgs.DynamicsModel, got {type(model).__name__}")
@@ -40,8 +45,8 @@ def speed_changes(model: DynamicsModel, dataset: SceneDataset, device: str | tor
     rows = []
     for scene in tqdm(dataset.scenes, desc="speed change", disable=not progress):
         g = scene.gaussians(0, dataset.id_mode)
-        x, q = scene.moved(g, 0, range(scene.num_gs_frames))
-        ids = g.object_ids if g.object_ids.ndim == 1 else g.object_ids.argmax(1)
+        ids = g.object_ids if dataset.id_mode == "vote" else scene.gaussians(0, "vote").object_ids
+        x, q = scene.moved(g.replace(object_ids=ids), 0, range(len(scene.poses)))
         objects, group = torch.unique(ids, return_inverse=True)
         gt = scene.ground_truth()
         kinds = [str(gt["kinds"][int(o)]) if gt is not None else "object" for o in objects]
