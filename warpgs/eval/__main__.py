@@ -6,17 +6,18 @@ import argparse
 from pathlib import Path
 
 from ..baselines import REFERENCE_PREDICTORS
-from ..data import SceneDataset, cross_dataset_root
+from ..data import cross_dataset_root
 from ..model import DynamicsModel, bundled_checkpoints, resolve_checkpoint
 from ..utils.atomic import atomic_write
 from ..utils.cli import add_debug_flag, one_line_errors
 from ..utils.distributed import resolve_device
 from . import evaluate
 from .evaluate import (
-    EVAL_MIN_GS_FRAMES,
     check_references,
+    checkpoint_scenarios,
     evaluate_checkpoint,
     evaluate_run,
+    evaluation_split,
     read_run_config,
     summarize_runs,
 )
@@ -89,11 +90,11 @@ def _evaluate(p: argparse.ArgumentParser, a: argparse.Namespace) -> str:
         if a.data is not None:
             p.error("--cross is a dataset of its own: pass --cross or --data, not both")
         a.data, split = cross_dataset_root(), "cross-simulator split"
+    if a.checkpoint is not None and a.data is None:
+        p.error("--checkpoint needs --data (a dataset root in the scene layout)")
     if a.speed_change:
-        return _speed_change(p, a, device, split or "test split")
+        return _speed_change(a, device, split or "test split")
     if a.checkpoint is not None:
-        if a.data is None:
-            p.error("--checkpoint needs --data (a dataset root in the scene layout)")
         return evaluate_checkpoint(a.checkpoint, a.data, a.out_dir, a.scenario, device=device, split=split, **options)
     reports = []
     if a.metrics_only and (a.reuse or len(a.run) > 1):
@@ -102,8 +103,7 @@ def _evaluate(p: argparse.ArgumentParser, a: argparse.Namespace) -> str:
     for run in a.run:
         if a.reuse and (run / ("cross" if a.cross else "") / "eval.json").is_file():  # evaluated before
             continue
-        if not (run / "config.json").is_file() or not (run / "model.pt").is_file():
-            raise ValueError(f"--run: {run} is not a finished run folder (it needs config.json and model.pt)")
+        _check_run_folder(run)
         reports.append(evaluate_run(run, a.data, device=device, out_dir=run / "cross" if a.cross else None,
                                     split=split, **options))
     folder = "cross" if a.cross else ""
@@ -112,18 +112,19 @@ def _evaluate(p: argparse.ArgumentParser, a: argparse.Namespace) -> str:
     return reports[0] if reports else (a.run[0] / folder / "eval.md").read_text()
 
 
-def _speed_change(p: argparse.ArgumentParser, a: argparse.Namespace, device, split: str) -> str:
+def _check_run_folder(run: Path) -> None:
+    if not (run / "config.json").is_file() or not (run / "model.pt").is_file():
+        raise ValueError(f"--run: {run} is not a finished run folder (it needs config.json and model.pt)")
+
+
+def _speed_change(a: argparse.Namespace, device, split: str) -> str:
     if a.checkpoint is not None:
-        if a.data is None:
-            p.error("--checkpoint needs --data (a dataset root in the scene layout)")
         path, info = resolve_checkpoint(a.checkpoint)
-        models = [(str(path), path, a.scenario or info.get("scenarios") or ["bowling", "cube_stacks"],
-                   info.get("id_mode", "vote"), a.data)]
+        models = [(str(path), path, checkpoint_scenarios(info, a.scenario), info.get("id_mode", "vote"), a.data)]
     else:
         models = []
         for run in a.run:
-            if not (run / "model.pt").is_file():
-                raise ValueError(f"--run: {run} is not a finished run folder (it needs config.json and model.pt)")
+            _check_run_folder(run)
             config = read_run_config(run)
             models.append((str(run), run / "model.pt", a.scenario or config["scenarios"], config["id_mode"],
                            a.data or Path(config["data"])))
@@ -131,9 +132,9 @@ def _speed_change(p: argparse.ArgumentParser, a: argparse.Namespace, device, spl
     for name, path, scenarios, id_mode, root in models:
         model = DynamicsModel.load(path)
         for scenario in scenarios:
-            ds = SceneDataset(Path(root), scenario, "test", future=1, id_mode=id_mode, min_gs_frames=EVAL_MIN_GS_FRAMES)
+            rows = speed_changes(model, evaluation_split(root, scenario, id_mode), device, progress=True)
             text += [f"## {name}: {scenario}, one-step speed change on {root} ({split}) [cm / frame]", "",
-                     speed_change_table(speed_changes(model, ds, device, progress=True)), ""]
+                     speed_change_table(rows), ""]
     return "\n".join(text)
 
 

@@ -231,7 +231,7 @@ def evaluate_model(model: DynamicsModel, description: str, scenarios, id_mode: s
     model = model.eval().to(device)
     results, text = {}, []
     for scenario in scenarios:
-        ds = SceneDataset(root, scenario, "test", future=1, id_mode=id_mode, min_gs_frames=EVAL_MIN_GS_FRAMES)
+        ds = evaluation_split(root, scenario, id_mode)
         video_dir = out_dir / "videos" / scenario if videos and images else None
         rows = {"warpgs (trained)": evaluate_predictor(lambda x, q, i, s: rollout(model, x, q, i, s), ds, progress,
                                                        video_dir=video_dir, device=device, images=images,
@@ -296,6 +296,17 @@ def evaluate_run(run_dir: Path, data_root: Path | None = None, progress: bool = 
                           out_dir or run_dir, progress, device, videos, references, split, images)
 
 
+def evaluation_split(root: Path, scenario: str, id_mode: str) -> SceneDataset:
+    """The test scenes of ``scenario`` under ``root`` that evaluation reads (at least ``EVAL_MIN_GS_FRAMES``)."""
+    return SceneDataset(Path(root), scenario, "test", future=1, id_mode=id_mode, min_gs_frames=EVAL_MIN_GS_FRAMES)
+
+
+def checkpoint_scenarios(info: dict, scenarios=None) -> list[str]:
+    """The scenarios a checkpoint is evaluated on: ``scenarios`` if given, else the ones its description
+    (``info``) names, else both."""
+    return list(scenarios or info.get("scenarios") or ["bowling", "cube_stacks"])
+
+
 def evaluate_checkpoint(checkpoint: str, data_root: Path, out_dir: Path, scenarios=None, progress: bool = True,
                         device: str | torch.device = "cpu", split: str | None = None, videos: bool = True,
                         references=tuple(REFERENCE_PREDICTORS), images: bool = True) -> str:
@@ -303,7 +314,7 @@ def evaluate_checkpoint(checkpoint: str, data_root: Path, out_dir: Path, scenari
 
     A bundled model is evaluated on its own scenario unless ``scenarios`` says otherwise."""
     path, info = resolve_checkpoint(checkpoint)
-    scenarios = list(scenarios or info.get("scenarios") or ["bowling", "cube_stacks"])
+    scenarios = checkpoint_scenarios(info, scenarios)
     description = f"{path}" + (f" ({info['description']})" if info.get("description") else "")
     return evaluate_model(DynamicsModel.load(path), description, scenarios, info.get("id_mode", "vote"),
                           Path(data_root), out_dir, progress, device, videos, references, split, images)
