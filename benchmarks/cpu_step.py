@@ -20,7 +20,8 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
-AGGREGATE = ("aggregate_forward_kernel", "aggregate_backward_x_kernel", "aggregate_backward_wm_kernel")
+AGGREGATE = ("aggregate_forward_kernel", "aggregate_backward_x_kernel", "aggregate_backward_wm_kernel",
+             "aggregate_forward_rows_kernel", "aggregate_backward_rows_kernel")
 
 
 def measure(steps: int, warmup: int) -> dict:

@@ -4,7 +4,8 @@ Prints one markdown table of median time and peak memory:
 - knn, k=16: ``warpgs.ops.knn`` (Warp kernels over a cell-sorted grid) vs a KD-tree (scipy cKDTree, CPU)
   and chunked ``torch.cdist`` + ``topk``;
 - masked aggregate, K=16, Cin=64, Cmid=4: ``warpgs.ops.masked_pointconv_aggregate``
-  vs gather + einsum (forward and forward+backward).
+  in the layout the device picks and in the other one (``ops.pointconv.LAYOUTS``), vs gather + einsum
+  (forward and forward+backward).
 
 The warpgs rows run the ops as the dynamics model calls them, inside
 ``warpgs.utils.checks.trusted_values()`` (the model checks its inputs once per step), knn with
@@ -21,6 +22,7 @@ buffers are torch tensors, so they count) and the rise of resident memory on CPU
 from __future__ import annotations
 
 import argparse
+import functools
 
 import numpy as np
 import torch
@@ -118,11 +120,16 @@ def cases(n: int, device: str):
     def both():
         return aggregate_inputs(n, device, True)
     fused = wg.ops.masked_pointconv_aggregate
+    # The thread layout the device does not pick by default (ops.pointconv.LAYOUTS).
+    other = "rows" if device.startswith("cuda") else "channels"
+    other_layout = functools.partial(fused, layout=other)
     yield "aggregate fwd", "warpgs (fused Warp kernel)", fwd, trusted(fused)
     yield "aggregate fwd", "warpgs, with value checks", fwd, fused
+    yield "aggregate fwd", f"warpgs, {other} layout", fwd, trusted(other_layout)
     yield "aggregate fwd", "gather + einsum", fwd, ref.masked_pointconv_aggregate
     yield "aggregate fwd+bwd", "warpgs (fused Warp kernel)", both, trusted(forward_backward(fused))
     yield "aggregate fwd+bwd", "warpgs, with value checks", both, forward_backward(fused)
+    yield "aggregate fwd+bwd", f"warpgs, {other} layout", both, trusted(forward_backward(other_layout))
     yield "aggregate fwd+bwd", "gather + einsum", both, forward_backward(ref.masked_pointconv_aggregate)
 
 

@@ -9,6 +9,13 @@ from the kernel MLP and masks ``m`` (N, K):
 Padded neighbours are skipped: their ``m`` and ``w`` have no effect and zero
 gradient. Neither the gathered (N, K, Cin) features nor the (N, K, Cin, Cmid)
 product is ever stored. Kernels are generic over float32 / float64.
+
+Two layouts of the same sums: a thread per (n, c) (``aggregate_forward_kernel`` and the two
+backward kernels), laid out for a GPU warp's coalesced reads; and a thread per output row n
+(``aggregate_forward_rows_kernel``, ``aggregate_backward_rows_kernel``) for Warp's one-thread CPU
+backend, where a launch's threads run one after another: each row reads its idx, m and w once,
+keeps its sums in registers and branches over padding (no warp to diverge), about twice as fast
+as the (n, c) layout there.
 """
 
 from typing import Any
@@ -17,7 +24,8 @@ import warp as wp
 
 from .collectives import group_sum
 
-__all__ = ["aggregate_forward_kernel", "aggregate_backward_x_kernel", "aggregate_backward_wm_kernel"]
+__all__ = ["aggregate_forward_kernel", "aggregate_backward_x_kernel", "aggregate_backward_wm_kernel",
+           "aggregate_forward_rows_kernel", "aggregate_backward_rows_kernel"]
 
 
 @wp.func
@@ -220,3 +228,127 @@ def aggregate_backward_wm_kernel(
         if d > type(d)(eps):
             dm -= grad_dot_out[n]
         grad_m[n, kk] = wp.where(real, dm / d, zero)
+
+
+@wp.kernel(enable_backward=False)
+def aggregate_forward_rows_kernel(
+    x: wp.array2d(dtype=Any),
+    w: wp.array3d(dtype=Any),
+    idx: wp.array2d(dtype=wp.int64),
+    m: wp.array2d(dtype=Any),
+    eps: float,
+    out: wp.array2d(dtype=Any),
+    denom: wp.array(dtype=Any),
+):
+    """One thread per row n (the CPU layout): out[n, :] and denom[n], four j at a time per channel."""
+    n = wp.tid()
+    num_k = idx.shape[1]
+    cmid = w.shape[2]
+    zero = type(out[0, 0])(0.0)
+    s = zero
+    for kk in range(num_k):
+        if idx[n, kk] >= wp.int64(0):
+            s += m[n, kk]
+    d = wp.max(s, type(s)(eps))
+    denom[n] = d
+    inv_d = type(s)(1.0) / d
+    for jb in range(0, cmid, 4):
+        js = block_of_four(jb, cmid)
+        j1 = js[1]
+        j2 = js[2]
+        j3 = js[3]
+        for c in range(x.shape[1]):
+            a0 = zero
+            a1 = zero
+            a2 = zero
+            a3 = zero
+            for kk in range(num_k):
+                i = idx[n, kk]
+                if i >= wp.int64(0):
+                    f = m[n, kk] * x[i, c]
+                    a0 += f * w[n, kk, jb]
+                    a1 += f * w[n, kk, j1]
+                    a2 += f * w[n, kk, j2]
+                    a3 += f * w[n, kk, j3]
+            base = c * cmid + jb
+            out[n, base] = a0 * inv_d
+            if jb + 1 < cmid:
+                out[n, base + 1] = a1 * inv_d
+            if jb + 2 < cmid:
+                out[n, base + 2] = a2 * inv_d
+            if jb + 3 < cmid:
+                out[n, base + 3] = a3 * inv_d
+
+
+@wp.kernel(enable_backward=False)
+def aggregate_backward_rows_kernel(
+    grad_out: wp.array2d(dtype=Any),
+    grad_dot_out: wp.array(dtype=Any),
+    x: wp.array2d(dtype=Any),
+    w: wp.array3d(dtype=Any),
+    idx: wp.array2d(dtype=wp.int64),
+    m: wp.array2d(dtype=Any),
+    denom: wp.array(dtype=Any),
+    eps: float,
+    grad_x: wp.array2d(dtype=Any),
+    grad_w: wp.array3d(dtype=Any),
+    grad_m: wp.array2d(dtype=Any),
+):
+    """One thread per row n (the CPU layout): all three gradients in one pass over its neighbours.
+
+    For neighbour k and four j at a time, one sweep over the channels reads each x[idx[n,k], c]
+    and grad_out[n, c*Cmid + j] once for both grad_x (sum_j g w) and grad_w (sum_c g x); grad_m
+    as in ``aggregate_backward_wm_kernel``. grad_x must start at zero (rows meet in it).
+    """
+    n = wp.tid()
+    num_k = idx.shape[1]
+    cmid = w.shape[2]
+    zero = type(denom[0])(0.0)
+    d = denom[n]
+    inv_d = type(d)(1.0) / d
+    for kk in range(num_k):
+        i = idx[n, kk]
+        if i < wp.int64(0):
+            for j in range(cmid):
+                grad_w[n, kk, j] = zero
+            grad_m[n, kk] = zero
+            continue
+        scale = m[n, kk] * inv_d
+        dm = zero
+        for jb in range(0, cmid, 4):
+            js = block_of_four(jb, cmid)
+            j1 = js[1]
+            j2 = js[2]
+            j3 = js[3]
+            # j past Cmid - 1 (clamped copies) weigh 0 in grad_x and dm and are not stored.
+            w0 = w[n, kk, jb]
+            w1 = wp.where(jb + 1 < cmid, w[n, kk, j1], zero)
+            w2 = wp.where(jb + 2 < cmid, w[n, kk, j2], zero)
+            w3 = wp.where(jb + 3 < cmid, w[n, kk, j3], zero)
+            s0 = zero
+            s1 = zero
+            s2 = zero
+            s3 = zero
+            for c in range(x.shape[1]):
+                xv = x[i, c]
+                base = c * cmid
+                g0 = grad_out[n, base + jb]
+                g1 = grad_out[n, base + j1]
+                g2 = grad_out[n, base + j2]
+                g3 = grad_out[n, base + j3]
+                s0 += g0 * xv
+                s1 += g1 * xv
+                s2 += g2 * xv
+                s3 += g3 * xv
+                wp.atomic_add(grad_x, int(i), c, scale * (g0 * w0 + g1 * w1 + g2 * w2 + g3 * w3))
+            grad_w[n, kk, jb] = scale * s0
+            if jb + 1 < cmid:
+                grad_w[n, kk, j1] = scale * s1
+            if jb + 2 < cmid:
+                grad_w[n, kk, j2] = scale * s2
+            if jb + 3 < cmid:
+                grad_w[n, kk, j3] = scale * s3
+            dm += w0 * s0 + w1 * s1 + w2 * s2 + w3 * s3
+        if d > type(d)(eps):
+            dm -= grad_dot_out[n]
+        grad_m[n, kk] = dm * inv_d

@@ -255,14 +255,16 @@ def _aggregate_inputs(device, dtype=torch.float64, n=60, p=80, k=7, cin=5, cmid=
 
 
 @pytest.mark.parametrize("device", DEVICES)
-# Cmid 8 and 16 take the CUDA path with 2 and 4 lanes per neighbour (group_sum), 13 one thread per (n, k).
+@pytest.mark.parametrize("layout", ["channels", "rows"])
+# Cmid 8 and 16 take the CUDA "channels" path with 2 and 4 lanes per neighbour (group_sum), 13 one
+# thread per (n, k); 13 and 2 leave a partial block of four j in both layouts.
 @pytest.mark.parametrize("dtype,cmid", [(torch.float32, 4), (torch.float64, 4), (torch.float32, 13),
-                                        (torch.float32, 8), (torch.float64, 16)])
-def test_masked_aggregate_matches_reference(device, dtype, cmid):
+                                        (torch.float32, 8), (torch.float64, 16), (torch.float64, 2)])
+def test_masked_aggregate_matches_reference(device, layout, dtype, cmid):
     x, w, idx, m = _aggregate_inputs(device, dtype, cmid=cmid)
     xs = [t.clone().requires_grad_() for t in (x, w, m)]
     rs = [t.clone().requires_grad_() for t in (x, w, m)]
-    out = ops.masked_pointconv_aggregate(xs[0], xs[1], idx, xs[2])
+    out = ops.masked_pointconv_aggregate(xs[0], xs[1], idx, xs[2], layout=layout)
     rout = ref.masked_pointconv_aggregate(rs[0], rs[1], idx, rs[2])
     assert out.shape == (60, 5 * cmid)
     rel = 1e-4 if dtype == torch.float32 else 1e-10
@@ -275,23 +277,55 @@ def test_masked_aggregate_matches_reference(device, dtype, cmid):
         assert (a - b).abs().max() <= (1e-3 if dtype == torch.float32 else 1e-8) * (1 + b.abs().max()), name
 
 
-def test_masked_aggregate_ignores_whatever_padding_holds():
-    """Padded slots (idx = -1) never reach the sums, even holding NaN (the model skips NaN checks)."""
+@pytest.mark.parametrize("layout", ["channels", "rows"])
+def test_masked_aggregate_ignores_whatever_padding_holds(layout):
+    """Padded slots (idx = -1) never reach the sums or the gradients, even holding NaN (the model
+    skips NaN checks)."""
     x, w, idx, m = _aggregate_inputs("cpu", torch.float32, k=9)
     idx[:, 2] = -1
-    clean = ops.masked_pointconv_aggregate(x, w, idx, m)
+
+    def out_and_grads(w, m):
+        leaves = [t.clone().requires_grad_() for t in (x, w, m)]
+        out = ops.masked_pointconv_aggregate(leaves[0], leaves[1], idx, leaves[2], layout=layout)
+        return [out, *torch.autograd.grad(out, leaves, torch.ones_like(out))]
+
+    clean = out_and_grads(w, m)
     w[:, 2], m[:, 2] = float("nan"), float("inf")
     with trusted_values():
-        dirty = ops.masked_pointconv_aggregate(x, w, idx, m)
-    assert torch.equal(clean, dirty)
+        dirty = out_and_grads(w, m)
+    for name, a, b in zip(["out", "grad x", "grad w", "grad m"], clean, dirty):
+        assert torch.equal(a, b), name
 
 
-def test_masked_aggregate_gradcheck_float64():
+@pytest.mark.parametrize("layout", ["channels", "rows"])
+def test_masked_aggregate_gradcheck_float64(layout):
     x, w, idx, m = _aggregate_inputs("cpu", n=8, p=10, k=4, cin=3, cmid=2)
     m = m + 0.05  # keep the normaliser away from its eps kink
     m[0] = 0.0
-    assert torch.autograd.gradcheck(lambda a, b, c: ops.masked_pointconv_aggregate(a, b, idx, c),
+    assert torch.autograd.gradcheck(lambda a, b, c: ops.masked_pointconv_aggregate(a, b, idx, c, layout=layout),
                                     tuple(t.requires_grad_() for t in (x, w, m)))
+
+
+def test_masked_aggregate_layouts_agree_on_a_model_sized_row():
+    """The two layouts on the model's shapes (K = 16, Cmid = 4, 3 of 16 padded): the same sums and gradients."""
+    gen = torch.Generator().manual_seed(5)
+    x = torch.randn(400, 32, generator=gen)
+    w, m = torch.randn(300, 16, 4, generator=gen), torch.rand(300, 16, generator=gen)
+    idx = torch.randint(0, 400, (300, 16), generator=gen)
+    idx[:, 13:] = -1
+    results = []
+    for layout in ("channels", "rows"):
+        leaves = [t.clone().requires_grad_() for t in (x, w, m)]
+        out = ops.masked_pointconv_aggregate(leaves[0], leaves[1], idx, leaves[2], layout=layout)
+        results.append([out, *torch.autograd.grad(out, leaves, torch.linspace(-1, 1, out.numel()).view_as(out))])
+    for name, a, b in zip(["out", "grad x", "grad w", "grad m"], *results):
+        assert (a - b).abs().max() <= 1e-5 * (1 + b.abs().max()), name
+
+
+def test_masked_aggregate_rejects_an_unknown_layout():
+    x, w, idx, m = _aggregate_inputs("cpu", torch.float32)
+    with pytest.raises(ValueError, match="layout: expected one of"):
+        ops.masked_pointconv_aggregate(x, w, idx, m, layout="columns")
 
 
 def _random_rotation(gen, dtype):

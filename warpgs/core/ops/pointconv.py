@@ -1,6 +1,7 @@
 """The fused masked PointConv sum (paper eq. 11), :func:`masked_pointconv_aggregate`, over the Warp
-kernels in ``warpgs.kernels.pointconv``: forward and both backward kernels hand-written, the
-(N, K, Cin) gather never materialised. Its torch twin: ``warpgs.kernels.reference.masked_pointconv_aggregate``.
+kernels in ``warpgs.kernels.pointconv``: forward and backward hand-written, the (N, K, Cin) gather
+never materialised, in the kernels' GPU layout on CUDA and their CPU layout on the CPU. Its torch
+twin: ``warpgs.kernels.reference.masked_pointconv_aggregate``.
 """
 
 from __future__ import annotations
@@ -13,23 +14,30 @@ from ...utils.bridge import kernel_arg, torch_stream, typed_kernel
 from ...utils.checks import check_tensor, checked_range
 from ._common import FLOATS
 
-__all__ = ["masked_pointconv_aggregate"]
+__all__ = ["LAYOUTS", "masked_pointconv_aggregate"]
+
+# The kernels' two thread layouts (``warpgs.kernels.pointconv``): "channels", a thread per (row,
+# channel), for CUDA; "rows", a thread per row, for Warp's one-thread CPU backend.
+LAYOUTS = ("channels", "rows")
 
 
 class _MaskedAggregate(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, x, w, idx, m, eps):
+    def forward(ctx, x, w, idx, m, eps, layout):
         n, k, cmid = w.shape
         out = torch.empty(n, x.shape[1] * cmid, dtype=x.dtype, device=x.device)
         denom = torch.empty(n, dtype=x.dtype, device=x.device)
         if n:
+            rows = layout == "rows"
+            kernel = pointconv.aggregate_forward_rows_kernel if rows else pointconv.aggregate_forward_kernel
             with torch_stream(x.device) as wd:
-                launch(typed_kernel(pointconv.aggregate_forward_kernel, x.dtype), dim=(n, x.shape[1]),
+                launch(typed_kernel(kernel, x.dtype), dim=n if rows else (n, x.shape[1]),
                        inputs={"x": kernel_arg(x), "w": kernel_arg(w), "idx": kernel_arg(idx), "m": kernel_arg(m),
                                "eps": eps},
                        outputs={"out": kernel_arg(out), "denom": kernel_arg(denom)}, device=wd)
         ctx.save_for_backward(x, w, idx, m, out, denom)
         ctx.eps = eps
+        ctx.layout = layout
         return out
 
     @staticmethod
@@ -43,24 +51,31 @@ class _MaskedAggregate(torch.autograd.Function):
         if n:
             # Row dot products by bmm: (grad_out * out).sum(1) would allocate another (N, Cin*Cmid).
             grad_dot_out = torch.bmm(grad_out.unsqueeze(1), out.unsqueeze(2)).view(n)
+            neighbour_args = {"w": kernel_arg(w), "idx": kernel_arg(idx), "m": kernel_arg(m),
+                              "denom": kernel_arg(denom)}
             with torch_stream(x.device) as wd:
-                neighbour_args = {"w": kernel_arg(w), "idx": kernel_arg(idx), "m": kernel_arg(m),
-                                  "denom": kernel_arg(denom)}
-                launch(typed_kernel(pointconv.aggregate_backward_x_kernel, x.dtype), dim=(n, x.shape[1]),
-                       inputs={"grad_out": kernel_arg(grad_out), **neighbour_args},
-                       outputs={"grad_x": kernel_arg(grad_x)}, device=wd)
-                # CUDA: one lane per four j of a neighbour (they must fit a warp's aligned lanes).
-                quads = cmid // 4
-                lanes = quads if (wd.is_cuda and cmid % 4 == 0 and quads <= collectives.WARP_LANES
-                                  and quads & (quads - 1) == 0) else 1
-                launch(typed_kernel(pointconv.aggregate_backward_wm_kernel, x.dtype), dim=(n, k, lanes),
-                       inputs={"grad_out": kernel_arg(grad_out), "grad_dot_out": kernel_arg(grad_dot_out),
-                               "x": kernel_arg(x), **neighbour_args, "eps": ctx.eps, "lanes": lanes},
-                       outputs={"grad_w": kernel_arg(grad_w), "grad_m": kernel_arg(grad_m)}, device=wd)
-        return grad_x, grad_w, None, grad_m, None
+                if ctx.layout == "rows":
+                    launch(typed_kernel(pointconv.aggregate_backward_rows_kernel, x.dtype), dim=n,
+                           inputs={"grad_out": kernel_arg(grad_out), "grad_dot_out": kernel_arg(grad_dot_out),
+                                   "x": kernel_arg(x), **neighbour_args, "eps": ctx.eps},
+                           outputs={"grad_x": kernel_arg(grad_x), "grad_w": kernel_arg(grad_w),
+                                    "grad_m": kernel_arg(grad_m)}, device=wd)
+                else:
+                    launch(typed_kernel(pointconv.aggregate_backward_x_kernel, x.dtype), dim=(n, x.shape[1]),
+                           inputs={"grad_out": kernel_arg(grad_out), **neighbour_args},
+                           outputs={"grad_x": kernel_arg(grad_x)}, device=wd)
+                    # CUDA: one lane per four j of a neighbour (they must fit a warp's aligned lanes).
+                    quads = cmid // 4
+                    lanes = quads if (wd.is_cuda and cmid % 4 == 0 and quads <= collectives.WARP_LANES
+                                      and quads & (quads - 1) == 0) else 1
+                    launch(typed_kernel(pointconv.aggregate_backward_wm_kernel, x.dtype), dim=(n, k, lanes),
+                           inputs={"grad_out": kernel_arg(grad_out), "grad_dot_out": kernel_arg(grad_dot_out),
+                                   "x": kernel_arg(x), **neighbour_args, "eps": ctx.eps, "lanes": lanes},
+                           outputs={"grad_w": kernel_arg(grad_w), "grad_m": kernel_arg(grad_m)}, device=wd)
+        return grad_x, grad_w, None, grad_m, None, None
 
 
-def masked_pointconv_aggregate(x, w, idx, m, eps: float = 1e-6) -> torch.Tensor:
+def masked_pointconv_aggregate(x, w, idx, m, eps: float = 1e-6, *, layout: str | None = None) -> torch.Tensor:
     """Masked, normalised PointConv neighbourhood sum (paper eq. 11), fused.
 
     ``out[n, c*Cmid + j] = sum_k m[n,k] x[idx[n,k], c] w[n,k,j] / max(sum_k m[n,k], eps)``
@@ -71,6 +86,8 @@ def masked_pointconv_aggregate(x, w, idx, m, eps: float = 1e-6) -> torch.Tensor:
         idx: (N, K) int64 indices into ``x``, -1 for padding (ignored).
         m: (N, K) masks, ``w_i . w_0`` (object conv) or ``1 - w_i . w_0`` (relational conv).
         eps: floor of the normaliser, so an all-zero mask row gives zeros.
+        layout: the kernels' thread layout, one of ``LAYOUTS``; None picks "channels" on CUDA and
+            "rows" on the CPU (each about twice as fast as the other there). Both give the same sums.
 
     Returns:
         (N, Cin * Cmid), differentiable in x, w and m. Never materialises (N, K, Cin).
@@ -86,4 +103,8 @@ def masked_pointconv_aggregate(x, w, idx, m, eps: float = 1e-6) -> torch.Tensor:
                          f"got {span[0]}..{span[1]}")
     if not (isinstance(eps, float) and eps > 0):
         raise ValueError(f"eps: expected a float > 0, got {eps!r}")
-    return _MaskedAggregate.apply(x.contiguous(), w.contiguous(), idx.contiguous(), m.contiguous(), eps)
+    if layout is None:
+        layout = "channels" if x.is_cuda else "rows"
+    elif layout not in LAYOUTS:
+        raise ValueError(f"layout: expected one of {LAYOUTS} or None, got {layout!r}")
+    return _MaskedAggregate.apply(x.contiguous(), w.contiguous(), idx.contiguous(), m.contiguous(), eps, layout)
