@@ -29,6 +29,7 @@ import torch
 from common import kernel_table, median_time, peak_memory
 
 import warpgs as wg
+from warpgs.core.ops.pointconv import LAYOUTS, default_layout
 from warpgs.kernels import reference as ref
 from warpgs.utils.checks import trusted_values
 
@@ -120,8 +121,8 @@ def cases(n: int, device: str):
     def both():
         return aggregate_inputs(n, device, True)
     fused = wg.ops.masked_pointconv_aggregate
-    # The thread layout the device does not pick by default (ops.pointconv.LAYOUTS).
-    other = "rows" if device.startswith("cuda") else "channels"
+    # The thread layout the device does not pick by default.
+    other = next(layout for layout in LAYOUTS if layout != default_layout(torch.device(device)))
     other_layout = functools.partial(fused, layout=other)
     yield "aggregate fwd", "warpgs (fused Warp kernel)", fwd, trusted(fused)
     yield "aggregate fwd", "warpgs, with value checks", fwd, fused

@@ -14,8 +14,8 @@ Two layouts of the same sums: a thread per (n, c) (``aggregate_forward_kernel`` 
 backward kernels), laid out for a GPU warp's coalesced reads; and a thread per output row n
 (``aggregate_forward_rows_kernel``, ``aggregate_backward_rows_kernel``) for Warp's one-thread CPU
 backend, where a launch's threads run one after another: each row reads its idx, m and w once,
-keeps its sums in registers and branches over padding (no warp to diverge), about twice as fast
-as the (n, c) layout there.
+keeps its sums in registers and branches over padding (no warp to diverge): 1.4-1.9x faster
+than the (n, c) layout there.
 """
 
 from typing import Any

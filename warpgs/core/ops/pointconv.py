@@ -14,11 +14,16 @@ from ...utils.bridge import kernel_arg, torch_stream, typed_kernel
 from ...utils.checks import check_tensor, checked_range
 from ._common import FLOATS
 
-__all__ = ["LAYOUTS", "masked_pointconv_aggregate"]
+__all__ = ["LAYOUTS", "default_layout", "masked_pointconv_aggregate"]
 
 # The kernels' two thread layouts (``warpgs.kernels.pointconv``): "channels", a thread per (row,
 # channel), for CUDA; "rows", a thread per row, for Warp's one-thread CPU backend.
 LAYOUTS = ("channels", "rows")
+
+
+def default_layout(device: torch.device) -> str:
+    """The layout ``masked_pointconv_aggregate`` picks on ``device`` when given none."""
+    return "channels" if device.type == "cuda" else "rows"
 
 
 class _MaskedAggregate(torch.autograd.Function):
@@ -86,8 +91,9 @@ def masked_pointconv_aggregate(x, w, idx, m, eps: float = 1e-6, *, layout: str |
         idx: (N, K) int64 indices into ``x``, -1 for padding (ignored).
         m: (N, K) masks, ``w_i . w_0`` (object conv) or ``1 - w_i . w_0`` (relational conv).
         eps: floor of the normaliser, so an all-zero mask row gives zeros.
-        layout: the kernels' thread layout, one of ``LAYOUTS``; None picks "channels" on CUDA and
-            "rows" on the CPU (each about twice as fast as the other there). Both give the same sums.
+        layout: the kernels' thread layout, one of ``LAYOUTS``; None: ``default_layout(x.device)``,
+            "channels" on CUDA (laid out for coalesced reads) and "rows" on the CPU (1.4-1.9x faster
+            there than "channels"; not measured on CUDA). Both give the same sums.
 
     Returns:
         (N, Cin * Cmid), differentiable in x, w and m. Never materialises (N, K, Cin).
@@ -104,7 +110,7 @@ def masked_pointconv_aggregate(x, w, idx, m, eps: float = 1e-6, *, layout: str |
     if not (isinstance(eps, float) and eps > 0):
         raise ValueError(f"eps: expected a float > 0, got {eps!r}")
     if layout is None:
-        layout = "channels" if x.is_cuda else "rows"
+        layout = default_layout(x.device)
     elif layout not in LAYOUTS:
         raise ValueError(f"layout: expected one of {LAYOUTS} or None, got {layout!r}")
     return _MaskedAggregate.apply(x.contiguous(), w.contiguous(), idx.contiguous(), m.contiguous(), eps, layout)
