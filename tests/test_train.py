@@ -228,7 +228,12 @@ def test_validation_every_epoch_and_learning_curve(tmp_path, tiny_root):
 @pytest.mark.gpu
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
 def test_training_on_cuda_matches_cpu(tmp_path, fixture_scene):
-    # The vendored fixture scene as training data (generating scenes needs Warp's CPU compiler).
+    # The vendored fixture scene as training data (generating scenes needs Warp's CPU compiler); reading
+    # it denoises the ids with CPU kernels too, so a Warp build without that compiler cannot run this.
+    import warp as wp
+
+    if not wp.is_cpu_available():
+        pytest.skip("Warp was built without its CPU compiler (warp-clang): the scene reader's kernels cannot run")
     root = tmp_path / "data"
     shutil.copytree(fixture_scene, root / "bowling" / "train" / "scene_00000")
     cfg = tiny_config(root, device="cuda", epochs=1, samples_per_scene=2)
@@ -236,13 +241,10 @@ def test_training_on_cuda_matches_cpu(tmp_path, fixture_scene):
     samples = [ds[i] for i in range(2)]
     torch.manual_seed(0)
     model = wg.DynamicsModel(cfg.model)
-    import warp as wp
-
-    if wp.is_cpu_available():  # a Warp build without its CPU compiler (bare GPU test machines) cannot compare
-        with torch.no_grad():
-            cpu = batch_loss(model, samples, cfg)
-            gpu = batch_loss(model.to("cuda"), [_sample_to(s, torch.device("cuda")) for s in samples], cfg)
-        torch.testing.assert_close(gpu.cpu(), cpu, rtol=1e-3, atol=1e-5)
+    with torch.no_grad():
+        cpu = batch_loss(model, samples, cfg)
+        gpu = batch_loss(model.to("cuda"), [_sample_to(s, torch.device("cuda")) for s in samples], cfg)
+    torch.testing.assert_close(gpu.cpu(), cpu, rtol=1e-3, atol=1e-5)
     trained = train(cfg, tmp_path / "run", progress=False)
     assert next(trained.parameters()).is_cuda
     assert all(torch.isfinite(p).all() for p in trained.parameters())

@@ -70,13 +70,15 @@ def prior_step(prior: str, x_prev: torch.Tensor, x_t: torch.Tensor, group: torch
         return x_t
     if prior not in ("ballistic", "rigid"):
         raise ValueError(f"prior: expected 'still', 'ballistic' or 'rigid', got {prior!r}")
-    gravity = torch.tensor([0.0, 0.0, GRAVITY_PER_FRAME2], dtype=x_t.dtype, device=x_t.device)
     if prior == "ballistic":
-        x = 2 * x_t - x_prev - gravity
+        x = 2 * x_t - x_prev
     else:
         # Each object's motion from t-1 to t again, turning about its centre: constant linear and
         # angular velocity (a rolling ball turns ~80 degrees a frame, which "ballistic" extrapolates as chords).
         R, c_prev, c_t = rigid_motion(x_prev, x_t, group, num_groups)
-        x = torch.einsum("nij,nj->ni", R[group], x_t - c_t[group]) + (2 * c_t - c_prev)[group] - gravity
+        x = torch.einsum("nij,nj->ni", R[group], x_t - c_t[group]) + (2 * c_t - c_prev)[group]
+    # Gravity as a Python scalar, not a tensor built from a list: that would be a host-to-device copy,
+    # which a CUDA graph capture (warpgs.step's captured steps) refuses.
+    x = torch.cat([x[:, :2], x[:, 2:] - GRAVITY_PER_FRAME2], 1)
     lift = lift_onto_table(x, group, num_groups)
     return x + torch.stack([torch.zeros_like(lift), torch.zeros_like(lift), lift], 1)
