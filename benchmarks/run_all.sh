@@ -13,7 +13,8 @@ export PYTHONUNBUFFERED=1
 run() { local name=$1; shift; echo "== $name: $*"; "$@" 2>&1 | tee "$out/$name.txt"; }
 run gputests python -m pytest -m gpu -q
 run points python benchmarks/points.py --device cuda --sizes 100000 1000000 --skip-cdist-above 100000 --profile 100000 1000000
-run step python benchmarks/step.py --device cuda --sizes 10000 100000 1000000 --profile 100000 1000000 --knn-pairs 100000 1000000
+run step python benchmarks/step.py --device cuda --sizes 10000 100000 1000000 --profile 100000 1000000 --knn-pairs 100000 1000000 --stage-sweep
+run step_paper python benchmarks/step.py --device cuda --model paper --sizes 100000 1000000 --knn-pairs 1000000 --stage-sweep
 run raster python benchmarks/raster.py --device cuda --sizes 100000 1000000 --width 640 --height 480 --repeats 5 --profile 100000
 run train python benchmarks/train.py --device cuda --profile
 run train_tf32 python benchmarks/train.py --device cuda --matmul-precision high

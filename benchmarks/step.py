@@ -18,6 +18,7 @@ import warp as wp
 from common import kernel_table, median_time, peak_memory
 
 import warpgs as wg
+from warpgs.core.ops.neighbors import KNN_MAX_STAGES
 from warpgs.model.config import ModelConfig
 from warpgs.model.hierarchy import PAIRS, build_hierarchy
 from warpgs.utils.checks import trusted_values
@@ -41,8 +42,9 @@ def tower(n: int, device: str, seed: int = 0):
     return wg.State.from_torch(positions.to(device), quats.to(device), ids.to(device))
 
 
-def knn_pair_table(model, state, device: str, repeats: int) -> str:
-    """Median time of each level pair's search, with the stages the step plans for it."""
+def knn_pair_table(model, state, device: str, repeats: int, sweep: bool = False) -> str:
+    """Median time of each level pair's search, with the stages the step plans for it; ``sweep``: also
+    at every stage count (the plan's cost model against the device)."""
     x = wp.to_torch(state.positions)
     identity = torch.tensor([1.0, 0.0, 0.0, 0.0], device=x.device).expand(x.shape[1], 4)  # plan reads no rotation
     plan = model.plan(x, identity, wp.to_torch(state.object_ids))
@@ -50,16 +52,21 @@ def knn_pair_table(model, state, device: str, repeats: int) -> str:
     cfg = model.config
     with trusted_values(), torch.no_grad():
         levels = build_hierarchy(x[2], ids, plan.offsets, cfg, dict(plan.knn_stages)).levels
-        rows = ["| pair | queries | points | radius [m] | stages | time [ms] |", "|---|---|---|---|---|---|"]
+        swept = [f"{j} stages [ms]" for j in range(1, KNN_MAX_STAGES + 1)] if sweep else []
+        rows = ["| " + " | ".join(["pair", "queries", "points", "radius [m]", "stages", "time [ms]", *swept]) + " |",
+                "|" + "---|" * (6 + len(swept))]
         for q, s in PAIRS:
             radius = max(cfg.radii[q], cfg.radii[s])
             src, qry = levels[s], levels[q]
+
+            def search(stages):
+                return lambda: wg.ops.knn(src.positions, cfg.k[q], radius, offsets=src.offsets,
+                                          queries=qry.positions, query_offsets=qry.offsets, stages=stages)
             stages = plan.knn_stages[(q, s)]
-            search = lambda: wg.ops.knn(src.positions, cfg.k[q], radius, offsets=src.offsets,  # noqa: E731
-                                        queries=qry.positions, query_offsets=qry.offsets, stages=stages)
-            t = median_time(search, device, repeats)
-            rows.append(f"| {q} <- {s} | {len(qry.positions):,} | {len(src.positions):,} | {radius} | {stages} "
-                        f"| {t * 1e3:.3f} |")
+            times = [median_time(search(stages), device, repeats)]
+            times += [median_time(search(j), device, repeats) for j in range(1, KNN_MAX_STAGES + 1)] if sweep else []
+            rows.append(f"| {q} <- {s} | {len(qry.positions):,} | {len(src.positions):,} | {radius} | {stages} | "
+                        + " | ".join(f"{t * 1e3:.3f}" for t in times) + " |")
     return "\n".join(rows)
 
 
@@ -74,6 +81,8 @@ def main() -> None:
                         help="also print where the device time of one step of N Gaussians goes")
     parser.add_argument("--knn-pairs", type=int, nargs="+", default=[], metavar="N",
                         help="also time the step's knn search of each level pair at N Gaussians")
+    parser.add_argument("--stage-sweep", action="store_true",
+                        help="with --knn-pairs: also time each pair at every stage count 1 .. KNN_MAX_STAGES")
     args = parser.parse_args()
     torch.manual_seed(0)
     config = MODELS[args.model]()
@@ -100,7 +109,7 @@ def main() -> None:
     for n in args.knn_pairs:
         print(f"\n# the step's knn searches at {n:,} Gaussians (query level <- source level; 0 dense, 1 = 2 cm, "
               f"2 = 5 cm)\n")
-        print(knn_pair_table(model, tower(n, args.device), args.device, args.repeats), flush=True)
+        print(knn_pair_table(model, tower(n, args.device), args.device, args.repeats, args.stage_sweep), flush=True)
     for n in args.profile:
         state = tower(n, args.device)
         out = state.zeros_like()

@@ -22,7 +22,7 @@ from warpgs.train import (
     position_loss,
     train,
 )
-from warpgs.train.loop import _sample_to
+from warpgs.train.loop import _epoch_loader, _sample_to
 from warpgs.utils.typed_config import build, merge
 
 
@@ -274,6 +274,22 @@ def test_paper_preset_per_scenario_on_the_released_layout_from_the_command_line(
     with pytest.raises(SystemExit) as e:
         eval_main(["--run", str(tmp_path / "nowhere")])
     assert e.value.code == 2
+
+
+def test_spawned_loader_workers_read_the_windows_the_loop_reads(tiny_root):
+    # Training on CUDA spawns the workers (a forked one inherits Warp's CUDA context): the datasets must
+    # survive pickling and give the same samples. The device only picks the start method here.
+    ds = SceneDataset(tiny_root, "bowling", "train", 2)
+    batches, shards = [(0, [0, 3]), (0, [1, 2])], [[0, 1], [1]]
+    alone = list(_epoch_loader([ds], batches, shards, 0, torch.device("cpu")))
+    spawned_loader = _epoch_loader([ds], batches, shards, 2, torch.device("cuda"))
+    assert spawned_loader.multiprocessing_context.get_start_method() == "spawn"
+    spawned = list(spawned_loader)
+    assert [len(b) for b in spawned] == [2, 1]
+    for a_batch, b_batch in zip(alone, spawned):
+        for a, b in zip(a_batch, b_batch):
+            assert (a.scene, a.start) == (b.scene, b.start)
+            torch.testing.assert_close(a.positions, b.positions, rtol=0, atol=0)
 
 
 def test_loader_workers_and_batched_mining_change_nothing(tiny_root, tmp_path):

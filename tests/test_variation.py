@@ -14,7 +14,7 @@ from warpgs.data.simulate import SimObject, SimScene, body_poses, sample_scene, 
 from warpgs.data.variation import CROSS, VARIED, SceneRanges, SceneVariation, scene_rig, variation_from_spec
 from warpgs.model import DynamicsModel, ModelConfig
 from warpgs.model.networks import input_features, input_width
-from warpgs.model.priors import GRAVITY_PER_FRAME2, contact_slip
+from warpgs.model.priors import CONTACT_HEIGHT, GRAVITY_PER_FRAME2, contact_slip, prior_step
 from warpgs.utils.conventions import FPS
 
 
@@ -262,6 +262,44 @@ def test_the_contact_slip_tells_a_rolling_ball_from_a_sliding_one(architecture):
     with_slip = DynamicsModel(cfg)(rolling, q, ids)[0]
     without = DynamicsModel(ModelConfig(architecture=architecture, prior="rigid"))(rolling, q, ids)[0]
     assert torch.allclose(with_slip, without, atol=1e-6)
+
+
+@pytest.mark.parametrize("prior", ["rigid", "ballistic"])
+def test_the_prior_friction_slows_what_slides_on_the_table_and_nothing_else(prior):
+    """mu g a frame off a ball sliding on the table, none off the same ball rolling, resting or in the air,
+    and never more than its slip (friction stops a slow slide, it does not reverse it)."""
+    mu = 0.3
+    rolling, _, ids = _rolling_ball(turn_deg=np.degrees(0.05 / 0.035), step=0.05)
+    sliding, _, _ = _rolling_ball(turn_deg=0.0, step=0.05)
+    creeping, _, _ = _rolling_ball(turn_deg=0.0, step=0.001)
+    ball = ids == 0
+
+    def centre_dx(x, friction):
+        return float((prior_step(prior, x[1], x[2], ids, 2, friction) - x[2])[ball, 0].mean())
+    assert centre_dx(sliding, mu) == pytest.approx(centre_dx(sliding, 0.0) - mu * GRAVITY_PER_FRAME2, abs=1e-5)
+    assert centre_dx(creeping, mu) == pytest.approx(0.0, abs=1e-5)  # 1 mm a frame of slip: stopped, not reversed
+    if prior == "rigid":  # "ballistic" moves a rolling ball's points along chords, whatever the friction
+        # within the rolling ball's measured slip (< 1 mm a frame, the contact slip test), not mu g (2.9 mm)
+        assert centre_dx(rolling, mu) == pytest.approx(centre_dx(rolling, 0.0), abs=1e-3)
+    resting = (prior_step(prior, sliding[1], sliding[2], ids, 2, mu) - sliding[2])[~ball, :2]
+    assert float(resting.abs().max()) < 1e-5
+    flying = sliding + torch.tensor([0.0, 0.0, CONTACT_HEIGHT + 0.01])  # above the table: no friction
+    assert centre_dx(flying, mu) == pytest.approx(centre_dx(flying, 0.0), abs=1e-6)
+    x = sliding.clone().requires_grad_(True)
+    prior_step(prior, x[1], x[2], ids, 2, mu).square().sum().backward()
+    assert bool(torch.isfinite(x.grad).all())
+    with pytest.raises(ValueError, match="friction"):
+        prior_step(prior, x[1], x[2], ids, 2, -0.1)
+    # An untrained model with the option is its prior with friction.
+    q = torch.zeros(len(ids), 4)
+    q[:, 0] = 1
+    predicted = DynamicsModel(ModelConfig(prior=prior, prior_friction=mu))(sliding, q, ids)[0]
+    torch.testing.assert_close(predicted, prior_step(prior, sliding[1], sliding[2], ids, 2, mu), atol=1e-5, rtol=0)
+    for bad in (-0.1, 3.0, True, "0.3"):
+        with pytest.raises(ValueError, match="prior_friction"):
+            ModelConfig(prior=prior, prior_friction=bad)
+    with pytest.raises(ValueError, match="prior_friction"):
+        ModelConfig(prior="still", prior_friction=mu)
 
 
 def test_priors_learn_corrections_and_are_checked():

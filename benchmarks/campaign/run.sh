@@ -1,12 +1,16 @@
 #!/usr/bin/env bash
 # The reduced-scale paper campaign on one GPU machine, in time-limited calls (docs/results.md).
 #
-#   CALL_SECONDS=540 bash benchmarks/campaign/run.sh      # again and again, with runs/study-gpu carried
+#   CALL_SECONDS=540 RESUME=runs/campaign.tgz PACK=$OUT/campaign.tgz bash benchmarks/campaign/run.sh
 #
 # Each call rebuilds whatever is missing of the paper-320 benchmark (deterministic from its seed,
 # resumable), then trains the study's runs on for what is left of CALL_SECONDS (each run checkpoints
-# and stops at the budget, mid-epoch if need be), and evaluates the runs that finish. Outputs a call
-# should bring back: $RUNS (checkpoints, metrics, evaluations) and $LOGS.
+# and stops at the budget, mid-epoch if need be), and evaluates the runs that finish. A call brings
+# back $RUNS and $LOGS packed in one tarball, $PACK (the device tool returns no deeply nested folders),
+# written on exit; the next call, on any machine, carries it in as $RESUME and goes on from it.
+# One run trains at a time: a paper-preset run held 20-57 GB of an 80 GB H100, and four side by side
+# ran out of memory; the 16 cores read its windows (12 loader workers: a paper-320 window takes
+# ~0.25 s of one core to read, 12 make a batch).
 set -euo pipefail
 CALL_SECONDS=${CALL_SECONDS:-540}
 DATA=${DATA:-runs/data-paper-320}
@@ -14,12 +18,19 @@ RUNS=${RUNS:-runs/study-gpu}
 SCENARIOS=${SCENARIOS:-bowling cube_stacks}  # a subset builds and trains only those (the rest in a later call)
 LOGS=${LOGS:-runs/campaign-logs}
 MARGIN_SECONDS=${MARGIN_SECONDS:-75}  # the last steps, checkpoints and an evaluation after the budget
+RESUME=${RESUME:-}  # a tarball a call before wrote ($PACK), or nothing for a fresh campaign
+PACK=${PACK:-runs/campaign.tgz}
+WORKERS=${WORKERS:-12}
 start=$SECONDS
-mkdir -p "$LOGS"
+if [ -n "$RESUME" ]; then
+    tar -xzf "$RESUME"
+    echo "campaign: resumed from $RESUME"
+fi
+mkdir -p "$LOGS" "$RUNS" "$(dirname "$PACK")"
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader >> "$LOGS/gpu.txt"
 ( while sleep 20; do nvidia-smi --query-gpu=memory.used,utilization.gpu --format=csv,noheader >> "$LOGS/gpu.txt"; done ) &
 monitor=$!
-trap 'kill $monitor 2>/dev/null || true' EXIT
+trap 'kill $monitor 2>/dev/null || true; tar -czf "$PACK" "$RUNS" "$LOGS" && echo "campaign: packed $PACK"' EXIT
 
 for scenario in $SCENARIOS; do
     if ! timeout $(( CALL_SECONDS - MARGIN_SECONDS - (SECONDS - start) )) python -m warpgs.data.generate \
@@ -37,16 +48,11 @@ if (( left < 60 )); then
 fi
 minutes=$(python -c "print(round($left / 60, 2))")
 common=(--scale paper --data "$DATA" --runs "$RUNS" --stop-after-minutes "$minutes" --scenarios $SCENARIOS
-        --set device=cuda --set epochs=5 --set samples_per_scene=4 --set loader_workers=2
-        --set hard_example_mining=false)
-python -m warpgs.study --rows benchmarks/campaign/warpgs.json --seeds 0 1 2 --parallel 6 \
-    --out "$LOGS/report-warpgs" "${common[@]}" > "$LOGS/study-warpgs.log" 2>&1 &
-warpgs=$!
-python -m warpgs.study --rows benchmarks/campaign/gs_dynamics.json --seeds 0 --parallel 2 \
-    --out "$LOGS/report-gs-dynamics" "${common[@]}" > "$LOGS/study-gs-dynamics.log" 2>&1 &
-gs_dynamics=$!
-wait $warpgs $gs_dynamics || echo "campaign: a study exited with an error (see $LOGS)"
-tail -n 20 "$LOGS"/study-*.log
+        --set device=cuda --set epochs=5 --set samples_per_scene=4 --set loader_workers=$WORKERS
+        --set hard_example_mining=false --parallel 1)
+python -m warpgs.study --rows benchmarks/campaign/both.json --seeds 0 1 2 \
+    --out "$LOGS/report" "${common[@]}" >> "$LOGS/study.log" 2>&1 || echo "campaign: the study exited with an error (see $LOGS)"
+tail -n 20 "$LOGS/study.log"
 for log in "$RUNS"/*/*/*/train.log; do
     echo "== $log"; tr '\r' '\n' < "$log" | grep -v '^$' | tail -n 2
 done

@@ -54,6 +54,10 @@ class ModelConfig:
             correction) or "rigid" (each object's last rigid motion repeated, + gravity, lifted,
             + correction); with a prior the correction starts at zero and ``parameterisation``
             must be "velocity".
+        prior_friction: the coefficient mu of Coulomb friction at the table that the "ballistic" and
+            "rigid" priors add (warpgs.model.priors.table_friction): an object whose lowest Gaussian
+            is within 1.5 cm of the table loses mu g a frame of its contact slip, none of it when it
+            rolls. 0 (the default): no friction, a prior that slows nothing.
         contact_slip: each point's inputs also hold its object's slip at the table
             (warpgs.model.priors.contact_slip: the velocity of the body's point at the table below
             its centre over the last frame, from the rigid fit t-1 -> t): near zero for a rolling
@@ -101,6 +105,7 @@ class ModelConfig:
     architecture: str = "warpgs"
     parameterisation: str = "velocity"
     prior: str = "none"
+    prior_friction: float = 0.0
     contact_slip: bool = False
     object_centric: bool = True
     pose_fitting: bool = True
@@ -129,6 +134,12 @@ class ModelConfig:
             raise ValueError(f"parameterisation: expected 'velocity' or 'acceleration', got {self.parameterisation!r}")
         if self.prior not in PRIORS:
             raise ValueError(f"prior: expected one of {PRIORS}, got {self.prior!r}")
+        if not isinstance(self.prior_friction, (int, float)) or isinstance(self.prior_friction, bool) \
+                or not 0 <= self.prior_friction <= 2:
+            raise ValueError(f"prior_friction: expected a friction coefficient in [0, 2], got {self.prior_friction!r}")
+        if self.prior_friction > 0 and self.prior not in ("ballistic", "rigid"):
+            raise ValueError(f"prior_friction: friction acts in the 'ballistic' and 'rigid' priors, not in "
+                             f"prior={self.prior!r}")
         if self.prior != "none" and self.parameterisation != "velocity":
             raise ValueError(f"prior: {self.prior!r} is corrected by the network's output, which needs "
                              f"parameterisation 'velocity', got {self.parameterisation!r}")

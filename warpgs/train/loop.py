@@ -406,7 +406,8 @@ def _train_epoch(run: _Run, datasets: list[SceneDataset], epoch: int, max_camera
     for b in order[:first]:  # batches done before the checkpoint: replay their draws, read nothing
         _batch_draws(epoch_rng, batches[b], cfg, max_cameras)
     shards = [world.shard(list(range(len(batches[b][1])))) for b in order]
-    loader = _epoch_loader(datasets, [batches[b] for b in order[first:]], shards[first:], cfg.loader_workers)
+    loader = _epoch_loader(datasets, [batches[b] for b in order[first:]], shards[first:], cfg.loader_workers,
+                           world.device)
     bar = tqdm(zip(range(first, len(order)), order[first:], shards[first:], loader), total=len(order),
                initial=first, desc=f"epoch {epoch + 1}/{cfg.epochs}", disable=not run.progress)
     run.model.train()
@@ -536,12 +537,17 @@ def _one_torch_thread(_worker: int) -> None:
     torch.set_num_threads(1)
 
 
-def _epoch_loader(datasets, batches, shards, workers: int) -> torch.utils.data.DataLoader:
+def _epoch_loader(datasets, batches, shards, workers: int, device: torch.device) -> torch.utils.data.DataLoader:
     """The epoch's samples, read by ``workers`` processes ahead of the loop (0: in the loop). Reading has
-    no randomness, so the samples, and the run, are the same for any number of workers."""
+    no randomness, so the samples, and the run, are the same for any number of workers.
+
+    Training on CUDA, the workers are spawned, not forked: a forked child inherits Warp's CUDA context,
+    and its CPU kernels (the id denoising) then fail to make it current ("Warp CUDA error 3"), seen on
+    an H100 with 4 workers."""
+    context = "spawn" if workers and torch.device(device).type == "cuda" else None
     return torch.utils.data.DataLoader(_EpochWindows(datasets, batches, shards), batch_size=None, shuffle=False,
                                        num_workers=workers, collate_fn=_as_is, worker_init_fn=_one_torch_thread,
-                                       prefetch_factor=4 if workers else None)
+                                       prefetch_factor=4 if workers else None, multiprocessing_context=context)
 
 
 def _score_windows(model: DynamicsModel, datasets, cfg: TrainConfig, world: World) -> list:
@@ -556,7 +562,7 @@ def _score_windows(model: DynamicsModel, datasets, cfg: TrainConfig, world: Worl
             mine = world.shard(list(range(len(ds.windows))))
             groups = [mine[i:i + cfg.batch_size] for i in range(0, len(mine), cfg.batch_size)]
             loader = _epoch_loader([ds], [(0, group) for group in groups], [list(range(len(g))) for g in groups],
-                                   cfg.loader_workers)
+                                   cfg.loader_workers, world.device)
             for group, samples in zip(groups, loader):
                 losses = batch_loss(model, [_sample_to(s, world.device) for s in samples], cfg)
                 flat[group] = losses.double().cpu()

@@ -83,7 +83,7 @@ def predicted_positions(positions: torch.Tensor, output: torch.Tensor, group: to
     x_prev, x_t = positions[1], positions[2]
     motion = output * config.velocity_scale
     if config.prior != "none":
-        return prior_step(config.prior, x_prev, x_t, group, num_groups) + motion
+        return prior_step(config.prior, x_prev, x_t, group, num_groups, config.prior_friction) + motion
     return x_t + motion if config.parameterisation == "velocity" else x_t + (x_t - x_prev) + motion
 
 
