@@ -114,12 +114,15 @@ def test_captured_steps_replay_the_eager_steps():
 
 @pytest.mark.gpu
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
-@pytest.mark.parametrize("prior, contact_slip", [("ballistic", False), ("rigid", False), ("rigid", True)])
-def test_captured_steps_with_a_prior_replay_the_eager_steps(prior, contact_slip):
-    """The priors' work (the rigid prior's fit, both lifts) and the contact slip's read nothing back to
-    the host, so they capture."""
+@pytest.mark.parametrize("prior, contact_slip, friction", [("ballistic", False, 0.0), ("rigid", False, 0.0),
+                                                           ("rigid", True, 0.0), ("ballistic", False, 0.25),
+                                                           ("rigid", False, 0.25)])
+def test_captured_steps_with_a_prior_replay_the_eager_steps(prior, contact_slip, friction):
+    """The priors' work (the rigid prior's fit, both lifts, the friction's sphere fits) and the contact
+    slip's read nothing back to the host, so they capture."""
     torch.manual_seed(0)
-    model = wg.DynamicsModel(wg.ModelConfig(prior=prior, contact_slip=contact_slip)).eval().to("cuda")
+    config = wg.ModelConfig(prior=prior, contact_slip=contact_slip, prior_friction=friction)
+    model = wg.DynamicsModel(config).eval().to("cuda")
     positions, quats, ids = [t.to("cuda") for t in touching_objects(200)]
     eager_a, graph_a = wg.State.from_torch(positions, quats, ids), wg.State.from_torch(positions, quats, ids)
     eager_b, graph_b = eager_a.zeros_like(), graph_a.zeros_like()

@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from warpgs.baselines import REFERENCE_PREDICTORS
+from warpgs.core import ops
 from warpgs.core.cameras import Cameras
 from warpgs.data.default import CROSS_SPEC, DEFAULT_SPEC
 from warpgs.data.generate import depth_visibility, generate_benchmark, surface_gaussians
@@ -14,7 +15,7 @@ from warpgs.data.simulate import SimObject, SimScene, body_poses, sample_scene, 
 from warpgs.data.variation import CROSS, VARIED, SceneRanges, SceneVariation, scene_rig, variation_from_spec
 from warpgs.model import DynamicsModel, ModelConfig
 from warpgs.model.networks import input_features, input_width
-from warpgs.model.priors import CONTACT_HEIGHT, GRAVITY_PER_FRAME2, contact_slip, prior_step
+from warpgs.model.priors import CONTACT_HEIGHT, GRAVITY_PER_FRAME2, contact_slip, prior_step, sphere_fit
 from warpgs.utils.conventions import FPS
 
 
@@ -267,20 +268,30 @@ def test_the_contact_slip_tells_a_rolling_ball_from_a_sliding_one(architecture):
 @pytest.mark.parametrize("prior", ["rigid", "ballistic"])
 def test_the_prior_friction_slows_what_slides_on_the_table_and_nothing_else(prior):
     """mu g a frame off a ball sliding on the table, none off the same ball rolling, resting or in the air,
-    and never more than its slip (friction stops a slow slide, it does not reverse it)."""
+    and never more than its slip (friction stops a slow slide, it does not reverse it); "rigid" also spins
+    a round body up by (5 / 2) mu g / r a frame, as friction spins a solid ball."""
     mu = 0.3
     rolling, _, ids = _rolling_ball(turn_deg=np.degrees(0.05 / 0.035), step=0.05)
     sliding, _, _ = _rolling_ball(turn_deg=0.0, step=0.05)
     creeping, _, _ = _rolling_ball(turn_deg=0.0, step=0.001)
     ball = ids == 0
 
-    def centre_dx(x, friction):
-        return float((prior_step(prior, x[1], x[2], ids, 2, friction) - x[2])[ball, 0].mean())
+    def centre_dx(x, friction):  # the sphere's centre: the points' centroid turns with a spun-up ball
+        return float(sphere_fit(prior_step(prior, x[1], x[2], ids, 2, friction), ids, 2)[1][0, 0]
+                     - sphere_fit(x[2], ids, 2)[1][0, 0])
     assert centre_dx(sliding, mu) == pytest.approx(centre_dx(sliding, 0.0) - mu * GRAVITY_PER_FRAME2, abs=1e-5)
-    assert centre_dx(creeping, mu) == pytest.approx(0.0, abs=1e-5)  # 1 mm a frame of slip: stopped, not reversed
+    # 1 mm a frame of slip, less than a frame of friction takes: a sliding body stops, a ball rolls on at 5 / 7
+    # of its speed; neither reverses.
+    assert centre_dx(creeping, mu) == pytest.approx(0.001 * 5 / 7 if prior == "rigid" else 0.0, abs=2e-5)
     if prior == "rigid":  # "ballistic" moves a rolling ball's points along chords, whatever the friction
-        # within the rolling ball's measured slip (< 1 mm a frame, the contact slip test), not mu g (2.9 mm)
-        assert centre_dx(rolling, mu) == pytest.approx(centre_dx(rolling, 0.0), abs=1e-3)
+        # Rolls on at 5 cm a frame (to 0.5 mm: _rolling_ball turns its points about their centroid, which
+        # sampling puts ~0.5 mm off the sphere's centre).
+        assert centre_dx(rolling, mu) == pytest.approx(0.05, abs=5e-4)
+        # The sliding ball starts turning about +y (rolling towards +x), by (5/2) mu g / r.
+        R, _ = ops.fit_rigid(sliding[2][ball], prior_step(prior, sliding[1], sliding[2], ids, 2, mu)[ball],
+                             torch.zeros(int(ball.sum()), dtype=torch.int64), 1)
+        turn = float(torch.atan2(R[0, 0, 2], R[0, 0, 0]))
+        assert turn == pytest.approx(2.5 * mu * GRAVITY_PER_FRAME2 / 0.035, rel=0.02)
     resting = (prior_step(prior, sliding[1], sliding[2], ids, 2, mu) - sliding[2])[~ball, :2]
     assert float(resting.abs().max()) < 1e-5
     flying = sliding + torch.tensor([0.0, 0.0, CONTACT_HEIGHT + 0.01])  # above the table: no friction
@@ -300,6 +311,30 @@ def test_the_prior_friction_slows_what_slides_on_the_table_and_nothing_else(prio
             ModelConfig(prior=prior, prior_friction=bad)
     with pytest.raises(ValueError, match="prior_friction"):
         ModelConfig(prior="still", prior_friction=mu)
+
+
+def test_with_friction_the_rigid_prior_turns_a_half_seen_ball_about_its_centre():
+    """Gaussians on a ball's top only (what the views see): their centroid circles the centre as it rolls,
+    and turning about the centroid lands 6 mm off a frame at 5 cm a frame; turning about the
+    fitted sphere's centre is exact. A cube and a pin-like cylinder are not round."""
+    x, truth, ids = _rolling_ball(turn_deg=np.degrees(0.05 / 0.035), step=0.05)
+    upper = (ids == 1) | (x[0, :, 2] > 0.03)  # the rolling ball's points above 5 mm under its centre
+    x, truth, ids = x[:, upper], truth[upper], ids[upper]
+    frictionless = prior_step("rigid", x[1], x[2], ids, 2)
+    with_friction = prior_step("rigid", x[1], x[2], ids, 2, 0.3)
+    rolling = ids == 0
+    assert float((frictionless - truth)[rolling].norm(dim=1).mean()) > 0.005
+    assert float((with_friction - truth)[rolling].norm(dim=1).max()) < 1e-3
+    radius, _ = sphere_fit(x[2], ids, 2)
+    assert radius.tolist() == pytest.approx([0.035, 0.035], rel=1e-3)
+    gen = torch.Generator().manual_seed(0)
+    p = torch.rand(600, 3, generator=gen) - 0.5
+    face = torch.randint(0, 3, (600,), generator=gen)
+    p[torch.arange(600), face] = torch.sign(p[torch.arange(600), face]) * 0.5
+    angle = torch.rand(600, generator=gen) * 2 * np.pi
+    cylinder = torch.stack([0.01 * torch.cos(angle), 0.01 * torch.sin(angle), 0.1 * torch.rand(600, generator=gen)], 1)
+    shapes = torch.cat([0.08 * p, cylinder])
+    assert sphere_fit(shapes, torch.arange(1200) // 600, 2)[0].tolist() == [0.0, 0.0]
 
 
 def test_priors_learn_corrections_and_are_checked():

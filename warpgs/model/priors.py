@@ -27,6 +27,7 @@ __all__ = ["PRIORS", "GRAVITY_PER_FRAME2", "CONTACT_HEIGHT", "prior_step", "lowe
 
 PRIORS = ("none", "still", "ballistic", "rigid")
 GRAVITY_PER_FRAME2 = GRAVITY / FPS**2  # [m / frame^2]; one step is one video frame
+ROUND_RESIDUAL = 0.05  # a body whose points lie this close (rms, relative) to their fitted sphere rolls as a ball
 CONTACT_HEIGHT = 0.015  # [m] an object whose lowest Gaussian is this low rubs on the table (visible-only
 # Gaussians of a resting object float up to about a centimetre above it)
 
@@ -75,19 +76,64 @@ def _slip(R: torch.Tensor, c_prev: torch.Tensor, c_t: torch.Tensor) -> torch.Ten
     return (c_t - c_prev) + torch.cross(omega, down, dim=1)
 
 
-def table_friction(slip: torch.Tensor, lowest: torch.Tensor, friction: float) -> torch.Tensor:
-    """(G, 2) [m / frame] the change of each group's horizontal velocity in one frame by Coulomb friction
-    with coefficient ``friction``: mu g against its horizontal contact ``slip`` (G, 3), at most the slip
-    itself (friction stops the sliding, it does not reverse it), for groups whose ``lowest`` (G,) point
-    is within ``CONTACT_HEIGHT`` of the table; zero for a rolling ball, whose slip is zero."""
-    slip_xy = slip[:, :2]
-    with torch.no_grad():  # the factor, not the direction, is held constant (|slip|'s gradient is singular at 0)
+def table_friction(slip: torch.Tensor, lowest: torch.Tensor, radius: torch.Tensor,
+                   friction: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Coulomb friction with coefficient ``friction`` on groups whose ``lowest`` (G,) point is within
+    ``CONTACT_HEIGHT`` of the table, against their horizontal contact ``slip`` (G, 3) [m / frame]:
+    the change in one frame of each group's velocity (G, 3) [m / frame] and angular velocity (G, 3)
+    [rad / frame]. A group with a ``radius`` (G,) > 0 [m] rolls as a solid ball: mu g slows its centre
+    and (5 / 2) mu g / r spins it up, so its slip falls by (7 / 2) mu g a frame until it rolls (from no
+    spin, at 5 / 7 of its speed); a body of radius 0 slides, its slip falling by mu g until it stops.
+    Friction never reverses a slip."""
+    slip_xy = torch.cat([slip[:, :2], torch.zeros_like(slip[:, 2:])], 1)
+    g = friction * GRAVITY_PER_FRAME2
+    with torch.no_grad():  # the share, not the direction, is held constant (|slip|'s gradient is singular at 0)
         speed = slip_xy.norm(dim=1)
-        touching = lowest < CONTACT_HEIGHT
-        factor = torch.where(touching & (speed > 1e-9),
-                             torch.clamp(friction * GRAVITY_PER_FRAME2 / speed.clamp_min(1e-9), max=1.0),
-                             torch.zeros_like(speed))
-    return -slip_xy * factor[:, None]
+        ball = radius > 0
+        per_frame = torch.where(ball, 3.5 * g, g)  # the slip a frame of friction takes off
+        slows = (lowest < CONTACT_HEIGHT) & (speed > 1e-9)
+        # the share of the slip taken off the centre's velocity (for a ball, 2 / 7 of what friction takes)
+        share = torch.where(slows, (per_frame / speed.clamp_min(1e-9)).clamp(max=1.0) * g / per_frame, 0.0)
+        up = torch.zeros_like(slip_xy)
+        up[:, 2] = 1
+        spin = torch.cross(up, slip_xy, dim=1) * (2.5 * share * ball / radius.clamp_min(1e-6))[:, None]
+    return -slip_xy * share[:, None], spin
+
+
+def _rotation(w: torch.Tensor) -> torch.Tensor:
+    """(G, 3, 3) rotations by axis-angle vectors (G, 3) (Rodrigues)."""
+    angle = w.norm(dim=1)
+    axis = w / angle.clamp_min(1e-12)[:, None]
+    zero = torch.zeros_like(angle)
+    K = torch.stack([zero, -axis[:, 2], axis[:, 1], axis[:, 2], zero, -axis[:, 0], -axis[:, 1], axis[:, 0], zero],
+                    1).view(-1, 3, 3)
+    eye = torch.eye(3, dtype=w.dtype, device=w.device).expand_as(K)
+    return eye + torch.sin(angle)[:, None, None] * K + (1 - torch.cos(angle))[:, None, None] * (K @ K)
+
+
+def sphere_fit(x: torch.Tensor, group: torch.Tensor, num_groups: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Each group's best sphere through its points (N, 3), by least squares on |x - c|^2 = r^2 (linear in
+    c and r^2 - |c|^2; exact from a partial cover, as visible-only Gaussians give): radii (G,) [m], 0 for a
+    group whose points lie off their sphere by more than ``ROUND_RESIDUAL`` of its radius (rms) or with
+    fewer than 8 points, and the centres (G, 3). No gradients (the fit classifies; it is not learned)."""
+    with torch.no_grad():
+        centroid = ops.voxel_pool(x, group, num_groups)
+        y = (x - centroid[group]).double()
+        a = torch.cat([y, torch.ones_like(y[:, :1])], 1)  # (N, 4)
+        A = torch.zeros(num_groups, 4, 4, dtype=y.dtype, device=y.device).index_add_(
+            0, group, a[:, :, None] * a[:, None])
+        b = torch.zeros(num_groups, 4, dtype=y.dtype, device=y.device).index_add_(
+            0, group, a * y.square().sum(1, keepdim=True))
+        ridge = 1e-9 * A.diagonal(dim1=1, dim2=2).sum(1).clamp_min(1e-12)[:, None, None] * torch.eye(4, dtype=y.dtype,
+                                                                                                   device=y.device)
+        p = torch.linalg.solve_ex(A + ridge, b[:, :, None])[0][:, :, 0]  # no error check: no host sync (CUDA graphs)
+        offset = 0.5 * p[:, :3]
+        radius = (p[:, 3] + offset.square().sum(1)).clamp_min(0).sqrt()
+        off = (y - offset[group]).norm(dim=1) - radius[group]
+        count = torch.zeros(num_groups, dtype=y.dtype, device=y.device).index_add_(0, group, torch.ones_like(off))
+        rms = (torch.zeros_like(count).index_add_(0, group, off.square()) / count.clamp_min(1)).sqrt()
+        round_ = (count >= 8) & (rms < ROUND_RESIDUAL * radius) & torch.isfinite(radius)
+        return torch.where(round_, radius, 0.0).to(x.dtype), (centroid.double() + offset).to(x.dtype)
 
 
 def prior_step(prior: str, x_prev: torch.Tensor, x_t: torch.Tensor, group: torch.Tensor,
@@ -106,13 +152,27 @@ def prior_step(prior: str, x_prev: torch.Tensor, x_t: torch.Tensor, group: torch
         x = 2 * x_t - x_prev
     if prior == "rigid" or friction > 0:
         R, c_prev, c_t = rigid_motion(x_prev, x_t, group, num_groups)
-    if prior == "rigid":
-        # Each object's motion from t-1 to t again, turning about its centre: constant linear and
-        # angular velocity (a rolling ball turns ~80 degrees a frame, which "ballistic" extrapolates as chords).
-        x = torch.einsum("nij,nj->ni", R[group], x_t - c_t[group]) + (2 * c_t - c_prev)[group]
-    if friction > 0:
-        dv = table_friction(_slip(R, c_prev, c_t), lowest_heights(x_t, group, num_groups), friction)[group]
-        x = x + torch.cat([dv, torch.zeros_like(dv[:, :1])], 1)
+    if friction == 0:
+        if prior == "rigid":
+            # Each object's motion from t-1 to t again, turning about its centre: constant linear and angular
+            # velocity (a rolling ball turns ~80 degrees a frame, which "ballistic" extrapolates as chords).
+            x = torch.einsum("nij,nj->ni", R[group], x_t - c_t[group]) + (2 * c_t - c_prev)[group]
+    elif prior == "ballistic":
+        not_round = torch.zeros(num_groups, dtype=x_t.dtype, device=x_t.device)
+        dv, _ = table_friction(_slip(R, c_prev, c_t), lowest_heights(x_t, group, num_groups), not_round, friction)
+        x = x + dv[group]
+    else:
+        # A round body turns about its sphere's centre, not about the centroid of the Gaussians some view
+        # saw (a ball's upper half: its centroid circles the centre and moves unevenly), and friction
+        # spins it up; the offset centroid -> centre is fixed in the body, so the centre at t-1 follows.
+        radius, centre = sphere_fit(x_t, group, num_groups)
+        offset = torch.where((radius > 0)[:, None], centre - c_t, torch.zeros_like(c_t)).detach()
+        centre_t = c_t + offset
+        centre_prev = c_prev + torch.einsum("gji,gj->gi", R, offset)  # R^T offset
+        lowest = torch.where(radius > 0, centre_t[:, 2] - radius, lowest_heights(x_t, group, num_groups))
+        dv, spin = table_friction(_slip(R, centre_prev, centre_t), lowest, radius, friction)
+        R = _rotation(spin) @ R
+        x = torch.einsum("nij,nj->ni", R[group], x_t - centre_t[group]) + (2 * centre_t - centre_prev + dv)[group]
     # Gravity as a Python scalar, not a tensor built from a list: that would be a host-to-device copy,
     # which a CUDA graph capture (warpgs.step's captured steps) refuses.
     x = torch.cat([x[:, :2], x[:, 2:] - GRAVITY_PER_FRAME2], 1)
