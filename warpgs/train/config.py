@@ -116,18 +116,21 @@ class TrainConfig:
 # same 192 steps, gave a weaker model on cube stacks (docs/architecture.md, "The default CPU run").
 # Its network corrects the rigid prior (each object's last rigid motion again, + gravity, lifted onto the
 # table): of the priors it learned the most in the budget and carried over best to the cross-simulator
-# split (docs/results.md, "Generalisation"). 7 epochs of 3 windows a scene: 252 steps over the default
+# split (docs/results.md, "Generalisation"); with Coulomb friction at the table (mu = 0.25, a round body
+# spun up as a solid ball), which took the fixture scene and both splits past every reference
+# (docs/results.md, "Friction in the prior"). 7 epochs of 3 windows a scene: 252 steps over the default
 # data's 46 training scenes.
 _QUICK = dict(batch_size=4, epochs=7, samples_per_scene=3, hard_example_mining=False, validation_scenes=1,
               loss=dict(lambda_rend=0.0), optimizer=dict(warmup_epochs=0.5, milestones=(0.6, 0.85)),
-              model=dict(prior="rigid"))
+              model=dict(prior="rigid", prior_friction=0.25))
 # Presets are TrainConfig overrides (nested mappings); TrainConfig's own defaults are the released code's.
 PRESETS = {
     "quick": _QUICK,
     # medium: the quick preset for 3.5 times the steps (10 epochs of 8 windows a scene, 2 scenes a scenario
     # held back: 880 steps), under 30 minutes a seed on 2 cores with the data and both evaluations, for
-    # results over seeds a user can trust without a GPU (docs/results.md).
-    "medium": {**_QUICK, "epochs": 10, "samples_per_scene": 8, "validation_scenes": 2},
+    # results over seeds a user can trust without a GPU (docs/results.md). Its seeds were measured with the
+    # frictionless rigid prior, which it keeps until they are run again with the friction.
+    "medium": {**_QUICK, "epochs": 10, "samples_per_scene": 8, "validation_scenes": 2, "model": dict(prior="rigid")},
     # paper: one scenario per run (--scenario), the released objective, schedule and augmentation.
     "paper": dict(batch_size=12, epochs=50, samples_per_scene=10, hard_example_mining=True, validation_scenes=2,
                   loader_workers=8,
