@@ -41,13 +41,12 @@ def fixture_metrics():
 
 
 def test_the_default_model_beats_stay_still_on_cd_on_the_other_engines_fixture_scene(fixture_metrics):
-    """Measured with the bundled model: CD 8.03 against 11.42 cm."""
+    """Measured with the bundled model: CD 6.13 against 11.42 cm."""
     trained, still = fixture_metrics
     assert trained["CD"] < still["CD"], (trained["CD"], still["CD"])
 
 
-@pytest.mark.xfail(strict=True, reason="the bundled model's delta_avg is 67.28 against stay still's 67.50: it "
-                                       "moves the resting pins by a few mm (issue 36)")
 def test_the_default_model_beats_stay_still_on_delta_on_the_other_engines_fixture_scene(fixture_metrics):
+    """Measured with the bundled model: δ_avg 71.56 against 67.50 %."""
     trained, still = fixture_metrics
     assert trained["delta_avg"] > still["delta_avg"], (trained["delta_avg"], still["delta_avg"])
