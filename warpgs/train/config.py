@@ -128,9 +128,8 @@ PRESETS = {
     "quick": _QUICK,
     # medium: the quick preset for 3.5 times the steps (10 epochs of 8 windows a scene, 2 scenes a scenario
     # held back: 880 steps), under 30 minutes a seed on 2 cores with the data and both evaluations, for
-    # results over seeds a user can trust without a GPU (docs/results.md). Its seeds were measured with the
-    # frictionless rigid prior, which it keeps until they are run again with the friction.
-    "medium": {**_QUICK, "epochs": 10, "samples_per_scene": 8, "validation_scenes": 2, "model": dict(prior="rigid")},
+    # results over seeds a user can trust without a GPU (docs/results.md).
+    "medium": {**_QUICK, "epochs": 10, "samples_per_scene": 8, "validation_scenes": 2},
     # paper: one scenario per run (--scenario), the released objective, schedule and augmentation.
     "paper": dict(batch_size=12, epochs=50, samples_per_scene=10, hard_example_mining=True, validation_scenes=2,
                   loader_workers=8,
