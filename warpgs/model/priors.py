@@ -8,8 +8,9 @@ gravity, each object lifted back onto the table plane (z = 0) where the step wou
 the same for each object as a rigid body: its last motion (the rigid fit from t-1 to t, turning about its
 centre) once more, plus gravity, lifted. Both may add Coulomb friction at the table (``friction``,
 ``ModelConfig.prior_friction``): an object on the table loses mu g a frame of its contact slip, so a
-sliding one slows and a rolling one does not, which a network correcting a frictionless prior had to
-learn and learned as a mean friction on everything. Per point, "ballistic" moves a turning object along chords: a
+sliding one slows and a rolling one does not (a network correcting a frictionless prior learned a mean
+friction on everything instead); "rigid" then turns a round body (``sphere_fit``) about its sphere's
+centre and spins it up as a solid ball. Per point, "ballistic" moves a turning object along chords: a
 rolling ball turns ~80 degrees a frame, and its points land centimetres off. A network
 applies the prior to the points it predicts: GS-Dynamics* to its control particles (voxel means),
 whose lowest lies above an object's lowest Gaussian, so its table clip is coarser.
@@ -22,8 +23,8 @@ import torch
 from ..core import ops
 from ..utils.conventions import FPS, GRAVITY
 
-__all__ = ["PRIORS", "GRAVITY_PER_FRAME2", "CONTACT_HEIGHT", "prior_step", "lowest_heights", "lift_onto_table",
-           "rigid_motion", "contact_slip", "table_friction"]
+__all__ = ["PRIORS", "GRAVITY_PER_FRAME2", "CONTACT_HEIGHT", "ROUND_RESIDUAL", "prior_step", "lowest_heights",
+           "lift_onto_table", "rigid_motion", "contact_slip", "table_friction", "sphere_fit"]
 
 PRIORS = ("none", "still", "ballistic", "rigid")
 GRAVITY_PER_FRAME2 = GRAVITY / FPS**2  # [m / frame^2]; one step is one video frame
@@ -141,7 +142,8 @@ def prior_step(prior: str, x_prev: torch.Tensor, x_t: torch.Tensor, group: torch
     """(N, 3) positions at t+1 by ``prior`` ("still", "ballistic" or "rigid") from positions (N, 3) at t-1
     and t; ``group`` (N,) numbers each point's (scene, object): the bodies "rigid" fits and both lift.
     ``friction`` > 0 ("ballistic" and "rigid"): each object on the table also loses ``table_friction``
-    of its contact slip (from the rigid fit t-1 -> t)."""
+    of its contact slip (from the rigid fit t-1 -> t); with "rigid" a round body (``sphere_fit``) turns
+    about its sphere's centre and friction spins it up."""
     if prior == "still":
         return x_t
     if prior not in ("ballistic", "rigid"):
