@@ -152,21 +152,21 @@ def prior_step(prior: str, x_prev: torch.Tensor, x_t: torch.Tensor, group: torch
         raise ValueError(f"friction: expected a coefficient >= 0, got {friction!r}")
     if prior == "ballistic":
         x = 2 * x_t - x_prev
-    if prior == "rigid" or friction > 0:
+        if friction > 0:  # every body slides: "ballistic" has no sphere
+            R, c_prev, c_t = rigid_motion(x_prev, x_t, group, num_groups)
+            not_round = torch.zeros(num_groups, dtype=x_t.dtype, device=x_t.device)
+            dv, _ = table_friction(_slip(R, c_prev, c_t), lowest_heights(x_t, group, num_groups), not_round, friction)
+            x = x + dv[group]
+    elif friction == 0:
+        # Each object's motion from t-1 to t again, turning about its centre: constant linear and angular
+        # velocity (a rolling ball turns ~80 degrees a frame, which "ballistic" extrapolates as chords).
         R, c_prev, c_t = rigid_motion(x_prev, x_t, group, num_groups)
-    if friction == 0:
-        if prior == "rigid":
-            # Each object's motion from t-1 to t again, turning about its centre: constant linear and angular
-            # velocity (a rolling ball turns ~80 degrees a frame, which "ballistic" extrapolates as chords).
-            x = torch.einsum("nij,nj->ni", R[group], x_t - c_t[group]) + (2 * c_t - c_prev)[group]
-    elif prior == "ballistic":
-        not_round = torch.zeros(num_groups, dtype=x_t.dtype, device=x_t.device)
-        dv, _ = table_friction(_slip(R, c_prev, c_t), lowest_heights(x_t, group, num_groups), not_round, friction)
-        x = x + dv[group]
+        x = torch.einsum("nij,nj->ni", R[group], x_t - c_t[group]) + (2 * c_t - c_prev)[group]
     else:
         # A round body turns about its sphere's centre, not about the centroid of the Gaussians some view
         # saw (a ball's upper half: its centroid circles the centre and moves unevenly), and friction
         # spins it up; the offset centroid -> centre is fixed in the body, so the centre at t-1 follows.
+        R, c_prev, c_t = rigid_motion(x_prev, x_t, group, num_groups)
         radius, centre = sphere_fit(x_t, group, num_groups)
         offset = torch.where((radius > 0)[:, None], centre - c_t, torch.zeros_like(c_t)).detach()
         centre_t = c_t + offset
