@@ -18,9 +18,11 @@ import warp as wp
 from common import kernel_table, median_time, peak_memory
 
 import warpgs as wg
+from warpgs.core.ops import neighbors
 from warpgs.core.ops.neighbors import KNN_MAX_STAGES
 from warpgs.model.config import ModelConfig
 from warpgs.model.hierarchy import PAIRS, build_hierarchy
+from warpgs.utils.bridge import torch_stream
 from warpgs.utils.checks import trusted_values
 
 MODELS = {"default": ModelConfig, "paper": ModelConfig.paper}
@@ -67,7 +69,22 @@ def knn_pair_table(model, state, device: str, repeats: int, sweep: bool = False)
             times += [median_time(search(j), device, repeats) for j in range(1, KNN_MAX_STAGES + 1)] if sweep else []
             rows.append(f"| {q} <- {s} | {len(qry.positions):,} | {len(src.positions):,} | {radius} | {stages} | "
                         + " | ".join(f"{t * 1e3:.3f}" for t in times) + " |")
+            if sweep:
+                costs = modelled_costs(src, qry, cfg.k[q], radius)
+                rows.append(f"| {q} <- {s}: modelled work / least | | | | {1 + int(costs.argmin())} | | "
+                            + " | ".join(f"{c / costs.min():.2f}" for c in costs.tolist()) + " |")
     return "\n".join(rows)
+
+
+def modelled_costs(src, qry, k: int, radius: float) -> torch.Tensor:
+    """The stage plan's modelled work of the search ``qry`` -> ``src`` at each stage count
+    (``neighbors._stage_costs`` over the plan's query sample), to set beside the device's times."""
+    pts, qs, _ = neighbors._prepare_search(src.positions, radius, src.offsets, qry.positions, qry.offsets)
+    with torch_stream(pts.device) as wd:
+        grid = neighbors._cell_grid(pts, radius, radius, wd)
+        stride = max(1, len(qs) // neighbors.KNN_DENSITY_SAMPLE)
+        counts = neighbors._shell_counts(grid, qs[::stride].contiguous(), radius, wd)
+    return neighbors._stage_costs(counts, k)
 
 
 def main() -> None:

@@ -207,11 +207,14 @@ def knn_kernel(
                     c += size[0]
                     continue
                 fy = cell_reach(u[1], lo[1] + iy)
-                for ix in range(size[0]):
-                    mine = (c & (lanes - 1)) == lane
-                    c += 1
+                # This lane's cells of the row only: a lane stepping over all of them would run
+                # the whole box's loop for 1/lanes of its reads (the warp's searches of a few
+                # queries into dense levels were 40x slower in 7 stages than in 4).
+                first = (lane - c) & (lanes - 1)  # the row's first cell with c = lane mod lanes
+                c += size[0]
+                for ix in range(first, size[0], lanes):
                     gx = cell_gap(u[0], lo[0] + ix)
-                    if not mine or gx * gx + gy * gy + gz * gz > reach2:
+                    if gx * gx + gy * gy + gz * gz > reach2:
                         continue
                     fx = cell_reach(u[0], lo[0] + ix)
                     if fx * fx + fy * fy + fz * fz < inner_reach2:
