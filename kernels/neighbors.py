@@ -163,7 +163,8 @@ def knn_kernel(
     ``radius`` too (every point outside lies farther), so the result is exact while dense
     regions scan only a small ball. A stage that ends below k has kept every point of its
     ball, so the next one adds only the points of its shell. A stage is skipped when the
-    count found so far could not reach k even growing with the volume (x8 per doubling).
+    count found so far (at least one) could not reach k even growing with the volume (x8 per
+    doubling).
     """
     t, lane = wp.tid()
     row = query_rows[t]
@@ -249,7 +250,10 @@ def knn_kernel(
         inner2 = r2
         stage += 1
         rho *= 2.0
-        projected = found
+        # None found says nothing of the next ball: growing from one point, at most the stages
+        # that could not reach k are skipped (skipping from none went straight to the last
+        # stage, the whole radius over the finest cells).
+        projected = wp.max(found, 1)
         while stage < num_stages - 1 and projected * 8 < k:
             stage += 1
             rho *= 2.0
