@@ -33,8 +33,8 @@ def main(argv=None) -> None:
     p = argparse.ArgumentParser(prog="python -m warpgs.train", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--preset", default="quick",
-                   help="quick (CPU-sized, default), medium (CPU, 3x the scenes, under 30 min) or paper (one "
-                        "scenario per run)")
+                   help="quick (CPU-sized, default), medium (CPU, 3.5x quick's steps, under 30 min a seed) or paper "
+                        "(one scenario per run)")
     p.add_argument("--scenario", default=None, help="train on this scenario only (bowling, cube_stacks)")
     p.add_argument("--config", type=Path, default=None, help="JSON file of TrainConfig fields (nested mappings)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
