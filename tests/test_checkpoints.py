@@ -24,29 +24,35 @@ def test_a_bundled_model_is_evaluated_on_any_data_root(tmp_path):
     assert (tmp_path / "eval.json").is_file() and (tmp_path / "videos" / "bowling" / "scene_00000.mp4").is_file()
 
 
-@pytest.fixture(scope="module")
-def fixture_metrics():
-    """The bundled default model and stay still on the vendored fixture scene, which another engine (MuJoCo)
-    simulated and another renderer rendered, not warpgs's generator."""
+# A vendored scene of each scenario from another simulator; the bundled model against stay still there
+# (CD [cm] / δ_avg [%]):
+# - bowling: another engine (MuJoCo) simulated it and another renderer rendered it, not warpgs's generator;
+#   6.13 / 71.56 against 11.42 / 67.50;
+# - cube_stacks: the cross-simulator split's test scene 1 (newton's MuJoCo solver, the cross3 rig), where the
+#   tower falls; 5.7 / 68.1 against 18.7 / 34.7.
+FIXTURE_SCENARIOS = ("bowling", "cube_stacks")
+
+
+@pytest.fixture(scope="module", params=FIXTURE_SCENARIOS)
+def fixture_metrics(request):
+    """The bundled default model and stay still on a vendored scene of each scenario from another simulator."""
     from warpgs.baselines import REFERENCE_PREDICTORS
     from warpgs.data import SceneDataset
     from warpgs.eval import evaluate_predictor
     from warpgs.model import rollout
 
     model = wg.DynamicsModel.from_pretrained().eval()
-    ds = SceneDataset(FIXTURE_ROOT, "bowling", "test", future=1)
+    ds = SceneDataset(FIXTURE_ROOT, request.param, "test", future=1)
     trained = evaluate_predictor(lambda x, q, i, s: rollout(model, x, q, i, s), ds, images=False)
     still = evaluate_predictor(REFERENCE_PREDICTORS["stay still"], ds, images=False)
     return trained, still
 
 
-def test_the_default_model_beats_stay_still_on_cd_on_the_other_engines_fixture_scene(fixture_metrics):
-    """Measured with the bundled model: CD 6.13 against 11.42 cm."""
+def test_the_default_model_beats_stay_still_on_cd_on_another_simulators_scene(fixture_metrics):
     trained, still = fixture_metrics
     assert trained["CD"] < still["CD"], (trained["CD"], still["CD"])
 
 
-def test_the_default_model_beats_stay_still_on_delta_on_the_other_engines_fixture_scene(fixture_metrics):
-    """Measured with the bundled model: δ_avg 71.56 against 67.50 %."""
+def test_the_default_model_beats_stay_still_on_delta_on_another_simulators_scene(fixture_metrics):
     trained, still = fixture_metrics
     assert trained["delta_avg"] > still["delta_avg"], (trained["delta_avg"], still["delta_avg"])
