@@ -67,6 +67,16 @@ def test_fixture_loads_unchanged(fixture_scene):
     assert 0.5 < agree < 1.0  # noisy scores from occluded views: voting and summing disagree near ambiguity
 
 
+def test_a_scenes_frames_share_one_denoising_plan_and_keep_their_ids(fixture_scene):
+    """The id denoising's knn stages are planned on the first frame read and reused: the ids are those
+    of a search planned for each frame (knn is exact at any stage count)."""
+    scene = Scene(fixture_scene)
+    for t in (5, 0, scene.num_gs_frames - 1):
+        shared = scene.gaussians(t).object_ids  # planned on frame 5
+        alone = Scene(fixture_scene).gaussians(t).object_ids  # planned on frame t
+        assert torch.equal(shared, alone), t
+
+
 def test_pose_of_lowest_error_camera_is_used(fixture_scene, tmp_path):
     scene_dir = tmp_path / "bowling" / "test" / "scene_00000"
     shutil.copytree(fixture_scene, scene_dir)

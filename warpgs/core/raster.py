@@ -339,8 +339,9 @@ ID_RADIUS = 0.05  # [m]
 
 
 def denoise_object_ids(means: torch.Tensor, object_ids: torch.Tensor, k: int = ID_NEIGHBOURS,
-                       radius: float = ID_RADIUS) -> torch.Tensor:
-    """Hard ids (N,) int64 voted again by each Gaussian's ``k`` nearest Gaussians within ``radius``.
+                       radius: float = ID_RADIUS, stages: int | None = None) -> torch.Tensor:
+    """Hard ids (N,) int64 voted again by each Gaussian's ``k`` nearest Gaussians within ``radius``
+    (``stages``: the knn's, as ``ops.knn`` takes them; None plans them).
 
     A Gaussian that a few views' noise gave another object's id sits among its own object's
     Gaussians; moved by the other object's pose (a rolling ball's turn, say) it would land far from
@@ -355,7 +356,7 @@ def denoise_object_ids(means: torch.Tensor, object_ids: torch.Tensor, k: int = I
     span = checked_range(object_ids)
     if span[0] < 0:
         raise ValueError(f"object_ids: expected ids >= 0, got values in {span[0]}..{span[1]}")
-    idx, _ = knn(means, min(k, len(means)), radius)
+    idx, _ = knn(means, min(k, len(means)), radius, stages=stages)
     valid = idx >= 0
     neighbour_ids = object_ids[idx.clamp_min(0)]
     m = int(span[1]) + 1

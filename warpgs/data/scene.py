@@ -30,7 +30,8 @@ import torch
 
 from ..core.cameras import Cameras
 from ..core.gaussians import Gaussians
-from ..core.raster import assign_object_ids, denoise_object_ids
+from ..core.ops import knn_stages
+from ..core.raster import ID_NEIGHBOURS, ID_RADIUS, assign_object_ids, denoise_object_ids
 from ..formats.imagefile import read_png
 from ..formats.npzfile import load_npz
 from ..model.rotations import matrix_to_quat, quat_multiply
@@ -105,6 +106,9 @@ class Scene:
         self.name = self.path.name
         self.files = SceneFiles(self.path)
         self._unknown_seg_reported = False
+        # The id denoising's knn stages, planned on the first frame read: its frames hold the same
+        # Gaussians a frame, so one plan serves all (the plan was half of the denoising's time).
+        self._id_stages: int | None = None
         self.cameras = Cameras.from_json(self.files.camera_meta)
         self._size = (self.cameras.width, self.cameras.height)
         gs = self.files.gs_frames()
@@ -268,7 +272,9 @@ class Scene:
         g = g.subset(keep)
         ids = assign_object_ids(gamma[keep], mode=id_mode)
         if id_mode == "vote":  # every kept Gaussian has a view that saw it, so ids >= 0
-            ids = denoise_object_ids(g.means, ids)
+            if self._id_stages is None:
+                self._id_stages = knn_stages(g.means, min(ID_NEIGHBOURS, len(g)), ID_RADIUS)
+            ids = denoise_object_ids(g.means, ids, stages=self._id_stages)
         return g.replace(object_ids=ids)
 
     def images(self, t: int) -> torch.Tensor:
