@@ -72,7 +72,7 @@ def knn_pair_table(model, state, device: str, repeats: int, sweep: bool = False)
             if sweep:
                 costs = modelled_costs(src, qry, cfg.k[q], radius)
                 rows.append(f"| {q} <- {s}: modelled work / least | | | | {1 + int(costs.argmin())} | | "
-                            + " | ".join(f"{c / costs.min():.2f}" for c in costs.tolist()) + " |")
+                            + " | ".join(f"{c:.2f}" for c in (costs / costs.min()).tolist()) + " |")
     return "\n".join(rows)
 
 
@@ -81,10 +81,7 @@ def modelled_costs(src, qry, k: int, radius: float) -> torch.Tensor:
     (``neighbors._stage_costs`` over the plan's query sample), to set beside the device's times."""
     pts, qs, _ = neighbors._prepare_search(src.positions, radius, src.offsets, qry.positions, qry.offsets)
     with torch_stream(pts.device) as wd:
-        grid = neighbors._cell_grid(pts, radius, radius, wd)
-        stride = max(1, len(qs) // neighbors.KNN_DENSITY_SAMPLE)
-        counts = neighbors._shell_counts(grid, qs[::stride].contiguous(), radius, wd)
-    return neighbors._stage_costs(counts, k)
+        return neighbors._knn_stage_costs(neighbors._cell_grid(pts, radius, radius, wd), qs, radius, k, wd)
 
 
 def main() -> None:

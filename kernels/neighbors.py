@@ -163,7 +163,7 @@ def knn_kernel(
     ``radius`` too (every point outside lies farther), so the result is exact while dense
     regions scan only a small ball. A stage that ends below k has kept every point of its
     ball, so the next one adds only the points of its shell. A stage is skipped when the
-    count found so far (at least one) could not reach k even growing with the volume (x8 per
+    count found so far (taken as at least one) could not reach k even growing with the volume (x8 per
     doubling).
     """
     t, lane = wp.tid()

@@ -240,8 +240,14 @@ def _knn_stages(grid: _CellGrid, qs, radius: float, k: int, wd) -> int:
     levels) a search that starts from a small ball scans far fewer points; where it holds about
     k, one stage is cheapest (a staged search would visit more, smaller cells).
     """
+    return 1 + int(_knn_stage_costs(grid, qs, radius, k, wd).argmin())
+
+
+def _knn_stage_costs(grid: _CellGrid, qs, radius: float, k: int, wd) -> torch.Tensor:
+    """(KNN_MAX_STAGES,) ``_stage_costs`` of the plan's sample of the queries (every
+    ``len(qs) // KNN_DENSITY_SAMPLE``-th)."""
     stride = max(1, len(qs) // KNN_DENSITY_SAMPLE)
-    return 1 + int(_stage_costs(_shell_counts(grid, qs[::stride].contiguous(), radius, wd), k).argmin())
+    return _stage_costs(_shell_counts(grid, qs[::stride].contiguous(), radius, wd), k)
 
 
 def _shell_counts(grid: _CellGrid, qs, radius: float, wd) -> torch.Tensor:
