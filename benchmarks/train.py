@@ -35,7 +35,7 @@ def synthetic_sample(n: int, future: int, cams: wg.Cameras, device: str, seed: i
     gen = torch.Generator().manual_seed(seed)
     g = wg.Gaussians(positions[2], quats[2], torch.full((n, 3), -5.5), torch.full((n,), 2.0),
                      0.5 * torch.randn(n, 1, 3, generator=gen), object_ids=ids)
-    images = torch.rand(future, len(cams), cams.height, cams.width, 3, generator=gen)
+    images = torch.randint(0, 256, (future, len(cams), cams.height, cams.width, 3), generator=gen, dtype=torch.uint8)
     labels = torch.zeros(future, len(cams), cams.height, cams.width, dtype=torch.int64)
     return Sample("synthetic", 0, g.to(device), positions.to(device), quats.to(device), images.to(device),
                   labels.to(device), cams.to(device))

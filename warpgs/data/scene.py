@@ -64,8 +64,9 @@ class Sample:
     positions: (3 + K, N, 3) [m] pseudo-label positions at frames start .. start + 2 + K;
         the first three are the model's inputs.
     quats: (3 + K, N, 4) w, x, y, z rotations at the same frames.
-    images: (K, C, H, W, 3) masked RGB of the K predicted frames, in [0, 1], or None for a dataset
-        made with ``images=False``.
+    images: (K, C, H, W, 3) uint8 masked RGB of the K predicted frames (a quarter of float's bytes to
+        pass from a loader worker and to the GPU; the loss takes them to [0, 1] on its device), or None
+        for a dataset made with ``images=False``.
     labels: (K, C, H, W) int64 object labels of those frames (0 = background), or None for a dataset
         made with ``labels=False`` (training reads no seg images: the loss does not use them).
     cameras: the scene's C cameras.
@@ -277,10 +278,14 @@ class Scene:
             ids = denoise_object_ids(g.means, ids, stages=self._id_stages)
         return g.replace(object_ids=ids)
 
+    def rgb(self, t: int) -> torch.Tensor:
+        """(C, H, W, 3) uint8 RGB of frame ``t``, as the PNGs hold it."""
+        ims = [cv2.cvtColor(read_png(f[t], self._size, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB) for f in self.rgb_files]
+        return torch.from_numpy(np.stack(ims))
+
     def images(self, t: int) -> torch.Tensor:
         """(C, H, W, 3) float RGB in [0, 1] of frame ``t``."""
-        ims = [cv2.cvtColor(read_png(f[t], self._size, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB) for f in self.rgb_files]
-        return torch.from_numpy(np.stack(ims)).float() / 255.0
+        return self.rgb(t).float() / 255.0
 
     def labels(self, t: int) -> torch.Tensor:
         """(C, H, W) int64 labels 0..M of frame ``t`` from colour-coded (or single-channel label) seg PNGs."""
@@ -472,7 +477,7 @@ class SceneDataset(torch.utils.data.Dataset):
         frames = range(start, start + 3 + self.future)
         x, q = scene.moved(g, start, frames)
         targets = frames[3:]
-        images = torch.stack([scene.images(f) for f in targets]) if self.with_images else None
+        images = torch.stack([scene.rgb(f) for f in targets]) if self.with_images else None
         labels = torch.stack([scene.labels(f) for f in targets]) if self.with_labels else None
         return Sample(scene.name, start, g, x, q, images, labels, scene.cameras)
 

@@ -59,7 +59,10 @@ def batch_loss(model: DynamicsModel, samples: list[Sample], cfg: TrainConfig) ->
     if cfg.loss.lambda_rend > 0:
         cams = Cameras.cat([s.cameras for s in samples])
         camera_scenes = torch.arange(len(samples), device=device).repeat_interleave(per_scene)
-        images = torch.cat([s.images for s in samples], dim=1)  # (K, B*C, H, W, 3)
+        if any(s.images is None or s.images.dtype != torch.uint8 for s in samples):
+            raise TypeError("samples: the rendering loss needs every Sample's images as uint8 RGB (Sample.images), got "
+                            f"{sorted({str(None if s.images is None else s.images.dtype) for s in samples})}")
+        images = torch.cat([s.images for s in samples], dim=1).float() / 255.0  # (K, B*C, H, W, 3) in [0, 1]
     for k in range(cfg.future):
         x, q = model(torch.stack(history[-3:]), q, g.object_ids, g.offsets)
         history.append(x)
