@@ -134,6 +134,21 @@ def test_rollout_and_checkpoint_round_trip(tmp_path, model):
         wg.rollout(model, positions, quats, ids, steps=0)
 
 
+def test_a_rollout_that_leaves_the_scene_raises_with_its_predictions_so_far():
+    from warpgs.model import ROLLOUT_BOUND_M, ModelConfig, RolloutDiverged
+
+    positions, quats, ids = touching_objects(40)
+    positions = positions + torch.tensor([30.0, 0.0, 0.0]) * torch.arange(3.0)[:, None, None]  # 30 m a frame
+    model = wg.DynamicsModel(ModelConfig(prior="ballistic")).eval()  # untrained: its prior, the motion goes on
+    with torch.no_grad(), pytest.raises(RolloutDiverged, match="prediction of step 2 of 5 reaches") as caught:
+        wg.rollout(model, positions, quats, ids, steps=5)
+    e = caught.value
+    assert e.step == 1 and e.positions.shape == (2, 120, 3) and e.quats.shape == (2, 120, 4)
+    assert e.extent > ROLLOUT_BOUND_M >= float(e.positions[0].abs().max())
+    xs, qs = e.padded()
+    assert xs.shape == (5, 120, 3) and qs.shape == (5, 120, 4) and torch.equal(xs[4], e.positions[1])
+
+
 def test_rotation_helpers():
     gen = torch.Generator().manual_seed(0)
     q = torch.nn.functional.normalize(torch.randn(100, 4, generator=gen), dim=1)

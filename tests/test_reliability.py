@@ -306,3 +306,26 @@ def test_eval_metrics_only_without_references_renders_nothing(tmp_path, capsys):
     assert "bowling: warpgs" in err and "bowling: stay still" in err  # every phase under a progress bar
     assert "references: unknown ['sometimes']" in _one_line_exit(capsys, main, ["--run", str(run), "--references",
                                                                                 "stay still,sometimes"])
+
+
+def test_a_diverging_model_is_scored_and_named_not_a_crash_of_the_evaluation():
+    """A model that throws a scene out of the world (seen: a model trained at 2000 Gaussians an object on
+    scenes of 100) gets its scores and a named scene, where it used to stop the evaluation in the voxel
+    pooling of the next step."""
+    from warpgs.baselines import REFERENCE_PREDICTORS
+    from warpgs.eval import evaluate_predictor
+    from warpgs.model import RolloutDiverged
+
+    still = REFERENCE_PREDICTORS["stay still"]
+
+    def thrown_away(x, q, ids, steps):
+        px, pq = still(x, q, ids, 2)
+        px = px.clone()
+        px[1] += 1e3
+        raise RolloutDiverged(1, steps, float(px[1].abs().max()), px, pq)
+
+    ds = SceneDataset(FIXTURE_ROOT, "bowling", "test", future=1)
+    out = evaluate_predictor(thrown_away, ds, images=False)
+    assert out["diverged"] == {"scene_00000": {"step": 2, "extent_m": pytest.approx(1e3, rel=0.01)}}
+    assert out["CD"] > 1e4 and out["delta_avg"] == 0.0  # scored where the model left the scene, 1 km away
+    assert evaluate_predictor(still, ds, images=False)["diverged"] == {}

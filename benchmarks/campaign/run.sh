@@ -3,8 +3,9 @@
 #
 #   CALL_SECONDS=540 RESUME=runs/campaign.tgz PACK=$OUT/campaign.tgz bash benchmarks/campaign/run.sh
 #
-# Each call rebuilds whatever is missing of the paper-320 benchmark (deterministic from its seed,
-# resumable), then trains the study's runs on for what is left of CALL_SECONDS (each run checkpoints
+# Each call rebuilds whatever is missing of the $BENCHMARK benchmark (deterministic from its seed,
+# resumable; by default paper-320-varied, since a model trained on paper-320's fixed scheme diverged on
+# scenes of another Gaussian density: docs/results.md, "GPU-trained models"), then trains the study's runs on for what is left of CALL_SECONDS (each run checkpoints
 # and stops at the budget, mid-epoch if need be), and evaluates the runs that finish. A call brings
 # back $RUNS and $LOGS packed in one tarball, $PACK (the device tool returns no deeply nested folders),
 # written on exit; the next call, on any machine, carries it in as $RESUME and goes on from it.
@@ -13,10 +14,11 @@
 # ~0.25 s of one core to read, 12 make a batch).
 set -euo pipefail
 CALL_SECONDS=${CALL_SECONDS:-540}
-DATA=${DATA:-runs/data-paper-320}
-RUNS=${RUNS:-runs/study-gpu}
+BENCHMARK=${BENCHMARK:-paper-320-varied}  # a name of warpgs.data.generate.BENCHMARKS
+DATA=${DATA:-runs/data-$BENCHMARK}
+RUNS=${RUNS:-runs/study-$BENCHMARK}
 SCENARIOS=${SCENARIOS:-bowling cube_stacks}  # a subset builds and trains only those (the rest in a later call)
-LOGS=${LOGS:-runs/campaign-logs}
+LOGS=${LOGS:-runs/campaign-logs-$BENCHMARK}
 MARGIN_SECONDS=${MARGIN_SECONDS:-75}  # the last steps, checkpoints and an evaluation after the budget
 RESUME=${RESUME:-}  # a tarball a call before wrote ($PACK), or nothing for a fresh campaign
 PACK=${PACK:-runs/campaign.tgz}
@@ -34,7 +36,7 @@ trap 'kill $monitor 2>/dev/null || true; tar -czf "$PACK" "$RUNS" "$LOGS" && ech
 
 for scenario in $SCENARIOS; do
     if ! timeout $(( CALL_SECONDS - MARGIN_SECONDS - (SECONDS - start) )) python -m warpgs.data.generate \
-            --benchmark paper-320 --scenario "$scenario" --out "$DATA" --workers 16 --device cuda 2>&1 \
+            --benchmark "$BENCHMARK" --scenario "$scenario" --out "$DATA" --workers 16 --device cuda 2>&1 \
             | tr '\r' '\n' | tail -n 3; then
         echo "campaign: the data is not complete yet after $(( SECONDS - start )) s; call again to go on"
         exit 0
@@ -53,7 +55,8 @@ common=(--scale paper --data "$DATA" --runs "$RUNS" --stop-after-minutes "$minut
 python -m warpgs.study --rows benchmarks/campaign/both.json --seeds 0 1 2 \
     --out "$LOGS/report" "${common[@]}" >> "$LOGS/study.log" 2>&1 || echo "campaign: the study exited with an error (see $LOGS)"
 tail -n 20 "$LOGS/study.log"
-for log in "$RUNS"/*/*/*/train.log; do
-    echo "== $log"; tr '\r' '\n' < "$log" | grep -v '^$' | tail -n 2
+for metrics in "$RUNS"/*/*/*/metrics.jsonl; do  # where the steps' time went: loader wait against the step
+    python -c "import json, statistics as st, sys; r = [json.loads(l) for l in open(sys.argv[1])]; r = [x for x in r if 'step_s' in x]
+if r: print(sys.argv[1], len(r), 'steps: median wait', round(st.median(x['wait_s'] for x in r), 3), 's, median step', round(st.median(x['step_s'] for x in r), 3), 's')" "$metrics"
 done
 echo "campaign: call done after $(( SECONDS - start )) s"

@@ -4,7 +4,8 @@
     python -m warpgs.data.generate --benchmark paper --out data/paper --workers 16 --device cuda
 
 ``--benchmark`` builds a named spec of ``BENCHMARKS`` (the paper's splits of both scenarios, at
-640x480 or, ``paper-320``, 320x240) over processes, with one progress bar over all scenes.
+640x480 or, ``paper-320``, 320x240; ``paper-320-varied`` draws them from the default data's varied
+distribution) over processes, with one progress bar over all scenes.
 
 Per scene: newton (SolverXPBD) simulates the objects, newton's SensorCamera
 renders RGB, depth and per-shape masks in the calibrated rig, and the scene is
@@ -20,6 +21,7 @@ skipping finished scenes.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import json
 import multiprocessing as mp
@@ -47,7 +49,7 @@ from ..utils.locks import LOCK_NAME, hold_folder
 from .layout import EXTRA_IMAGE_FRAMES, SEG_PALETTE, SceneFiles
 from .scene import RELEASE_EXCLUDED_SCENES
 from .simulate import SUBSTEPS, SimScene, body_poses, sample_scene, simulate
-from .variation import SceneVariation, scene_rig, variation_from_spec
+from .variation import VARIED, SceneVariation, scene_rig, variation_from_spec
 
 __all__ = ["generate_scene", "generate_dataset", "generate_benchmark", "BENCHMARKS", "object_mesh", "surface_gaussians",
            "first_video_frame", "scene_numbers"]
@@ -336,6 +338,11 @@ _PAPER_SETTINGS = {"seed": 0, "rig": "table4", "num_frames": 20, "gaussians_per_
 BENCHMARKS = {
     "paper": {"name": "paper-v1", "width": 640, "height": 480, **_PAPER_SETTINGS},
     "paper-320": {"name": "paper-320-v1", "width": 320, "height": 240, **_PAPER_SETTINGS},  # fast experiments
+    # The same splits drawn from the default data's varied distribution, with 60-2000 Gaussians an object:
+    # a paper-preset model trained on paper-320's fixed 2000 diverges on scenes of 100 an object
+    # (docs/results.md, "GPU-trained models").
+    "paper-320-varied": {"name": "paper-320-varied-v1", "width": 320, "height": 240, **_PAPER_SETTINGS,
+                         "variation": dataclasses.replace(VARIED, gaussians_per_object=(60, 2000)).to_dict()},
 }
 _SCENE_SETTINGS = ("rig", "width", "height", "num_frames", "gaussians_per_object", "clean", "compress")
 

@@ -30,7 +30,7 @@ from ..core.gaussians import Gaussians
 from ..core.metrics import chamfer_cm, delta_avg, delta_counts, psnr, ssim
 from ..core.raster import render
 from ..data import SceneDataset
-from ..model import DynamicsModel, resolve_checkpoint, rollout
+from ..model import ROLLOUT_BOUND_M, DynamicsModel, RolloutDiverged, resolve_checkpoint, rollout
 from ..utils.atomic import atomic_write
 
 __all__ = ["check_references", "read_run_config", "evaluate_predictor", "evaluate_model", "evaluate_run",
@@ -99,6 +99,7 @@ def evaluate_predictor(predict, dataset: SceneDataset, progress: bool = False, v
     (CD, delta_avg and the object metrics only; PSNR and SSIM are None). ``desc`` labels the progress bar.
     """
     psnrs, ssims, chamfers, curves, objects, scene_deltas = [], [], [], [], [], []
+    diverged: dict[str, dict] = {}
     counts, total = torch.zeros(3, dtype=torch.int64), 0
     for scene in tqdm(dataset.scenes, desc=desc, disable=not progress):
         g = scene.gaussians(0, dataset.id_mode)
@@ -107,7 +108,11 @@ def evaluate_predictor(predict, dataset: SceneDataset, progress: bool = False, v
         steps = last_gs - 2
         g_dev, cams = g.to(device), scene.cameras.to(device)
         with torch.no_grad():
-            pred_x, pred_q = predict(x[:3].to(device), q[2].to(device), g_dev.object_ids, steps)
+            try:
+                pred_x, pred_q = predict(x[:3].to(device), q[2].to(device), g_dev.object_ids, steps)
+            except RolloutDiverged as e:  # scored as the model left it, and named in the report
+                pred_x, pred_q = e.padded()
+                diverged[scene.name] = {"step": e.step + 1, "extent_m": e.extent}
         video, per_frame = [], []
         for k in range(steps if images else 0):
             with torch.no_grad():
@@ -134,7 +139,7 @@ def evaluate_predictor(predict, dataset: SceneDataset, progress: bool = False, v
     result = {"PSNR": float(torch.cat(psnrs).mean()) if images else None,
               "SSIM": float(torch.cat(ssims).mean()) if images else None, "LPIPS": None,
               "CD": float(torch.tensor(chamfers).mean()), "delta_avg": delta_avg(counts, total),
-              "psnr_per_frame": curves,
+              "psnr_per_frame": curves, "diverged": diverged,
               "per_scene": {"CD": [float(c) for c in chamfers], "delta_avg": scene_deltas,
                             "PSNR": [sum(c) / len(c) for c in curves] if images else None}}
     if objects:
@@ -252,6 +257,11 @@ def evaluate_model(model: DynamicsModel, description: str, scenarios, id_mode: s
         if accuracy:
             text += ["Fallen-or-standing outcome of pins / cubes predicted right (from gt/): "
                      + ", ".join(f"{n} {100 * a:.0f}%" for n, a in accuracy.items()), ""]
+        for name, m in rows.items():
+            if m.get("diverged"):
+                text += [f"{name} diverged on {len(m['diverged'])} of {len(ds.scenes)} scenes (a prediction past "
+                         f"{ROLLOUT_BOUND_M:g} m or not finite; scored as it left them): " + ", ".join(
+                             f"{scene} at step {d['step']}" for scene, d in m["diverged"].items()), ""]
     text.append(f"warpgs (trained) is {description}. LPIPS: n/a (its backbone weights are not available "
                 f"offline). ± is the std over test scenes.")
     report = "\n".join(text)

@@ -36,8 +36,12 @@ from .networks import NETWORKS
 from .plan import StepPlan
 from .rotations import matrix_to_quat, quat_multiply
 
-__all__ = ["DynamicsModel", "rollout", "membership", "PRETRAINED", "bundled_checkpoints",
-           "resolve_checkpoint"]
+__all__ = ["DynamicsModel", "rollout", "RolloutDiverged", "ROLLOUT_BOUND_M", "membership", "PRETRAINED",
+           "bundled_checkpoints", "resolve_checkpoint"]
+
+# A predicted point this far from the world origin [m] has left any tabletop scene: the rollout has
+# diverged (well inside the 1.3 km span that voxel pooling's keys hold at 2 cm cells).
+ROLLOUT_BOUND_M = 100.0
 
 PRETRAINED = "default_quick"  # assets/checkpoints: trained by `python -m warpgs.train` (quick preset)
 
@@ -250,19 +254,41 @@ def _checked_tensors(positions, quats, offsets):
     return positions, quats, offsets
 
 
+class RolloutDiverged(ValueError):
+    """A rollout's prediction of step ``step`` (0-based, of ``steps``) was not finite or lay past
+    ``ROLLOUT_BOUND_M`` from the origin. ``positions`` (step + 1, N, 3) and ``quats`` (step + 1, N, 4)
+    hold the predictions up to and including that one, as the model made them."""
+
+    def __init__(self, step: int, steps: int, extent: float, positions: torch.Tensor, quats: torch.Tensor):
+        super().__init__(f"rollout diverged: the prediction of step {step + 1} of {steps} reaches {extent:.3g} m "
+                         f"from the origin (bound {ROLLOUT_BOUND_M:g} m)")
+        self.step, self.steps, self.extent, self.positions, self.quats = step, steps, extent, positions, quats
+
+    def padded(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(steps, N, 3) positions and (steps, N, 4) quats: the predictions, the diverged one held for the
+        steps the rollout did not reach (a scene scored on them scores as the model left it)."""
+        rest = self.steps - len(self.positions)
+        return (torch.cat([self.positions, self.positions[-1:].expand(rest, -1, -1)]),
+                torch.cat([self.quats, self.quats[-1:].expand(rest, -1, -1)]))
+
+
 def rollout(model: DynamicsModel, positions: torch.Tensor, quats: torch.Tensor, object_ids: torch.Tensor,
             steps: int, offsets: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Autoregressive rollout from three frames ``positions`` (3, N, 3) and rotations ``quats`` (N, 4).
 
     Returns predicted positions (steps, N, 3) and quaternions (steps, N, 4); each
-    prediction is fed back as the newest input frame.
+    prediction is fed back as the newest input frame. Raises :class:`RolloutDiverged` (with the
+    predictions so far) at a prediction that is not finite or leaves ``ROLLOUT_BOUND_M``.
     """
     steps = check_int("steps", steps)
     history = list(positions.unbind(0))
     out_x, out_q = [], []
-    for _ in range(steps):
+    for k in range(steps):
         x, quats = model(torch.stack(history[-3:]), quats, object_ids, offsets)
         history.append(x)
         out_x.append(x)
         out_q.append(quats)
+        extent = float(x.detach().abs().max())
+        if not extent <= ROLLOUT_BOUND_M:  # NaN too
+            raise RolloutDiverged(k, steps, extent, torch.stack(out_x), torch.stack(out_q))
     return torch.stack(out_x), torch.stack(out_q)
