@@ -250,13 +250,18 @@ def test_release_layout_variant_loads_to_the_same_tensors(sim_root, tmp_path):
 
 def test_benchmark_specs_are_the_papers_splits():
     from warpgs.data.generate import BENCHMARKS
+    from warpgs.data.variation import VARIED, SceneVariation, variation_from_spec
 
-    for name, (width, height) in {"paper": (640, 480), "paper-320": (320, 240)}.items():
+    for name, (width, height) in {"paper": (640, 480), "paper-320": (320, 240), "paper-320-varied": (320, 240)}.items():
         spec = BENCHMARKS[name]
         assert spec["scenes"] == {"bowling": {"train": 262, "test": 30}, "cube_stacks": {"train": 190, "test": 20}}
         assert (spec["width"], spec["height"]) == (width, height) and spec["name"].startswith(name + "-v")
         assert len(wg.Cameras.from_rig(spec["rig"])) == 4 and not spec["clean"]  # the noise is on
     assert len({spec["name"] for spec in BENCHMARKS.values()}) == len(BENCHMARKS)
+    # The paper's fixed scheme, and the default data's varied draws over a 33x range of Gaussian densities.
+    assert variation_from_spec(BENCHMARKS["paper-320"]) == SceneVariation()
+    varied = variation_from_spec(BENCHMARKS["paper-320-varied"])
+    assert varied.gaussians_per_object == (60, 2000) and varied.scene_ranges == VARIED.scene_ranges
 
 
 def _files(root):
