@@ -543,8 +543,13 @@ def _as_is(samples: list[Sample]) -> list[Sample]:
     return samples
 
 
-def _one_torch_thread(_worker: int) -> None:
+def _one_thread_worker(_worker: int) -> None:
+    """A loader worker computes on one thread: torch's and OpenCV's pools default to every core, so 12
+    workers would each start 16 threads beside the training process."""
+    import cv2
+
     torch.set_num_threads(1)
+    cv2.setNumThreads(1)
 
 
 def _epoch_loader(datasets, batches, shards, workers: int, device: torch.device) -> torch.utils.data.DataLoader:
@@ -556,7 +561,7 @@ def _epoch_loader(datasets, batches, shards, workers: int, device: torch.device)
     an H100 with 4 workers."""
     context = "spawn" if workers and torch.device(device).type == "cuda" else None
     return torch.utils.data.DataLoader(_EpochWindows(datasets, batches, shards), batch_size=None, shuffle=False,
-                                       num_workers=workers, collate_fn=_as_is, worker_init_fn=_one_torch_thread,
+                                       num_workers=workers, collate_fn=_as_is, worker_init_fn=_one_thread_worker,
                                        prefetch_factor=4 if workers else None, multiprocessing_context=context)
 
 
