@@ -2,13 +2,13 @@
 
 from .config import ModelConfig
 from .dynamics import (
-                       ROLLOUT_BOUND_M,
-                       DynamicsModel,
-                       RolloutDiverged,
-                       bundled_checkpoints,
-                       membership,
-                       resolve_checkpoint,
-                       rollout,
+    ROLLOUT_BOUND_M,
+    DynamicsModel,
+    RolloutDiverged,
+    bundled_checkpoints,
+    membership,
+    resolve_checkpoint,
+    rollout,
 )
 
 __all__ = ["DynamicsModel", "ModelConfig", "ROLLOUT_BOUND_M", "RolloutDiverged", "bundled_checkpoints", "membership",
