@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import json
 import math
 import random
@@ -543,13 +544,16 @@ def _as_is(samples: list[Sample]) -> list[Sample]:
     return samples
 
 
-def _one_thread_worker(_worker: int) -> None:
+def _one_thread_worker(_worker: int, spawned: bool) -> None:
     """A loader worker computes on one thread: torch's and OpenCV's pools default to every core, so 12
-    workers would each start 16 threads beside the training process."""
-    import cv2
-
+    workers would each start 16 threads beside the training process. Only a spawned worker resizes
+    OpenCV's pool: in a forked one the parent's pool threads are gone and may have held its lock
+    (seen: the forked workers of a CPU run hung)."""
     torch.set_num_threads(1)
-    cv2.setNumThreads(1)
+    if spawned:
+        import cv2
+
+        cv2.setNumThreads(1)
 
 
 def _epoch_loader(datasets, batches, shards, workers: int, device: torch.device) -> torch.utils.data.DataLoader:
@@ -561,7 +565,8 @@ def _epoch_loader(datasets, batches, shards, workers: int, device: torch.device)
     an H100 with 4 workers."""
     context = "spawn" if workers and torch.device(device).type == "cuda" else None
     return torch.utils.data.DataLoader(_EpochWindows(datasets, batches, shards), batch_size=None, shuffle=False,
-                                       num_workers=workers, collate_fn=_as_is, worker_init_fn=_one_thread_worker,
+                                       num_workers=workers, collate_fn=_as_is,
+                                       worker_init_fn=functools.partial(_one_thread_worker, spawned=context == "spawn"),
                                        prefetch_factor=4 if workers else None, multiprocessing_context=context)
 
 
