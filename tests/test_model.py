@@ -148,6 +148,25 @@ def test_a_rollout_that_leaves_the_scene_raises_with_its_predictions_so_far():
     xs, qs = e.padded()
     assert xs.shape == (5, 120, 3) and qs.shape == (5, 120, 4) and torch.equal(xs[4], e.positions[1])
 
+    # A non-finite prediction is held at the frame before it (at step 1: the last input frame).
+    start, start_q = positions[:, :5], quats[:5]
+
+    def nan_from(first_nan):
+        calls = []
+
+        def step(x, q, ids, offsets):
+            calls.append(1)
+            return (x[2] + 0.01 if len(calls) <= first_nan else torch.full_like(x[2], float("nan"))), q
+        return step
+
+    for first_nan, held in ((1, lambda e: start[2] + 0.01), (0, lambda e: start[2])):
+        with pytest.raises(RolloutDiverged, match=f"prediction of step {first_nan + 1} of 4 is not finite") as caught:
+            wg.rollout(nan_from(first_nan), start, start_q, ids[:5], steps=4)
+        e = caught.value
+        assert e.extent is None and e.positions.shape == (first_nan + 1, 5, 3)
+        assert torch.equal(e.positions[-1], held(e)) and torch.equal(e.quats[-1], start_q)
+        assert all(bool(torch.isfinite(t).all()) for t in e.padded())
+
 
 def test_rotation_helpers():
     gen = torch.Generator().manual_seed(0)

@@ -329,3 +329,11 @@ def test_a_diverging_model_is_scored_and_named_not_a_crash_of_the_evaluation():
     assert out["diverged"] == {"scene_00000": {"step": 2, "extent_m": pytest.approx(1e3, rel=0.01)}}
     assert out["CD"] > 1e4 and out["delta_avg"] == 0.0  # scored where the model left the scene, 1 km away
     assert evaluate_predictor(still, ds, images=False)["diverged"] == {}
+
+    def nan_step(x, q, ids, offsets):  # a model whose first prediction is NaN
+        return torch.full_like(x[2], float("nan")), q
+
+    out = evaluate_predictor(lambda x, q, ids, steps: wg.rollout(nan_step, x, q, ids, steps), ds, images=False)
+    assert out["diverged"] == {"scene_00000": {"step": 1, "extent_m": None}}
+    assert out["CD"] == pytest.approx(evaluate_predictor(still, ds, images=False)["CD"])  # held at the input
+    json.dumps(out, allow_nan=False)  # eval.json stays valid JSON

@@ -9,6 +9,8 @@
 # and stops at the budget, mid-epoch if need be), and evaluates the runs that finish. A call brings
 # back $RUNS and $LOGS packed in one tarball, $PACK (the device tool returns no deeply nested folders),
 # written on exit; the next call, on any machine, carries it in as $RESUME and goes on from it.
+# The run and log folders are named after $BENCHMARK; a tarball of the fixed-scheme campaign of
+# 2026-12-21 goes on with BENCHMARK=paper-320 RUNS=runs/study-gpu LOGS=runs/campaign-logs.
 # One run trains at a time: a paper-preset run held 20-57 GB of an 80 GB H100, and four side by side
 # ran out of memory; the 16 cores read its windows (12 loader workers: a paper-320 window takes
 # ~0.25 s of one core to read, 12 make a batch).
@@ -58,6 +60,7 @@ tail -n 20 "$LOGS/study.log"
 shopt -s nullglob  # no run folder yet: no summary line
 for metrics in "$RUNS"/*/*/*/metrics.jsonl; do  # where the steps' time went: loader wait against the step
     python -c "import json, statistics as st, sys; r = [json.loads(l) for l in open(sys.argv[1])]; r = [x for x in r if 'step_s' in x]
-if r: print(sys.argv[1], len(r), 'steps: median wait', round(st.median(x['wait_s'] for x in r), 3), 's, median step', round(st.median(x['step_s'] for x in r), 3), 's')" "$metrics"
+if r: print(sys.argv[1], len(r), 'steps: median wait', round(st.median(x['wait_s'] for x in r), 3), 's, median step', round(st.median(x['step_s'] for x in r), 3), 's')" "$metrics" \
+        || echo "campaign: $metrics could not be summarised"
 done
 echo "campaign: call done after $(( SECONDS - start )) s"

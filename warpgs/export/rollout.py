@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import torch
@@ -9,7 +10,7 @@ import torch
 from ..core import ops
 from ..core.cameras import Cameras
 from ..core.gaussians import Gaussians
-from ..model import DynamicsModel, rollout
+from ..model import DynamicsModel, RolloutDiverged, rollout
 from ..utils.checks import check_int, check_tensor
 
 __all__ = ["Rollout", "usd_name"]
@@ -109,6 +110,11 @@ class Rollout:
         steps = scene.num_frames - 3 if steps is None else steps
         x, q = scene.moved(g, 0, range(3))
         with torch.no_grad():
-            pred_x, pred_q = rollout(model.eval(), x, q[2], g.object_ids, steps)
+            try:
+                pred_x, pred_q = rollout(model.eval(), x, q[2], g.object_ids, steps)
+            except RolloutDiverged as e:  # shown as the model left the scene, with a warning
+                warnings.warn(f"{scene.path}: {e}; its last prediction is held for the remaining frames",
+                              stacklevel=2)
+                pred_x, pred_q = e.padded()
         return cls(g, torch.cat([x, pred_x]), torch.cat([q, pred_q]), scene.cameras, usd_name(scene.name),
                    input_frames=3)

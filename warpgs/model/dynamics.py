@@ -255,13 +255,15 @@ def _checked_tensors(positions, quats, offsets):
 
 
 class RolloutDiverged(ValueError):
-    """A rollout's prediction of step ``step`` (0-based, of ``steps``) was not finite or lay past
-    ``ROLLOUT_BOUND_M`` from the origin. ``positions`` (step + 1, N, 3) and ``quats`` (step + 1, N, 4)
-    hold the predictions up to and including that one, as the model made them."""
+    """A rollout's prediction of step ``step`` (0-based, of ``steps``) was not finite (``extent`` None) or
+    lay ``extent`` m from the origin, past ``ROLLOUT_BOUND_M``. ``positions`` (step + 1, N, 3) and ``quats``
+    (step + 1, N, 4) hold the predictions up to and including that one, as the model made them, except
+    that a non-finite one is replaced by the frame before it (a NaN cannot be scored or drawn)."""
 
-    def __init__(self, step: int, steps: int, extent: float, positions: torch.Tensor, quats: torch.Tensor):
-        super().__init__(f"rollout diverged: the prediction of step {step + 1} of {steps} reaches {extent:.3g} m "
-                         f"from the origin (bound {ROLLOUT_BOUND_M:g} m)")
+    def __init__(self, step: int, steps: int, extent: float | None, positions: torch.Tensor, quats: torch.Tensor):
+        where = "is not finite" if extent is None else f"reaches {extent:.3g} m from the origin"
+        super().__init__(f"rollout diverged: the prediction of step {step + 1} of {steps} {where} "
+                         f"(bound {ROLLOUT_BOUND_M:g} m)")
         self.step, self.steps, self.extent, self.positions, self.quats = step, steps, extent, positions, quats
 
     def padded(self) -> tuple[torch.Tensor, torch.Tensor]:
@@ -284,11 +286,15 @@ def rollout(model: DynamicsModel, positions: torch.Tensor, quats: torch.Tensor, 
     history = list(positions.unbind(0))
     out_x, out_q = [], []
     for k in range(steps):
+        before = quats
         x, quats = model(torch.stack(history[-3:]), quats, object_ids, offsets)
         history.append(x)
         out_x.append(x)
         out_q.append(quats)
         extent = float(x.detach().abs().max())
         if not extent <= ROLLOUT_BOUND_M:  # NaN too
-            raise RolloutDiverged(k, steps, extent, torch.stack(out_x), torch.stack(out_q))
+            finite = math.isfinite(extent) and bool(torch.isfinite(quats).all())
+            if not finite:
+                out_x[-1], out_q[-1] = history[-2], before
+            raise RolloutDiverged(k, steps, extent if finite else None, torch.stack(out_x), torch.stack(out_q))
     return torch.stack(out_x), torch.stack(out_q)
