@@ -338,10 +338,19 @@ ID_NEIGHBOURS = 15
 ID_RADIUS = 0.05  # [m]
 
 
+def denoising_stages(means: torch.Tensor, k: int = ID_NEIGHBOURS, radius: float = ID_RADIUS) -> int:
+    """The knn stages :func:`denoise_object_ids` plans for ``means`` (one host read): a plan to pass it
+    as ``stages`` for other point sets of the same density, such as a scene's other frames."""
+    from .ops import knn_stages
+
+    means = check_tensor("means", means, (None, 3))
+    return knn_stages(means, min(k, len(means)), radius)
+
+
 def denoise_object_ids(means: torch.Tensor, object_ids: torch.Tensor, k: int = ID_NEIGHBOURS,
                        radius: float = ID_RADIUS, stages: int | None = None) -> torch.Tensor:
     """Hard ids (N,) int64 voted again by each Gaussian's ``k`` nearest Gaussians within ``radius``
-    (``stages``: the knn's, as ``ops.knn`` takes them; None plans them).
+    (``stages``: the knn's, as :func:`denoising_stages` plans them; None plans them here).
 
     A Gaussian that a few views' noise gave another object's id sits among its own object's
     Gaussians; moved by the other object's pose (a rolling ball's turn, say) it would land far from

@@ -30,8 +30,7 @@ import torch
 
 from ..core.cameras import Cameras
 from ..core.gaussians import Gaussians
-from ..core.ops import knn_stages
-from ..core.raster import ID_NEIGHBOURS, ID_RADIUS, assign_object_ids, denoise_object_ids
+from ..core.raster import assign_object_ids, denoise_object_ids, denoising_stages
 from ..formats.imagefile import read_png
 from ..formats.npzfile import load_npz
 from ..model.rotations import matrix_to_quat, quat_multiply
@@ -274,7 +273,7 @@ class Scene:
         ids = assign_object_ids(gamma[keep], mode=id_mode)
         if id_mode == "vote":  # every kept Gaussian has a view that saw it, so ids >= 0
             if self._id_stages is None:
-                self._id_stages = knn_stages(g.means, min(ID_NEIGHBOURS, len(g)), ID_RADIUS)
+                self._id_stages = denoising_stages(g.means)
             ids = denoise_object_ids(g.means, ids, stages=self._id_stages)
         return g.replace(object_ids=ids)
 
