@@ -5,8 +5,9 @@
 #
 # Each call rebuilds whatever is missing of the $BENCHMARK benchmark (deterministic from its seed,
 # resumable; by default paper-320-varied, since a model trained on paper-320's fixed scheme diverged on
-# scenes of another Gaussian density: docs/results.md, "GPU-trained models"), then trains the study's runs on for what is left of CALL_SECONDS (each run checkpoints
-# and stops at the budget, mid-epoch if need be), and evaluates the runs that finish. A call brings
+# scenes of another Gaussian density: docs/results.md, "GPU-trained models"), then trains the study's
+# runs on for what is left of CALL_SECONDS (each run checkpoints and stops at the budget, mid-epoch if
+# need be), and evaluates the runs that finish. A call brings
 # back $RUNS and $LOGS packed in one tarball, $PACK (the device tool returns no deeply nested folders),
 # written on exit; the next call, on any machine, carries it in as $RESUME and goes on from it.
 # The run and log folders are named after $BENCHMARK; a tarball of the fixed-scheme campaign of

@@ -416,14 +416,14 @@ def _train_epoch(run: _Run, datasets: list[SceneDataset], epoch: int, max_camera
     for k, b, mine, samples in bar:
         # The time the loop waited for the loader's batch, logged beside the step's own time: where a
         # step's time goes (reading or training) is then in metrics.jsonl, on any machine.
-        timing = {"wait_s": time.perf_counter() - asked}
+        wait_s = time.perf_counter() - asked
         samples = _augmented(samples, mine, *_batch_draws(epoch_rng, batches[b], cfg, max_cameras), cfg)
         global_loss = _optimizer_step(run, [_sample_to(s, world.device) for s in samples], len(batches[b][1]),
-                                      epoch, timing)
+                                      epoch, wait_s)
         asked = time.perf_counter()
         if global_loss is None:
             continue  # a non-finite step, skipped
-        bar.set_postfix(loss=f"{global_loss:.4f}", wait=f"{timing['wait_s']:.2f}s")
+        bar.set_postfix(loss=f"{global_loss:.4f}", wait=f"{wait_s:.2f}s")
         if run.stop_after_steps is not None and run.step >= run.stop_after_steps:
             run.close_board()
             return True
@@ -446,11 +446,12 @@ def _augmented(samples: list[Sample], mine: list[int], angles, keys, cfg: TrainC
     return samples
 
 
-def _optimizer_step(run: _Run, samples: list[Sample], windows: int, epoch: int, timing: dict) -> float | None:
+def _optimizer_step(run: _Run, samples: list[Sample], windows: int, epoch: int, wait_s: float) -> float | None:
     """One optimizer step on this rank's ``samples`` of a global batch of ``windows``: the global loss, or
     None where the loss or a gradient is not finite (the step is skipped; ``max_bad_steps`` in a row stop
-    the run). ``timing`` (the loader wait, ``wait_s``) goes into the step's log row with the step's own
-    seconds, ``step_s``, from the samples on the device to the parameters updated."""
+    the run). ``wait_s`` (the loader wait) goes into the step's log row with the step's own seconds,
+    ``step_s``, from the samples on the device to the update launched (the loss's value has synchronised
+    the device; the update's kernels finish inside the next step's time)."""
     cfg, world, opt = run.cfg, run.world, run.opt
     started = time.perf_counter()
     # Each rank's sum over its windows, scaled so DDP's average over ranks is the global mean.
@@ -480,10 +481,8 @@ def _optimizer_step(run: _Run, samples: list[Sample], windows: int, epoch: int, 
     if run.board is not None:
         run.board.add_scalar("train/loss", global_loss, run.step)
         run.board.add_scalar("train/lr", lr, run.step)
-    if world.device.type == "cuda":
-        torch.cuda.synchronize(world.device)
     run.write_log({"epoch": epoch, "step": run.step, "loss": global_loss, "lr": lr, "time": time.time(),
-                   "wait_s": round(timing["wait_s"], 4), "step_s": round(time.perf_counter() - started, 4)})
+                   "wait_s": round(wait_s, 4), "step_s": round(time.perf_counter() - started, 4)})
     return global_loss
 
 
