@@ -8,7 +8,7 @@ import pytest
 import torch
 
 import warpgs as wg
-from warpgs.data import SceneDataset
+from warpgs.data import Sample, SceneDataset
 from warpgs.data.generate import generate_dataset
 from warpgs.train import (
     PRESETS,
@@ -300,3 +300,94 @@ def test_loader_workers_and_batched_mining_change_nothing(tiny_root, tmp_path):
     workers = train(tiny_config(tiny_root, loader_workers=2), tmp_path / "workers", progress=False)
     for (name, a), b in zip(alone.state_dict().items(), workers.state_dict().values()):
         assert torch.equal(a, b), name
+
+
+def _blob(centre, n=20, radius=0.02, seed=0):
+    rng = torch.Generator().manual_seed(seed)
+    d = torch.randn(n, 3, generator=rng)
+    return torch.tensor(centre) + radius * d / d.norm(dim=1, keepdim=True)
+
+
+def test_contact_groups_join_objects_that_come_near_or_could_touch_between_frames():
+    from warpgs.train.loss import CONTACT_GAP_M, contact_groups
+
+    a, b, c = _blob((0.0, 0.0, 0.02)), _blob((0.05, 0.0, 0.02)), _blob((0.5, 0.0, 0.02))
+    ids = torch.arange(3).repeat_interleave(20)
+    still = torch.stack([torch.cat([a, b, c])] * 4)
+    assert contact_groups(still, ids) == [[0, 1], [2]]  # a and b 1 cm apart, c 46 cm away
+    # c 12 cm from b at every frame, but moving 10 cm a frame: it may have touched b between two frames.
+    far = torch.cat([a, b, _blob((0.13, 0.0, 0.02))])
+    moving = torch.stack([far + torch.tensor([0.1 * (f % 2), 0.0, 0.0]) * (ids == 2)[:, None] for f in range(4)])
+    assert contact_groups(moving, ids) == [[0, 1, 2]]
+    assert contact_groups(torch.stack([far] * 4), ids) == [[0, 1], [2]]  # the same, still: 8 cm > the gap
+    assert CONTACT_GAP_M < 0.08
+    # ids need not be contiguous; groups are ordered by their first id.
+    assert contact_groups(still, torch.tensor([5, 2, 9]).repeat_interleave(20)) == [[2, 5], [9]]
+    with pytest.raises(ValueError, match="positions, object_ids"):
+        contact_groups(still[0], ids)
+
+
+def _window(ids, soft=False):
+    n = len(ids)
+    means = torch.cat([_blob((0.3 * o, 0.0, 0.02), n=int((ids == o).sum()), seed=o) for o in ids.unique().tolist()])
+    object_ids = torch.nn.functional.one_hot(ids).float() * 0.9 + 0.1 / (int(ids.max()) + 1) if soft else ids
+    g = wg.Gaussians(means, torch.tensor([[1.0, 0, 0, 0]]).repeat(n, 1), torch.full((n, 3), -4.0), torch.zeros(n),
+                     torch.zeros(n, 1, 3), object_ids=object_ids)
+    positions = torch.stack([means + torch.tensor([0.01 * f, 0, 0]) for f in range(6)])
+    quats = g.quats.expand(6, n, 4).clone()
+    return Sample("s", 0, g, positions, quats, torch.zeros(3, 2, 4, 4, 3, dtype=torch.uint8),
+                          torch.zeros(3, 2, 4, 4, dtype=torch.int64), None)
+
+
+def test_isolate_contact_group_keeps_one_group_exactly_and_renumbers_it():
+    from warpgs.train.loss import isolate_contact_group
+
+    ids = torch.tensor([0] * 5 + [1] * 7 + [2] * 4)  # three objects 30 cm apart: three groups
+    s = _window(ids)
+    last = isolate_contact_group(s, 0.9)
+    assert torch.equal(last.positions, s.positions[:, ids == 2]) and torch.equal(last.quats, s.quats[:, ids == 2])
+    assert torch.equal(last.gaussians.means, s.gaussians.means[ids == 2])
+    assert torch.equal(last.gaussians.object_ids, torch.zeros(4, dtype=torch.int64))
+    assert last.images is None and last.labels is None  # they show the removed objects
+    assert torch.equal(isolate_contact_group(s, 0.5).positions, s.positions[:, ids == 1])
+    soft = isolate_contact_group(_window(ids, soft=True), 0.0)
+    assert soft.gaussians.object_ids.shape == (5, 1) and torch.allclose(soft.gaussians.object_ids, torch.ones(5, 1))
+    one = _window(torch.zeros(6, dtype=torch.int64))
+    assert isolate_contact_group(one, 0.7) is one
+    with pytest.raises(ValueError, match="choice"):
+        isolate_contact_group(s, 1.0)
+
+
+def test_an_object_out_of_reach_changes_nothing_in_the_simulation():
+    """isolate_contact_group's premise: rigid bodies act on each other only by touching."""
+    import numpy as np
+
+    from warpgs.data.simulate import SimObject, SimScene, body_poses, simulate
+
+    def ball():
+        return SimObject("ball", (0.035,), 0.3, 0.5, (0.5, 0.5, 0.5), (0.0, 0.0, 0.035), (1.2, 0.0, 0.0),
+                         (0.0, 1.2 / 0.035, 0.0))
+
+    pin = SimObject("pin", (0.02, 0.04), 0.05, 0.5, (0.9, 0.9, 0.9), (0.0, 0.4, 0.06))
+    alone = [body_poses(s.body_q.numpy())[0] for _, _, s in simulate(SimScene("bowling", 0, [ball()], 0.5), 8)]
+    beside = [body_poses(s.body_q.numpy())[0]
+              for _, _, s in simulate(SimScene("bowling", 0, [ball(), pin], 0.5), 8)]
+    assert np.abs(np.array(alone) - np.array(beside)).max() < 1e-6
+
+
+def test_isolation_needs_a_loss_without_rendering_and_a_share():
+    with pytest.raises(ValueError, match="isolation: 0.5 needs loss.lambda_rend = 0"):
+        build(TrainConfig, {"isolation": 0.5})
+    with pytest.raises(ValueError, match=r"isolation: expected a share of windows in \[0, 1\]"):
+        build(TrainConfig, {"isolation": 1.5, "loss": {"lambda_rend": 0.0}})
+
+
+def test_a_run_with_isolated_windows_trains_and_resumes_exactly(tiny_root, tmp_path):
+    cfg = tiny_config(tiny_root, isolation=1.0, loss={"lambda_rend": 0.0})
+    full = train(cfg, tmp_path / "full", progress=False)
+    train(cfg, tmp_path / "cut", stop_after_steps=3, progress=False)
+    resumed = train(cfg, tmp_path / "cut", resume=True, progress=False)
+    for (name, a), b in zip(full.state_dict().items(), resumed.state_dict().values()):
+        assert torch.equal(a, b), name
+    plain = train(tiny_config(tiny_root, loss={"lambda_rend": 0.0}), tmp_path / "plain", progress=False)
+    assert any(not torch.equal(a, b) for a, b in zip(full.state_dict().values(), plain.state_dict().values()))

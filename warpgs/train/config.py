@@ -81,6 +81,7 @@ class TrainConfig:
     loss: LossConfig = field(default_factory=LossConfig)
     hard_example_mining: bool = True
     rotation_augmentation: bool = True
+    isolation: float = 0.0  # share of windows cut to one contact group of their objects (loss.isolate_contact_group)
     id_mode: str = "vote"
     validation_scenes: int = 0
     train_scenes: int | None = None  # train on the first N usable scenes per scenario (None: all; the scaling curve)
@@ -99,6 +100,11 @@ class TrainConfig:
                 raise ValueError(f"{name}: expected an int >= 1, got {getattr(self, name)}")
         if self.views_per_step is not None and self.views_per_step < 1:
             raise ValueError(f"views_per_step: expected None (all cameras) or an int >= 1, got {self.views_per_step}")
+        if not 0.0 <= self.isolation <= 1.0:
+            raise ValueError(f"isolation: expected a share of windows in [0, 1], got {self.isolation}")
+        if self.isolation > 0 and self.loss.lambda_rend > 0:
+            raise ValueError(f"isolation: {self.isolation} needs loss.lambda_rend = 0 (an isolated window's images "
+                             f"still show the objects it removes), got lambda_rend = {self.loss.lambda_rend}")
         if self.loader_workers < 0:
             raise ValueError(f"loader_workers: expected an int >= 0, got {self.loader_workers}")
         if self.train_scenes is not None and self.train_scenes < 1:

@@ -27,7 +27,7 @@ from ..utils.distributed import World, init_world
 from ..utils.locks import hold_folder
 from .config import OptimizerConfig, TrainConfig
 from .curves import plot_learning_curve
-from .loss import batch_loss, rotate_sample, some_views
+from .loss import batch_loss, isolate_contact_group, rotate_sample, some_views
 
 __all__ = ["train", "lr_factor", "deadline_after"]
 
@@ -94,12 +94,14 @@ def deadline_after(stop_after_minutes: float | None) -> float | None:
 
 
 def _batch_draws(epoch_rng: np.random.Generator, batch: tuple, cfg: TrainConfig, max_cameras: list[int]):
-    """A batch's augmentation draws from the epoch's generator: rotation angles and view keys (None when off),
-    drawn for every window of the global batch, so that all ranks (and a resumed run) draw alike."""
+    """A batch's augmentation draws from the epoch's generator: contact-group draws (whether, which), rotation
+    angles and view keys (None when off), drawn for every window of the global batch, so that all ranks (and
+    a resumed run) draw alike."""
     d, windows = batch
+    groups = epoch_rng.random((len(windows), 2)) if cfg.isolation > 0 else None
     angles = epoch_rng.uniform(0, 2 * math.pi, len(windows)) if cfg.rotation_augmentation else None
     keys = epoch_rng.random((len(windows), max_cameras[d])) if cfg.views_per_step is not None else None
-    return angles, keys
+    return groups, angles, keys
 
 
 def _finite_gradients(model: torch.nn.Module) -> bool:
@@ -435,9 +437,13 @@ def _train_epoch(run: _Run, datasets: list[SceneDataset], epoch: int, max_camera
     return False
 
 
-def _augmented(samples: list[Sample], mine: list[int], angles, keys, cfg: TrainConfig) -> list[Sample]:
-    """This rank's samples (``mine``: their places in the global batch) under the batch's draws: rotated
+def _augmented(samples: list[Sample], mine: list[int], groups, angles, keys, cfg: TrainConfig) -> list[Sample]:
+    """This rank's samples (``mine``: their places in the global batch) under the batch's draws: cut to one
+    contact group where ``groups[:, 0]`` is below ``cfg.isolation`` (the group ``groups[:, 1]`` picks), rotated
     about gravity by ``angles``, seen by the ``views_per_step`` cameras of lowest ``keys`` (None: off)."""
+    if groups is not None:
+        samples = [isolate_contact_group(s, float(groups[i, 1])) if groups[i, 0] < cfg.isolation else s
+                   for s, i in zip(samples, mine)]
     if angles is not None:
         samples = [rotate_sample(s, float(angles[i])) for s, i in zip(samples, mine)]
     if keys is not None:

@@ -1,5 +1,6 @@
 """The training loss (per predicted frame lambda_rend L1(render, image) + lambda_pos Huber(pred, pseudo label))
-and the augmentations applied to a sample before it: a rotation about gravity, a subset of the cameras."""
+and the augmentations applied to a sample before it: one contact group of its objects, a rotation about
+gravity, a subset of the cameras."""
 
 from __future__ import annotations
 
@@ -17,13 +18,87 @@ from ..model.rotations import quat_multiply
 from ..utils.checks import trusted_values
 from .config import LossConfig, TrainConfig
 
-__all__ = ["position_loss", "batch_loss", "rotate_sample", "some_views"]
+__all__ = ["CONTACT_GAP_M", "contact_groups", "isolate_contact_group", "position_loss", "batch_loss", "rotate_sample",
+           "some_views"]
+
+# Two objects whose Gaussians come within this gap (plus what each moves in a frame) at some frame of a
+# window may touch in it. Contacting faces hide each other, so their Gaussians lie about one spacing
+# apart (about 1 cm at 100 an object): 3 cm is well above it.
+CONTACT_GAP_M = 0.03
 
 
 def some_views(s: Sample, views: list[int]) -> Sample:
     """A sample seen by some of its cameras only (the released code's ``view_num``)."""
     return dataclasses.replace(s, cameras=s.cameras[views], images=None if s.images is None else s.images[:, views],
                                labels=None if s.labels is None else s.labels[:, views])
+
+
+def contact_groups(positions: torch.Tensor, object_ids: torch.Tensor) -> list[list[int]]:
+    """The objects of a window in groups that touch nothing outside their group at any of its frames.
+
+    ``positions`` (F, N, 3) [m] are the window's Gaussians at its frames, ``object_ids`` their hard ids (N,).
+    Objects a and b are joined when at some frame their closest Gaussians are nearer than ``CONTACT_GAP_M``
+    plus the most any Gaussian of a and of b moves in a frame (a contact between two frames is within
+    that reach of both). Groups are the connected components, each a sorted list of object ids, ordered by
+    their first id.
+    """
+    if positions.ndim != 3 or positions.shape[2] != 3 or object_ids.shape != positions.shape[1:2]:
+        raise ValueError(f"positions, object_ids: expected (F, N, 3) and (N,), got {tuple(positions.shape)} and "
+                         f"{tuple(object_ids.shape)}")
+    objects = torch.unique(object_ids).tolist()
+    points = [positions[:, object_ids == o] for o in objects]
+    reach = [float((p[1:] - p[:-1]).norm(dim=-1).max()) if len(p) > 1 else 0.0 for p in points]
+    low = [p.amin(dim=1) for p in points]  # (F, 3) bounding boxes a frame: most pairs are far apart
+    high = [p.amax(dim=1) for p in points]
+    parent = list(range(len(objects)))
+
+    def root(i: int) -> int:
+        while parent[i] != i:
+            i = parent[i]
+        return i
+
+    for a in range(len(objects)):
+        for b in range(a + 1, len(objects)):
+            gap = CONTACT_GAP_M + reach[a] + reach[b]
+            box_gap = (torch.maximum(low[a], low[b]) - torch.minimum(high[a], high[b])).clamp(min=0).norm(dim=-1)
+            if bool((box_gap >= gap).all()) or root(a) == root(b):
+                continue
+            if float(torch.cdist(points[a], points[b]).amin()) < gap:
+                parent[root(b)] = root(a)
+    groups: dict[int, list[int]] = {}
+    for i, o in enumerate(objects):
+        groups.setdefault(root(i), []).append(o)
+    return sorted(groups.values())
+
+
+def isolate_contact_group(s: Sample, choice: float) -> Sample:
+    """The sample with only one contact group of its objects (``contact_groups`` over its frames), the
+    ``choice`` (in [0, 1)) share of the way through the groups; the others' Gaussians are removed.
+
+    In a rigid-body world objects act on each other only by touching, so the kept group moves as it did:
+    the pseudo labels stay exact, and the model sees objects alone or in small groups, whose motion the
+    scenes' crowded windows rarely show. The images and labels show every object, so they are dropped
+    (a loss that renders cannot use this). A window of one group is returned as it is.
+    """
+    if not 0.0 <= choice < 1.0:
+        raise ValueError(f"choice: expected a number in [0, 1), got {choice!r}")
+    ids = s.gaussians.object_ids
+    if ids is None:
+        raise ValueError(f"sample {s.scene}: its Gaussians have no object ids, so no contact groups")
+    hard = ids if ids.ndim == 1 else ids.argmax(dim=1)
+    groups = contact_groups(s.positions, hard)
+    if len(groups) == 1:
+        return s
+    kept = torch.tensor(groups[int(choice * len(groups))], device=hard.device)
+    keep = torch.isin(hard, kept)
+    if ids.ndim == 1:
+        new_ids = torch.searchsorted(kept, ids[keep])  # 0 .. len(kept) - 1, in the objects' order
+    else:
+        new_ids = ids[keep][:, kept]
+        new_ids = new_ids / new_ids.sum(dim=1, keepdim=True)  # > 0: each row's largest share is kept
+    g = s.gaussians.subset(keep).replace(object_ids=new_ids)
+    return dataclasses.replace(s, gaussians=g, positions=s.positions[:, keep], quats=s.quats[:, keep], images=None,
+                               labels=None)
 
 
 def rotate_sample(s: Sample, angle: float) -> Sample:
