@@ -308,7 +308,7 @@ def test_eval_metrics_only_without_references_renders_nothing(tmp_path, capsys):
                                                                                 "stay still,sometimes"])
 
 
-def test_a_diverging_model_is_scored_and_named_not_a_crash_of_the_evaluation():
+def test_a_diverging_model_is_scored_and_named_not_a_crash_of_the_evaluation(tmp_path):
     """A model that throws a scene out of the world (seen: a model trained at 2000 Gaussians an object on
     scenes of 100) gets its scores and a named scene, where it used to stop the evaluation in the voxel
     pooling of the next step."""
@@ -337,3 +337,17 @@ def test_a_diverging_model_is_scored_and_named_not_a_crash_of_the_evaluation():
     assert out["diverged"] == {"scene_00000": {"step": 1, "extent_m": None}}
     assert out["CD"] == pytest.approx(evaluate_predictor(still, ds, images=False)["CD"])  # held at the input
     json.dumps(out, allow_nan=False)  # eval.json stays valid JSON
+
+    # Validation names the diverged scenes beside its means, and so does a study's report over seeds.
+    from warpgs.study import study_report
+    from warpgs.train import TrainConfig
+    from warpgs.train.loop import _validation_scores
+
+    scores = _validation_scores(thrown_away, [ds], TrainConfig(scenarios=("bowling",)), "cpu")
+    assert scores["bowling"]["diverged"] == ["scene_00000"] and scores["bowling"]["CD"] > 1e4
+    assert _validation_scores(still, [ds], TrainConfig(scenarios=("bowling",)), "cpu")["bowling"]["diverged"] == []
+    fine = evaluate_predictor(still, ds, images=False)
+    evals = [{"warpgs (trained)": fine, "stay still": fine}, {"warpgs (trained)": out, "stay still": fine}]
+    report = study_report({"bowling": {"warpgs": evals}}, tmp_path / "diverging", "diverging")
+    assert "warpgs: 1 of 2 seeds diverged on some test scenes (0, 1 scenes a seed)" in report
+    assert "diverged" not in study_report({"bowling": {"warpgs": evals[:1]}}, tmp_path / "fine", "fine")

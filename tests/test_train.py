@@ -219,7 +219,7 @@ def test_validation_every_epoch_and_learning_curve(tmp_path, tiny_root):
     records = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     validation = [r for r in records if r.get("event") == "validation"]
     assert [r["epoch"] for r in validation] == [0, 1]
-    assert {"CD", "delta_avg"} == set(validation[0]["scenarios"]["bowling"])
+    assert {"CD", "delta_avg", "diverged"} == set(validation[0]["scenarios"]["bowling"])
     refs = next(r for r in records if r.get("event") == "reference_validation")["references"]["bowling"]
     assert {"stay still", "constant velocity"} <= set(refs)
     assert (tmp_path / "run" / "learning_curve.png").stat().st_size > 0

@@ -82,6 +82,13 @@ def study_report(results: dict, out: Path, title: str, seeds: int | None = None)
                 cells.append(f"**{text}**" if bold.get((name, key)) else text)
             lines.append(f"| {label} | " + " | ".join(cells) + " |")
         lines.append("")
+        # A diverged rollout is scored on its held frames: its CD (metres off) is in the mean above.
+        for name, evals in rows.items():
+            diverged = [len(e[trained].get("diverged") or {}) for e in evals]
+            if any(diverged):
+                lines += [f"{name}: {sum(d > 0 for d in diverged)} of {len(evals)} seeds diverged on some test scenes "
+                          f"({', '.join(str(d) for d in diverged)} scenes a seed); their scores are in the mean above.",
+                          ""]
         _bar_plot(out / f"{scenario}_cd_delta.png", table, scenario)
         lines += [f"![{scenario}]({scenario}_cd_delta.png)", ""]
     lines.append("LPIPS: n/a (its backbone weights are not available offline).")

@@ -187,12 +187,13 @@ def _metrics_up_to(log: Path, step: int) -> None:
 
 
 def _validation_scores(predict, val_sets: list, cfg: TrainConfig, device) -> dict:
-    """{scenario: {"CD", "delta_avg"}} of ``predict`` on the held-back scenes of every scenario that has them."""
+    """{scenario: {"CD", "delta_avg", "diverged"}} of ``predict`` on the held-back scenes of every scenario that
+    has them; "diverged" names the scenes whose rollout diverged (scored on its held frames, so the CD is huge)."""
     out = {}
     for scenario, ds in zip(cfg.scenarios, val_sets):
         if ds is not None:
             m = evaluate_predictor(predict, ds, device=device, images=False)
-            out[scenario] = {"CD": m["CD"], "delta_avg": m["delta_avg"]}
+            out[scenario] = {"CD": m["CD"], "delta_avg": m["delta_avg"], "diverged": sorted(m["diverged"])}
     return out
 
 
@@ -522,8 +523,10 @@ def _end_epoch(run: _Run, datasets: list[SceneDataset], val_sets: list, epoch: i
             scores = _validate(run.model, val_sets, cfg, world.device)
             run.write_log({"epoch": epoch, "step": run.step, "event": "validation", "scenarios": scores})
             if run.progress:
-                print("validation: " + "; ".join(f"{s} CD {m['CD']:.2f} cm, δ_avg {m['delta_avg']:.1f} %"
-                                                 for s, m in scores.items()))
+                print("validation: " + "; ".join(
+                    f"{s} CD {m['CD']:.2f} cm, δ_avg {m['delta_avg']:.1f} %"
+                    + (f" (diverged on {', '.join(m['diverged'])})" if m["diverged"] else "")
+                    for s, m in scores.items()))
             for s, m in scores.items():
                 run.board.add_scalar(f"validation/{s}/CD", m["CD"], epoch + 1)
                 run.board.add_scalar(f"validation/{s}/delta_avg", m["delta_avg"], epoch + 1)
