@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+import math
 import shutil
 
 import pytest
@@ -56,6 +57,8 @@ def test_resume_after_interruption_matches_an_uninterrupted_run(tiny_root, tmp_p
     records = [json.loads(line) for line in (tmp_path / "full" / "metrics.jsonl").read_text().splitlines()]
     losses = [r["loss"] for r in records if "event" not in r]
     assert len(losses) == 4 and all(torch.isfinite(torch.tensor(losses)))
+    # Where each step's time went: the loader wait, the copy and augmentation, the step itself.
+    assert all(r[k] >= 0 for r in records if "event" not in r for k in ("wait_s", "prep_s", "step_s"))
     wg.DynamicsModel.load(interrupted / "model.pt")
 
 
@@ -391,3 +394,19 @@ def test_a_run_with_isolated_windows_trains_and_resumes_exactly(tiny_root, tmp_p
         assert torch.equal(a, b), name
     plain = train(tiny_config(tiny_root, loss={"lambda_rend": 0.0}), tmp_path / "plain", progress=False)
     assert any(not torch.equal(a, b) for a, b in zip(full.state_dict().values(), plain.state_dict().values()))
+
+
+def test_a_rotated_sample_keeps_its_dtype_and_device(tiny_root):
+    """The rotation augmentation runs where the sample lies (on the training device, after the copy)."""
+    from warpgs.train.loss import rotate_sample
+
+    s = SceneDataset(tiny_root, "bowling", "train", future=1)[0]
+    s64 = dataclasses.replace(s, positions=s.positions.double(), quats=s.quats.double())
+    turned = rotate_sample(s64, 0.5)
+    assert turned.positions.dtype == torch.float64 and turned.quats.dtype == torch.float64
+    one = rotate_sample(s, 0.5)
+    assert torch.allclose(turned.positions.float(), one.positions, atol=1e-6)
+    # A quarter turn about z maps (x, y) to (-y, x), and the cameras see the same pixels.
+    quarter = rotate_sample(s, math.pi / 2)
+    assert torch.allclose(quarter.positions[..., 0], -s.positions[..., 1], atol=1e-6)
+    assert torch.allclose(quarter.positions[..., 1], s.positions[..., 0], atol=1e-6)

@@ -61,7 +61,7 @@ tail -n 20 "$LOGS/study.log"
 shopt -s nullglob  # no run folder yet: no summary line
 for metrics in "$RUNS"/*/*/*/metrics.jsonl; do  # where the steps' time went: loader wait against the step
     python -c "import json, statistics as st, sys; r = [json.loads(l) for l in open(sys.argv[1])]; r = [x for x in r if 'step_s' in x]
-if r: print(sys.argv[1], len(r), 'steps: median wait', round(st.median(x['wait_s'] for x in r), 3), 's, median step', round(st.median(x['step_s'] for x in r), 3), 's')" "$metrics" \
+if r: print(sys.argv[1], len(r), 'steps: median wait', round(st.median(x['wait_s'] for x in r), 3), 's, median copy + augmentation', round(st.median(x.get('prep_s', float('nan')) for x in r), 3), 's, median step', round(st.median(x['step_s'] for x in r), 3), 's')" "$metrics" \
         || echo "campaign: $metrics could not be summarised"
 done
 echo "campaign: call done after $(( SECONDS - start )) s"

@@ -420,9 +420,12 @@ def _train_epoch(run: _Run, datasets: list[SceneDataset], epoch: int, max_camera
         # The time the loop waited for the loader's batch, logged beside the step's own time: where a
         # step's time goes (reading or training) is then in metrics.jsonl, on any machine.
         wait_s = time.perf_counter() - asked
-        samples = _augmented(samples, mine, *_batch_draws(epoch_rng, batches[b], cfg, max_cameras), cfg)
-        global_loss = _optimizer_step(run, [_sample_to(s, world.device) for s in samples], len(batches[b][1]),
-                                      epoch, wait_s)
+        # Copied first and augmented on the device: on a GPU machine the loader workers keep the cores
+        # busy, and the same tensor ops on the CPU took ~1.1 s a step there (H100, 12 workers).
+        samples = _augmented([_sample_to(s, world.device) for s in samples], mine,
+                             *_batch_draws(epoch_rng, batches[b], cfg, max_cameras), cfg)
+        prep_s = time.perf_counter() - asked - wait_s
+        global_loss = _optimizer_step(run, samples, len(batches[b][1]), epoch, wait_s, prep_s)
         asked = time.perf_counter()
         if global_loss is None:
             continue  # a non-finite step, skipped
@@ -453,12 +456,14 @@ def _augmented(samples: list[Sample], mine: list[int], groups, angles, keys, cfg
     return samples
 
 
-def _optimizer_step(run: _Run, samples: list[Sample], windows: int, epoch: int, wait_s: float) -> float | None:
+def _optimizer_step(run: _Run, samples: list[Sample], windows: int, epoch: int, wait_s: float,
+                    prep_s: float) -> float | None:
     """One optimizer step on this rank's ``samples`` of a global batch of ``windows``: the global loss, or
     None where the loss or a gradient is not finite (the step is skipped; ``max_bad_steps`` in a row stop
-    the run). ``wait_s`` (the loader wait) goes into the step's log row with the step's own seconds,
-    ``step_s``, from the samples on the device to the update launched (the loss's value has synchronised
-    the device; the update's kernels finish inside the next step's time)."""
+    the run). ``wait_s`` (the loader wait) and ``prep_s`` (the copy to the device and the augmentation) go
+    into the step's log row with the step's own seconds, ``step_s``, from the samples on the device to the
+    update launched (the loss's value has synchronised the device; the update's kernels finish inside the
+    next step's time)."""
     cfg, world, opt = run.cfg, run.world, run.opt
     started = time.perf_counter()
     # Each rank's sum over its windows, scaled so DDP's average over ranks is the global mean.
@@ -489,7 +494,8 @@ def _optimizer_step(run: _Run, samples: list[Sample], windows: int, epoch: int, 
         run.board.add_scalar("train/loss", global_loss, run.step)
         run.board.add_scalar("train/lr", lr, run.step)
     run.write_log({"epoch": epoch, "step": run.step, "loss": global_loss, "lr": lr, "time": time.time(),
-                   "wait_s": round(wait_s, 4), "step_s": round(time.perf_counter() - started, 4)})
+                   "wait_s": round(wait_s, 4), "prep_s": round(prep_s, 4),
+                   "step_s": round(time.perf_counter() - started, 4)})
     return global_loss
 
 

@@ -104,13 +104,15 @@ def isolate_contact_group(s: Sample, choice: float) -> Sample:
 def rotate_sample(s: Sample, angle: float) -> Sample:
     """Rotate a sample's world (Gaussians, pseudo labels, cameras) about the gravity axis through the origin."""
     c, sn = math.cos(angle), math.sin(angle)
-    R = torch.tensor([[c, -sn, 0.0], [sn, c, 0.0], [0.0, 0.0, 1.0]])
-    T = torch.eye(4)
+    # Built on the sample's device (it is augmented there, after the copy), in each tensor's dtype.
+    R = torch.tensor([[c, -sn, 0.0], [sn, c, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64, device=s.positions.device)
+    T = torch.eye(4, dtype=torch.float64, device=R.device)
     T[:3, :3] = R
-    q = torch.tensor([math.cos(angle / 2), 0.0, 0.0, math.sin(angle / 2)])
-    g = s.gaussians.replace(means=s.gaussians.means @ R.T, quats=quat_multiply(q, s.gaussians.quats))
-    return dataclasses.replace(s, gaussians=g, positions=s.positions @ R.T, quats=quat_multiply(q, s.quats),
-                               cameras=s.cameras.transformed(T))
+    q = torch.tensor([math.cos(angle / 2), 0.0, 0.0, math.sin(angle / 2)], dtype=torch.float64, device=R.device)
+    means, quats = s.gaussians.means, s.gaussians.quats
+    g = s.gaussians.replace(means=means @ R.T.to(means), quats=quat_multiply(q.to(quats), quats))
+    return dataclasses.replace(s, gaussians=g, positions=s.positions @ R.T.to(s.positions),
+                               quats=quat_multiply(q.to(s.quats), s.quats), cameras=s.cameras.transformed(T))
 
 
 def position_loss(x: torch.Tensor, target: torch.Tensor, loss: LossConfig) -> torch.Tensor:
