@@ -410,3 +410,32 @@ def test_a_rotated_sample_keeps_its_dtype_and_device(tiny_root):
     quarter = rotate_sample(s, math.pi / 2)
     assert torch.allclose(quarter.positions[..., 0], -s.positions[..., 1], atol=1e-6)
     assert torch.allclose(quarter.positions[..., 1], s.positions[..., 0], atol=1e-6)
+
+
+def test_a_run_begun_before_a_field_was_added_resumes(tiny_root, tmp_path):
+    """A field a later tree added, at its default, does not stop an older run from resuming; the run then
+    goes on exactly, and its config.json gains the field. At another value it is refused by name."""
+    from warpgs.formats.checkpoint import config_hash, load_checkpoint, save_checkpoint
+    from warpgs.train.loop import _resumable_config
+
+    cfg = tiny_config(tiny_root)
+    full = train(cfg, tmp_path / "full", progress=False)
+    old = tmp_path / "old"
+    train(cfg, old, stop_after_steps=3, progress=False)
+    # What an older tree wrote: config.json without two fields (one nested), its checkpoint's hash of that.
+    config = json.loads((old / "config.json").read_text())
+    del config["isolation"], config["model"]["prior_friction"]
+    (old / "config.json").write_text(json.dumps(config))
+    state = torch.load(old / "checkpoint.pt", weights_only=True)
+    older = config_hash(_resumable_config(config))
+    save_checkpoint(old / "checkpoint.pt", {k: v for k, v in state.items() if k not in ("config_hash", "checksum")},
+                    older)
+    load_checkpoint(old / "checkpoint.pt", older)
+    with pytest.raises(ValueError, match="isolation"):
+        train(dataclasses.replace(cfg, isolation=0.5, loss=dataclasses.replace(cfg.loss, lambda_rend=0.0)), old,
+              resume=True, progress=False)
+    resumed = train(cfg, old, resume=True, progress=False)
+    for (name, a), b in zip(full.state_dict().items(), resumed.state_dict().values()):
+        assert torch.equal(a, b), name
+    saved = json.loads((old / "config.json").read_text())
+    assert saved["isolation"] == 0.0 and "prior_friction" in saved["model"]

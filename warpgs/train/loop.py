@@ -114,6 +114,21 @@ def _resumable_config(resolved: dict) -> dict:
     return json.loads(json.dumps({k: v for k, v in resolved.items() if k not in ("epochs", "device")}))
 
 
+def _with_new_fields(saved: dict, current: dict, defaults: dict) -> dict:
+    """``saved`` (a config.json written by an older tree) with the fields it lacks, at any depth, taken from
+    ``current`` where ``current`` holds them at their default (``defaults``): a field a later tree added
+    has a default that keeps the older behaviour, so a run begun before it resumes at that value."""
+    filled = dict(saved)
+    for key, value in current.items():
+        default = defaults.get(key) if isinstance(defaults, dict) else None
+        if key not in saved:
+            if isinstance(defaults, dict) and key in defaults and value == default:
+                filled[key] = value
+        elif isinstance(value, dict) and isinstance(saved[key], dict):
+            filled[key] = _with_new_fields(saved[key], value, default if isinstance(default, dict) else {})
+    return filled
+
+
 def lr_factor(step: int, steps_per_epoch: int, epochs: int, opt: OptimizerConfig) -> float:
     """The lr multiplier of optimizer step ``step`` (0-based): a linear warm-up from 1/W to 1 over the
     first W = warmup_epochs x steps_per_epoch steps, times 0.1 for every milestone epoch passed."""
@@ -239,12 +254,12 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, stop_after_step
 def _train(cfg: TrainConfig, run_dir: Path, world: World, resume: bool, overwrite: bool, progress: bool,
            deadline: float | None, **stops) -> DynamicsModel:
     """:func:`train` once the run folder is held."""
-    root, resolved, config_digest = _check_run(cfg, run_dir, world, resume, overwrite, progress)
+    root, resolved, config_digest, checkpoint_digest = _check_run(cfg, run_dir, world, resume, overwrite, progress)
     datasets, val_sets = _datasets(root, cfg, verbose=world.is_main)
     validating = any(v is not None for v in val_sets)
     max_cameras = _max_cameras(datasets, cfg)
-    run = _start_run(cfg, world, run_dir, config_digest, datasets, resume, progress=progress, deadline=deadline,
-                     **stops)
+    run = _start_run(cfg, world, run_dir, config_digest, checkpoint_digest, datasets, resume, progress=progress,
+                     deadline=deadline, **stops)
     if world.is_main:  # everything checked: now the run folder is written
         _open_run_folder(run_dir, resolved, run.step)
         if validating and run.step == 0:
@@ -325,9 +340,10 @@ class _Run:
 
 
 def _check_run(cfg: TrainConfig, run_dir: Path, world: World, resume: bool, overwrite: bool,
-               progress: bool) -> tuple[Path, dict, str]:
-    """The data root, the resolved configuration (config.json) and the digest the run's checkpoints carry,
-    once the configuration fits the world and the run folder (``_claim_run_folder``)."""
+               progress: bool) -> tuple[Path, dict, str, str]:
+    """The data root, the resolved configuration (config.json), the digest the run's checkpoints carry from
+    now on and the one the checkpoint to resume carries (the saved config's: older by the fields a later
+    tree added), once the configuration fits the world and the run folder (``_claim_run_folder``)."""
     if cfg.batch_size < world.size:
         raise ValueError(f"batch_size: {cfg.batch_size} is smaller than the {world.size} processes; "
                          f"the global batch must give every rank at least one window")
@@ -338,14 +354,18 @@ def _check_run(cfg: TrainConfig, run_dir: Path, world: World, resume: bool, over
         world.barrier()
     resolved = {**dataclasses.asdict(cfg), "data": str(root)}
     resumable = _resumable_config(resolved)
+    checkpoint_digest = config_hash(resumable)
     if resume and (run_dir / "config.json").exists():
         saved = _resumable_config(json.loads((run_dir / "config.json").read_text()))
-        differing = sorted(k for k in set(saved) | set(resumable) if saved.get(k) != resumable.get(k))
+        defaults = _resumable_config({**dataclasses.asdict(TrainConfig()), "data": str(root)})
+        filled = _with_new_fields(saved, resumable, defaults)
+        differing = sorted(k for k in set(filled) | set(resumable) if filled.get(k) != resumable.get(k))
         if differing:
             raise ValueError(f"--resume: {run_dir / 'config.json'} differs from this run's configuration "
                              f"in {differing}")
+        checkpoint_digest = config_hash(saved)
     _claim_run_folder(run_dir, resume, overwrite, writer=world.is_main)
-    return root, resolved, config_hash(resumable)
+    return root, resolved, config_hash(resumable), checkpoint_digest
 
 
 def _max_cameras(datasets: list[SceneDataset], cfg: TrainConfig) -> list[int]:
@@ -358,10 +378,10 @@ def _max_cameras(datasets: list[SceneDataset], cfg: TrainConfig) -> list[int]:
     return max_cameras
 
 
-def _start_run(cfg: TrainConfig, world: World, run_dir: Path, config_digest: str, datasets: list[SceneDataset],
-               resume: bool, **stops) -> _Run:
+def _start_run(cfg: TrainConfig, world: World, run_dir: Path, config_digest: str, checkpoint_digest: str,
+               datasets: list[SceneDataset], resume: bool, **stops) -> _Run:
     """Seed the RNGs, build the model (DDP-wrapped under torchrun), optimiser and schedule; with ``resume``,
-    load the run folder's checkpoint into them."""
+    load the run folder's checkpoint (written under ``checkpoint_digest``) into them."""
     torch.manual_seed(cfg.seed)
     random.seed(cfg.seed)
     np.random.seed(cfg.seed)
@@ -377,7 +397,7 @@ def _start_run(cfg: TrainConfig, world: World, run_dir: Path, config_digest: str
                loss_module=loss_module, opt=opt, sched=sched,
                weights=[[np.ones(n) for n in ds.window_counts] for ds in datasets], **stops)
     if resume and run.ckpt_path.exists():
-        ckpt = load_checkpoint(run.ckpt_path, config_digest)
+        ckpt = load_checkpoint(run.ckpt_path, checkpoint_digest)
         model.load_state_dict(ckpt["model"])
         opt.load_state_dict(ckpt["optimizer"])
         sched.load_state_dict(ckpt["scheduler"])
