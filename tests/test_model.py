@@ -167,6 +167,14 @@ def test_a_rollout_that_leaves_the_scene_raises_with_its_predictions_so_far():
         assert torch.equal(e.positions[-1], held(e)) and torch.equal(e.quats[-1], start_q)
         assert all(bool(torch.isfinite(t).all()) for t in e.padded())
 
+    # Finite positions with a non-finite rotation diverge too (the rotations turn the Gaussians drawn).
+    def nan_rotations(x, q, ids, offsets):
+        return x[2] + 0.01, torch.full_like(q, float("nan"))
+
+    with pytest.raises(RolloutDiverged, match="prediction of step 1 of 4 is not finite") as caught:
+        wg.rollout(nan_rotations, start, start_q, ids[:5], steps=4)
+    assert torch.equal(caught.value.quats[-1], start_q) and torch.equal(caught.value.positions[-1], start[2])
+
 
 def test_rotation_helpers():
     gen = torch.Generator().manual_seed(0)

@@ -291,9 +291,11 @@ def rollout(model: DynamicsModel, positions: torch.Tensor, quats: torch.Tensor, 
         history.append(x)
         out_x.append(x)
         out_q.append(quats)
-        extent = float(x.detach().abs().max())
-        if not extent <= ROLLOUT_BOUND_M:  # NaN too
-            finite = math.isfinite(extent) and bool(torch.isfinite(quats).all())
+        # One read-back a step: the positions' extent and whether every rotation is finite.
+        extent, rotations_finite = torch.stack([x.detach().abs().max(),
+                                                torch.isfinite(quats.detach()).all().to(x.dtype)]).tolist()
+        if not (extent <= ROLLOUT_BOUND_M and rotations_finite):  # a NaN extent too
+            finite = math.isfinite(extent) and bool(rotations_finite)
             if not finite:
                 out_x[-1], out_q[-1] = history[-2], before
             raise RolloutDiverged(k, steps, extent if finite else None, torch.stack(out_x), torch.stack(out_q))
