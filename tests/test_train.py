@@ -439,3 +439,18 @@ def test_a_run_begun_before_a_field_was_added_resumes(tiny_root, tmp_path):
         assert torch.equal(a, b), name
     saved = json.loads((old / "config.json").read_text())
     assert saved["isolation"] == 0.0 and "prior_friction" in saved["model"]
+
+
+def test_the_learning_curve_rings_the_epochs_that_diverged(tmp_path):
+    def run_with(diverged):
+        run = tmp_path / ("diverged" if diverged else "clean")
+        run.mkdir()
+        rows = [{"epoch": e, "step": e + 1, "loss": 0.5 / (e + 1)} for e in range(3)]
+        rows += [{"epoch": e, "step": e + 1, "event": "validation",
+                  "scenarios": {"bowling": {"CD": 10.0 - e, "delta_avg": 50.0 + e,
+                                            "diverged": ["scene_00001"] if diverged and e == 1 else []}}}
+                 for e in range(3)]
+        (run / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+        return plot_learning_curve(run).read_bytes()
+
+    assert run_with(True) != run_with(False)

@@ -28,7 +28,8 @@ def read_learning_curve(run_dir: Path) -> tuple[dict[int, float], list[dict], di
 
 def plot_learning_curve(run_dir: Path) -> Path | None:
     """learning_curve.png from metrics.jsonl: train loss per epoch, validation CD and delta_avg per epoch
-    per scenario, the reference predictors as horizontal lines."""
+    per scenario (ringed in red where the model diverged on a held-back scene), the reference predictors as
+    horizontal lines."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -44,8 +45,14 @@ def plot_learning_curve(run_dir: Path) -> Path | None:
         for i, scenario in enumerate(sorted({s for r in validation for s in r["scenarios"]})):
             colour = f"C{i}"
             xs = [r["epoch"] + 1 for r in validation if scenario in r["scenarios"]]
-            ax.plot(xs, [r["scenarios"][scenario][key] for r in validation if scenario in r["scenarios"]],
-                    marker="o", color=colour, label=f"{scenario}: warpgs")
+            ys = [r["scenarios"][scenario][key] for r in validation if scenario in r["scenarios"]]
+            ax.plot(xs, ys, marker="o", color=colour, label=f"{scenario}: warpgs")
+            # An epoch whose model diverged on a held-back scene scores as the model left it: ringed.
+            ringed = [(x, y) for x, y, r in zip(xs, ys, [r for r in validation if scenario in r["scenarios"]])
+                      if r["scenarios"][scenario].get("diverged")]
+            if ringed:
+                ax.scatter(*zip(*ringed), s=120, facecolors="none", edgecolors="red", zorder=3,
+                           label=f"{scenario}: diverged on a scene")
             for j, (name, m) in enumerate(references.get(scenario, {}).items()):
                 ax.axhline(m[key], color=colour, linestyle=("--", ":", "-.")[j % 3], linewidth=1,
                            label=f"{scenario}: {name}")
