@@ -150,8 +150,9 @@ def test_config_presets_files_and_overrides(tmp_path):
     with pytest.raises(ValueError, match="samples_per_scene: expected an int >= 1, got 0"):
         config_from_args("quick", None, ["samples_per_scene=0"], None)
     medium, quick = config_from_args("medium", None, [], None), config_from_args("quick", None, [], None)
-    assert medium.model == quick.model and medium.data is quick.data is None
+    assert medium.data is quick.data is None
     assert (quick.model.prior, quick.model.prior_friction) == ("rigid", 0.25)
+    assert medium.model == dataclasses.replace(quick.model, prior_friction=0.48)
     assert (medium.epochs, medium.samples_per_scene, medium.validation_scenes, medium.loss) == (10, 8, 2, quick.loss)
     with pytest.raises(ValueError, match="unknown TrainConfig field"):
         config_from_args("quick", None, ["embedded_data=medium"], None)

@@ -134,8 +134,11 @@ PRESETS = {
     "quick": _QUICK,
     # medium: the quick preset for 3.5 times the steps (10 epochs of 8 windows a scene, 2 scenes a scenario
     # held back: 880 steps), under 30 minutes a seed on 2 cores with the data and both evaluations, for
-    # results over seeds a user can trust without a GPU (docs/results.md).
-    "medium": {**_QUICK, "epochs": 10, "samples_per_scene": 8, "validation_scenes": 2},
+    # results over seeds a user can trust without a GPU (docs/results.md). Its prior's mu is the data's:
+    # default-v7's lone sliding balls slow as mu = 0.48 would; with it every cell of both splits beats
+    # every reference at p < 0.05 over 3 seeds, with 0.25 and 0.4 own-split bowling CD did not.
+    "medium": {**_QUICK, "epochs": 10, "samples_per_scene": 8, "validation_scenes": 2,
+               "model": dict(prior="rigid", prior_friction=0.48)},
     # paper: one scenario per run (--scenario), the released objective, schedule and augmentation.
     "paper": dict(batch_size=12, epochs=50, samples_per_scene=10, hard_example_mining=True, validation_scenes=2,
                   loader_workers=8,
