@@ -44,12 +44,11 @@ def plot_learning_curve(run_dir: Path) -> Path | None:
     for ax, key, label in ((axes[1], "CD", "validation CD [cm] ↓"), (axes[2], "delta_avg", "validation δ_avg [%] ↑")):
         for i, scenario in enumerate(sorted({s for r in validation for s in r["scenarios"]})):
             colour = f"C{i}"
-            xs = [r["epoch"] + 1 for r in validation if scenario in r["scenarios"]]
-            ys = [r["scenarios"][scenario][key] for r in validation if scenario in r["scenarios"]]
+            rows = [r for r in validation if scenario in r["scenarios"]]
+            xs, ys = [r["epoch"] + 1 for r in rows], [r["scenarios"][scenario][key] for r in rows]
             ax.plot(xs, ys, marker="o", color=colour, label=f"{scenario}: warpgs")
             # An epoch whose model diverged on a held-back scene scores as the model left it: ringed.
-            ringed = [(x, y) for x, y, r in zip(xs, ys, [r for r in validation if scenario in r["scenarios"]])
-                      if r["scenarios"][scenario].get("diverged")]
+            ringed = [(x, y) for x, y, r in zip(xs, ys, rows) if r["scenarios"][scenario].get("diverged")]
             if ringed:
                 ax.scatter(*zip(*ringed), s=120, facecolors="none", edgecolors="red", zorder=3,
                            label=f"{scenario}: diverged on a scene")

@@ -120,9 +120,9 @@ def _with_new_fields(saved: dict, current: dict, defaults: dict) -> dict:
     has a default that keeps the older behaviour, so a run begun before it resumes at that value."""
     filled = dict(saved)
     for key, value in current.items():
-        default = defaults.get(key) if isinstance(defaults, dict) else None
+        default = defaults.get(key)
         if key not in saved:
-            if isinstance(defaults, dict) and key in defaults and value == default:
+            if key in defaults and value == default:
                 filled[key] = value
         elif isinstance(value, dict) and isinstance(saved[key], dict):
             filled[key] = _with_new_fields(saved[key], value, default if isinstance(default, dict) else {})
@@ -354,7 +354,7 @@ def _check_run(cfg: TrainConfig, run_dir: Path, world: World, resume: bool, over
         world.barrier()
     resolved = {**dataclasses.asdict(cfg), "data": str(root)}
     resumable = _resumable_config(resolved)
-    checkpoint_digest = config_hash(resumable)
+    config_digest = checkpoint_digest = config_hash(resumable)
     if resume and (run_dir / "config.json").exists():
         saved = _resumable_config(json.loads((run_dir / "config.json").read_text()))
         defaults = _resumable_config({**dataclasses.asdict(TrainConfig()), "data": str(root)})
@@ -365,7 +365,7 @@ def _check_run(cfg: TrainConfig, run_dir: Path, world: World, resume: bool, over
                              f"in {differing}")
         checkpoint_digest = config_hash(saved)
     _claim_run_folder(run_dir, resume, overwrite, writer=world.is_main)
-    return root, resolved, config_hash(resumable), checkpoint_digest
+    return root, resolved, config_digest, checkpoint_digest
 
 
 def _max_cameras(datasets: list[SceneDataset], cfg: TrainConfig) -> list[int]:
