@@ -232,7 +232,8 @@ def test_validation_every_epoch_and_learning_curve(tmp_path, tiny_root):
 
 @pytest.mark.gpu
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
-def test_training_on_cuda_matches_cpu(tmp_path, fixture_scene):
+@pytest.mark.parametrize("architecture", ["warpgs", "gs_dynamics"])
+def test_training_on_cuda_matches_cpu(tmp_path, fixture_scene, architecture):
     # The vendored fixture scene as training data (generating scenes needs Warp's CPU compiler); reading
     # it denoises the ids with CPU kernels too, so a Warp build without that compiler cannot run this.
     import warp as wp
@@ -241,7 +242,7 @@ def test_training_on_cuda_matches_cpu(tmp_path, fixture_scene):
         pytest.skip("Warp was built without its CPU compiler (warp-clang): the scene reader's kernels cannot run")
     root = tmp_path / "data"
     shutil.copytree(fixture_scene, root / "bowling" / "train" / "scene_00000")
-    cfg = tiny_config(root, device="cuda", epochs=1, samples_per_scene=2)
+    cfg = tiny_config(root, device="cuda", epochs=1, samples_per_scene=2, model={"architecture": architecture})
     ds = SceneDataset(root, "bowling", "train", cfg.future)
     samples = [ds[i] for i in range(2)]
     torch.manual_seed(0)

@@ -2,6 +2,7 @@
 # The reduced-scale paper campaign on one GPU machine, in time-limited calls (docs/results.md).
 #
 #   CALL_SECONDS=540 RESUME=runs/campaign.tgz PACK=$OUT/campaign.tgz bash benchmarks/campaign/run.sh
+#   SEEDS="0" ROWS="GS-Dynamics*" ... bash benchmarks/campaign/run.sh   # only some runs this call
 #
 # Each call rebuilds whatever is missing of the $BENCHMARK benchmark (deterministic from its seed,
 # resumable; by default paper-320-varied, since a model trained on paper-320's fixed scheme diverged on
@@ -26,6 +27,8 @@ MARGIN_SECONDS=${MARGIN_SECONDS:-75}  # the last steps, checkpoints and an evalu
 RESUME=${RESUME:-}  # a tarball a call before wrote ($PACK), or nothing for a fresh campaign
 PACK=${PACK:-runs/campaign.tgz}
 WORKERS=${WORKERS:-12}
+SEEDS=${SEEDS:-0 1 2}
+ROWS=${ROWS:-}  # names of rows in both.json to train in this call (default: all), e.g. ROWS="GS-Dynamics*"
 start=$SECONDS
 if [ -n "$RESUME" ]; then
     tar -xzf "$RESUME"
@@ -51,11 +54,20 @@ if (( left < 60 )); then
     echo "campaign: ${left} s left, too little to train; call again"
     exit 0
 fi
+python - "$LOGS/rows.json" "$ROWS" <<'PY'
+import json, sys
+rows = json.load(open("benchmarks/campaign/both.json"))
+names = sys.argv[2].split() or list(rows)
+unknown = [n for n in names if n not in rows]
+if unknown:
+    sys.exit(f"ROWS names {unknown}, not rows of benchmarks/campaign/both.json ({list(rows)})")
+json.dump({n: rows[n] for n in names}, open(sys.argv[1], "w"))
+PY
 minutes=$(python -c "print(round($left / 60, 2))")
 common=(--scale paper --data "$DATA" --runs "$RUNS" --stop-after-minutes "$minutes" --scenarios $SCENARIOS
         --set device=cuda --set epochs=5 --set samples_per_scene=4 --set loader_workers=$WORKERS
         --set hard_example_mining=false --parallel 1)
-python -m warpgs.study --rows benchmarks/campaign/both.json --seeds 0 1 2 \
+python -m warpgs.study --rows "$LOGS/rows.json" --seeds $SEEDS \
     --out "$LOGS/report" "${common[@]}" >> "$LOGS/study.log" 2>&1 || echo "campaign: the study exited with an error (see $LOGS)"
 tail -n 20 "$LOGS/study.log"
 shopt -s nullglob  # no run folder yet: no summary line
