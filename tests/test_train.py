@@ -102,6 +102,7 @@ def test_training_reduces_the_loss_and_evaluates(tiny_root, tmp_path):
     assert after < 0.9 * before, f"training did not reduce the position loss: {before:.2e} -> {after:.2e}"
     report = (tmp_path / "run" / "eval.md").read_text()
     assert "warpgs (trained)" in report and "constant velocity" in report and "n/a" in report
+    assert "the 'warpgs' network" in report
     results = json.loads((tmp_path / "run" / "eval.json").read_text())["bowling"]
     assert {"PSNR", "SSIM", "LPIPS", "CD", "delta_avg", "outcome_accuracy"} <= set(results["stay still"])
     assert results["stay still"]["LPIPS"] is None  # reported as unavailable, never a made-up value

@@ -262,8 +262,8 @@ def evaluate_model(model: DynamicsModel, description: str, scenarios, id_mode: s
                 text += [f"{name} diverged on {len(m['diverged'])} of {len(ds.scenes)} scenes (a prediction past "
                          f"{ROLLOUT_BOUND_M:g} m or not finite; scored as it left them): " + ", ".join(
                              f"{scene} at step {d['step']}" for scene, d in m["diverged"].items()), ""]
-    text.append(f"warpgs (trained) is {description}. LPIPS: n/a (its backbone weights are not available "
-                f"offline). ± is the std over test scenes.")
+    text.append(f"warpgs (trained) is {description}, the {model.config.architecture!r} network. LPIPS: n/a (its "
+                f"backbone weights are not available offline). ± is the std over test scenes.")
     report = "\n".join(text)
     out_dir.mkdir(parents=True, exist_ok=True)
     stem = "eval" if images else "eval_metrics"
