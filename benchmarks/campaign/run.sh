@@ -10,7 +10,8 @@
 # runs on for what is left of CALL_SECONDS (each run checkpoints and stops at the budget, mid-epoch if
 # need be), and evaluates the runs that finish. A call brings
 # back $RUNS and $LOGS packed in one tarball, $PACK (the device tool returns no deeply nested folders),
-# written on exit; the next call, on any machine, carries it in as $RESUME and goes on from it.
+# written on exit; the next call, on any machine, carries it in as $RESUME and goes on from it. A finished
+# run's records outlive the tarball once kept in the repository (benchmarks/campaign/records.py keep).
 # The run and log folders are named after $BENCHMARK; a tarball of the fixed-scheme campaign of
 # 2026-12-21 goes on with BENCHMARK=paper-320 RUNS=runs/study-gpu LOGS=runs/campaign-logs.
 # One run trains at a time: a paper-preset run held 20-57 GB of an 80 GB H100, and four side by side
@@ -49,11 +50,6 @@ for scenario in $SCENARIOS; do
     fi
 done
 echo "campaign: data ready after $(( SECONDS - start )) s ($(du -sh "$DATA" | cut -f1))"
-left=$(( CALL_SECONDS - MARGIN_SECONDS - (SECONDS - start) ))
-if (( left < 60 )); then
-    echo "campaign: ${left} s left, too little to train; call again"
-    exit 0
-fi
 python - "$LOGS/rows.json" "$ROWS" <<'PY'
 import json, sys
 rows = json.load(open("benchmarks/campaign/both.json"))
@@ -63,6 +59,16 @@ if unknown:
     sys.exit(f"ROWS names {unknown}, not rows of benchmarks/campaign/both.json ({list(rows)})")
 json.dump({n: rows[n] for n in names}, open(sys.argv[1], "w"))
 PY
+# Runs finished on earlier machines (their records in the repository) and the bundled models of this
+# campaign count as finished: put back and evaluated, not trained again.
+python benchmarks/campaign/records.py restore --benchmark "$BENCHMARK" --runs "$RUNS" --data "$DATA" \
+    --rows "$LOGS/rows.json" --scenarios $SCENARIOS --device cuda 2>&1 | tee -a "$LOGS/study.log" \
+    || echo "campaign: restoring the finished runs failed (see above); training goes on"
+left=$(( CALL_SECONDS - MARGIN_SECONDS - (SECONDS - start) ))
+if (( left < 60 )); then
+    echo "campaign: ${left} s left, too little to train; call again"
+    exit 0
+fi
 minutes=$(python -c "print(round($left / 60, 2))")
 common=(--scale paper --data "$DATA" --runs "$RUNS" --stop-after-minutes "$minutes" --scenarios $SCENARIOS
         --set device=cuda --set epochs=5 --set samples_per_scene=4 --set loader_workers=$WORKERS

@@ -1,0 +1,76 @@
+"""benchmarks/campaign/records.py: finished campaign runs kept in the repository and bundled models adopted."""
+
+import json
+import shutil
+import sys
+from pathlib import Path
+
+import pytest
+from conftest import FIXTURE_ROOT
+
+from warpgs.study.runner import finished_runs, run_folder
+
+CAMPAIGN = Path(__file__).resolve().parents[1] / "benchmarks" / "campaign"
+sys.path.insert(0, str(CAMPAIGN))
+import records  # noqa: E402
+
+ROWS = json.loads((CAMPAIGN / "both.json").read_text())
+
+
+def finished_run(run: Path, cd: float) -> Path:
+    run.mkdir(parents=True)
+    (run / "config.json").write_text("{}")
+    (run / "eval.json").write_text(json.dumps({"bowling": {"warpgs (trained)": {"CD": cd}}}))
+    (run / "metrics.jsonl").write_text('{"step": 1}\n')
+    (run / "checkpoint.pt").write_bytes(b"weights")
+    return run
+
+
+def test_kept_records_come_back_where_a_run_is_not_finished(tmp_path):
+    trained, finished = tmp_path / "trained", tmp_path / "finished"
+    finished_run(run_folder(trained, "bowling", "GS-Dynamics*", 0), 9.8)
+    run_folder(trained, "bowling", "warpgs", 1).mkdir(parents=True)  # begun, not finished: not kept
+    kept = records.keep("paper-320-varied", trained, finished)
+    assert [p.relative_to(finished).as_posix() for p in kept] == ["paper-320-varied/bowling/gs_dynamics/seed0"]
+    assert sorted(p.name for p in kept[0].iterdir()) == sorted(records.RECORDS)  # no checkpoint
+
+    fresh = tmp_path / "fresh"
+    begun = run_folder(fresh, "bowling", "GS-Dynamics*", 0)
+    begun.mkdir(parents=True)
+    (begun / "checkpoint.pt").write_bytes(b"a run begun again on a new machine")
+    assert records.restore("paper-320-varied", fresh, finished) == [begun]
+    assert not (begun / "checkpoint.pt").exists()
+    results = finished_runs(ROWS, ["bowling"], [0], fresh)
+    assert results["bowling"]["GS-Dynamics*"][0]["warpgs (trained)"]["CD"] == 9.8
+
+    (begun / "eval.json").write_text(json.dumps({"bowling": {"warpgs (trained)": {"CD": 1.0}}}))
+    assert records.restore("paper-320-varied", fresh, finished) == []  # a run finished here is kept as it is
+    assert json.loads((begun / "eval.json").read_text())["bowling"]["warpgs (trained)"]["CD"] == 1.0
+
+
+def test_an_unknown_benchmark_is_refused(tmp_path):
+    with pytest.raises(ValueError, match="--benchmark: expected one of"):
+        records.keep("paper-321", tmp_path)
+
+
+def test_the_bundled_gpu_model_is_a_run_of_its_campaign():
+    assert records.campaign_models("paper-320-varied", ROWS, ["bowling"]) == \
+        [("paper320_varied_bowling", "bowling", "warpgs", 0)]
+    assert records.campaign_models("paper-320-varied", ROWS, ["cube_stacks"]) == []
+    assert records.campaign_models("paper-320", ROWS, ["bowling"]) == []  # trained on another data spec
+    assert records.campaign_models("paper-320-varied", {"GS-Dynamics*": ROWS["GS-Dynamics*"]}, ["bowling"]) == []
+
+
+def test_an_adopted_bundled_model_is_a_finished_run_of_the_study(tmp_path):
+    data = tmp_path / "data"  # the vendored bowling scene as the benchmark's test split
+    shutil.copytree(FIXTURE_ROOT / "bowling", data / "bowling")
+    runs = tmp_path / "runs"
+    begun = run_folder(runs, "bowling", "warpgs", 0)
+    begun.mkdir(parents=True)
+    (begun / "checkpoint.pt").write_bytes(b"seed 0 begun again")
+    assert records.adopt_bundled("paper-320-varied", runs, data, ROWS, ["bowling"]) == [begun]
+    assert not (begun / "checkpoint.pt").exists()
+    assert json.loads((begun / "config.json").read_text())["seed"] == 0
+    evaluation = finished_runs(ROWS, ["bowling"], [0], runs)["bowling"]["warpgs"][0]
+    assert evaluation["warpgs (trained)"]["CD"] < evaluation["stay still"]["CD"]  # the model, rolled out
+    assert records.adopt_bundled("paper-320-varied", runs, data, ROWS, ["bowling"]) == []
