@@ -33,6 +33,9 @@ def test_kept_records_come_back_where_a_run_is_not_finished(tmp_path):
     kept = records.keep("paper-320-varied", trained, finished)
     assert [p.relative_to(finished).as_posix() for p in kept] == ["paper-320-varied/bowling/gs_dynamics/seed0"]
     assert sorted(p.name for p in kept[0].iterdir()) == sorted(records.RECORDS)  # no checkpoint
+    (kept[0] / "stale.json").write_text("{}")
+    assert records.keep("paper-320-varied", trained, finished) == kept
+    assert sorted(p.name for p in kept[0].iterdir()) == sorted(records.RECORDS)  # replaced as a whole
 
     fresh = tmp_path / "fresh"
     begun = run_folder(fresh, "bowling", "GS-Dynamics*", 0)
@@ -54,23 +57,66 @@ def test_an_unknown_benchmark_is_refused(tmp_path):
 
 
 def test_the_bundled_gpu_model_is_a_run_of_its_campaign():
-    assert records.campaign_models("paper-320-varied", ROWS, ["bowling"]) == \
+    found = records.campaign_models("paper-320-varied", ROWS, ["bowling"], [0, 1, 2])
+    assert [(name, scenario, row, seed) for name, _, scenario, row, seed in found] == \
         [("paper320_varied_bowling", "bowling", "warpgs", 0)]
-    assert records.campaign_models("paper-320-varied", ROWS, ["cube_stacks"]) == []
-    assert records.campaign_models("paper-320", ROWS, ["bowling"]) == []  # trained on another data spec
-    assert records.campaign_models("paper-320-varied", {"GS-Dynamics*": ROWS["GS-Dynamics*"]}, ["bowling"]) == []
+    assert records.campaign_models("paper-320-varied", ROWS, ["cube_stacks"], [0]) == []
+    assert records.campaign_models("paper-320-varied", ROWS, ["bowling"], [1, 2]) == []  # another seed
+    assert records.campaign_models("paper-320", ROWS, ["bowling"], [0]) == []  # trained on another data spec
+    gs_only = {"GS-Dynamics*": ROWS["GS-Dynamics*"]}
+    assert records.campaign_models("paper-320-varied", gs_only, ["bowling"], [0]) == []  # another network
+    hem = {"warpgs": {"hard_example_mining": True}}  # a row the model was not trained as
+    assert records.campaign_models("paper-320-varied", hem, ["bowling"], [0]) == []
+
+
+def campaign_data(root: Path, name: str = "paper-320-varied-v1", test_split: bool = True) -> Path:
+    """The vendored bowling scene as a benchmark's test split."""
+    if test_split:
+        shutil.copytree(FIXTURE_ROOT / "bowling", root / "bowling")
+    else:
+        root.mkdir()
+    (root / "benchmark.json").write_text(json.dumps({"name": name}))
+    return root
 
 
 def test_an_adopted_bundled_model_is_a_finished_run_of_the_study(tmp_path):
-    data = tmp_path / "data"  # the vendored bowling scene as the benchmark's test split
-    shutil.copytree(FIXTURE_ROOT / "bowling", data / "bowling")
+    data = campaign_data(tmp_path / "data")
     runs = tmp_path / "runs"
     begun = run_folder(runs, "bowling", "warpgs", 0)
     begun.mkdir(parents=True)
     (begun / "checkpoint.pt").write_bytes(b"seed 0 begun again")
-    assert records.adopt_bundled("paper-320-varied", runs, data, ROWS, ["bowling"]) == [begun]
-    assert not (begun / "checkpoint.pt").exists()
+    assert records.adopt_bundled("paper-320-varied", runs, data, ROWS, ["bowling"], [0]) == [begun]
+    assert not (begun / "checkpoint.pt").exists() and not begun.with_name("seed0.staging").exists()
     assert json.loads((begun / "config.json").read_text())["seed"] == 0
     evaluation = finished_runs(ROWS, ["bowling"], [0], runs)["bowling"]["warpgs"][0]
     assert evaluation["warpgs (trained)"]["CD"] < evaluation["stay still"]["CD"]  # the model, rolled out
-    assert records.adopt_bundled("paper-320-varied", runs, data, ROWS, ["bowling"]) == []
+    assert records.adopt_bundled("paper-320-varied", runs, data, ROWS, ["bowling"], [0]) == []
+
+
+def test_a_failed_adoption_leaves_the_run_as_it_was(tmp_path):
+    runs = tmp_path / "runs"
+    begun = run_folder(runs, "bowling", "warpgs", 0)
+    begun.mkdir(parents=True)
+    (begun / "checkpoint.pt").write_bytes(b"seed 0 begun again")
+    with pytest.raises(ValueError, match="--data: .* holds 'paper-320-v1'"):  # another benchmark's data
+        records.adopt_bundled("paper-320-varied", runs, campaign_data(tmp_path / "other", "paper-320-v1"), ROWS,
+                              ["bowling"], [0])
+    with pytest.raises(ValueError):  # the benchmark's data without its test split: the evaluation fails
+        records.adopt_bundled("paper-320-varied", runs, campaign_data(tmp_path / "empty", test_split=False), ROWS,
+                              ["bowling"], [0])
+    assert (begun / "checkpoint.pt").read_bytes() == b"seed 0 begun again"
+    assert sorted(p.name for p in begun.parent.iterdir()) == ["seed0"]  # no staging folder left
+
+
+def test_the_command_line_names_a_bad_argument(tmp_path, capsys):
+    bad_rows = tmp_path / "rows.json"
+    bad_rows.write_text("{not json")
+    adopt = ["adopt", "--benchmark", "paper-320-varied", "--runs", str(tmp_path)]
+    for argv, message in [(["keep", "--benchmark", "paper-321", "--runs", str(tmp_path)], "--benchmark"),
+                          (adopt + ["--data", str(tmp_path), "--rows", str(bad_rows)], "--rows"),
+                          (adopt + ["--data", str(tmp_path), "--rows", str(bad_rows), "--scenarios", "domino"],
+                           "--scenarios"),
+                          (adopt, "needs --data")]:
+        with pytest.raises(SystemExit):
+            records.main(argv)
+        assert message in capsys.readouterr().err

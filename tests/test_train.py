@@ -253,7 +253,7 @@ def test_training_on_cuda_matches_cpu(tmp_path, fixture_scene, architecture):
         gpu = batch_loss(model.to("cuda"), [_sample_to(s, torch.device("cuda")) for s in samples], cfg)
     torch.testing.assert_close(gpu.cpu(), cpu, rtol=1e-3, atol=1e-5)
     trained = train(cfg, tmp_path / "run", progress=False)
-    assert next(trained.parameters()).is_cuda
+    assert next(trained.parameters()).is_cuda and trained.config.architecture == architecture
     assert all(torch.isfinite(p).all() for p in trained.parameters())
 
 

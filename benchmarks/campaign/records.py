@@ -2,16 +2,21 @@
 repository, and the bundled models count as finished runs.
 
     python benchmarks/campaign/records.py keep --benchmark paper-320-varied --runs RUNS
-    python benchmarks/campaign/records.py restore --benchmark paper-320-varied --runs RUNS --data DATA \
-        --rows ROWS.json --scenarios bowling --device cuda
+    python benchmarks/campaign/records.py restore --benchmark paper-320-varied --runs RUNS
+    python benchmarks/campaign/records.py adopt --benchmark paper-320-varied --runs RUNS --data DATA \
+        --rows ROWS.json --scenarios bowling --seeds 0 1 2 --device cuda
 
 ``keep`` copies each finished run's config.json, eval.json and metrics.jsonl (no checkpoint) from RUNS to
 benchmarks/campaign/finished/<benchmark>/, the same relative folders. ``restore`` puts them back into
-RUNS where a run is not finished there, and evaluates every bundled model of the campaign whose run is
-still missing: one that trained on the benchmark's data spec, on one scenario, with the architecture of
-exactly one row, at a seed. Its run folder gets the model's training config and, evaluated on DATA's test
-split, eval.json, which ``warpgs.study`` reads as a finished run: a fresh machine evaluates it in a minute
-instead of training it again. The rows' learning curves need metrics.jsonl, which an adopted model lacks.
+RUNS where a run is not finished there. ``adopt`` evaluates every bundled model of the campaign whose run
+is not finished: one that trained on the benchmark's data spec, on one of the scenarios, at one of the
+seeds, with the architecture and overrides of exactly one row. Its run folder gets the model's training
+config and, evaluated on DATA's test split with the reference predictors, eval.json, which
+``warpgs.study`` reads as a finished run: a fresh machine evaluates it in a minute instead of training
+it again (an adopted run has no metrics.jsonl, so no learning curve).
+
+A run folder that holds an unfinished run of the same (scenario, row, seed), e.g. one begun again on a
+new machine, is replaced, but only once its finished version is complete beside it.
 """
 
 from __future__ import annotations
@@ -29,105 +34,150 @@ from warpgs.utils.atomic import atomic_write
 
 FINISHED = Path(__file__).resolve().parent / "finished"
 RECORDS = ("config.json", "eval.json", "metrics.jsonl")
+SCENARIO_KEYS = ("bowling", "cube_stacks")  # per-scenario overrides in a row (warpgs.study's convention)
 
 
-def _spec_name(benchmark: str) -> str:
+def _check_benchmark(benchmark: str) -> dict:
     if benchmark not in BENCHMARKS:
         raise ValueError(f"--benchmark: expected one of {sorted(BENCHMARKS)}, got {benchmark!r}")
-    return BENCHMARKS[benchmark]["name"]
+    return BENCHMARKS[benchmark]
+
+
+def _replace_with(run: Path, build) -> None:
+    """Write a run folder beside ``run`` with ``build(folder)`` and only then put it in ``run``'s place."""
+    staging = run.with_name(run.name + ".staging")
+    shutil.rmtree(staging, ignore_errors=True)
+    try:
+        build(staging)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    if run.exists():
+        shutil.rmtree(run)
+    staging.rename(run)
 
 
 def keep(benchmark: str, runs: Path, finished: Path = FINISHED) -> list[Path]:
-    """Copy the records of every finished run under ``runs`` into ``finished/<benchmark>``."""
-    _spec_name(benchmark)
+    """Copy the records of every finished run under ``runs`` into ``finished/<benchmark>`` (a kept run's
+    folder is replaced as a whole)."""
+    _check_benchmark(benchmark)
     kept = []
     for evaluation in sorted(Path(runs).glob("*/*/seed*/eval.json")):
         run = evaluation.parent
         target = finished / benchmark / run.relative_to(runs)
-        target.mkdir(parents=True, exist_ok=True)
-        for name in RECORDS:
-            if (run / name).is_file():
-                with atomic_write(target / name) as tmp:
-                    shutil.copyfile(run / name, tmp)
+        target.parent.mkdir(parents=True, exist_ok=True)
+
+        def copy_records(folder: Path, run=run) -> None:
+            folder.mkdir()
+            for name in RECORDS:
+                if (run / name).is_file():
+                    shutil.copyfile(run / name, folder / name)
+
+        _replace_with(target, copy_records)
         kept.append(target)
     return kept
 
 
 def restore(benchmark: str, runs: Path, finished: Path = FINISHED) -> list[Path]:
     """Put the kept records back into ``runs`` where a run is not finished there."""
-    _spec_name(benchmark)
+    _check_benchmark(benchmark)
     restored = []
     for evaluation in sorted((finished / benchmark).glob("*/*/seed*/eval.json")):
         kept = evaluation.parent
         run = Path(runs) / kept.relative_to(finished / benchmark)
         if (run / "eval.json").is_file():
             continue
-        if run.exists():  # a run begun here again: the kept record is the finished one
-            shutil.rmtree(run)
-        shutil.copytree(kept, run)
+        run.parent.mkdir(parents=True, exist_ok=True)
+        _replace_with(run, lambda folder, kept=kept: shutil.copytree(kept, folder))
         restored.append(run)
     return restored
 
 
-def campaign_models(benchmark: str, rows: dict, scenarios: list[str]) -> list[tuple[str, str, str, int]]:
-    """(bundled name, scenario, row, seed) of every bundled model that is a run of this campaign."""
-    spec = _spec_name(benchmark)
-    architectures: dict[str, list[str]] = {}
-    for row, overrides in rows.items():
-        architectures.setdefault(overrides.get("model", {}).get("architecture", "warpgs"), []).append(row)
+def _holds(config: dict, overrides: dict) -> bool:
+    """Whether ``config`` has every value of the (nested) ``overrides``."""
+    return all(isinstance(config.get(k), dict) and _holds(config[k], v) if isinstance(v, dict)
+               else config.get(k) == v for k, v in overrides.items())
+
+
+def campaign_models(benchmark: str, rows: dict, scenarios: list[str], seeds: list[int]) -> list[tuple]:
+    """(bundled name, its description, scenario, row, seed) of every bundled model that is a run of this
+    campaign among ``scenarios`` and ``seeds``."""
+    spec = _check_benchmark(benchmark)
     found = []
     for name in bundled_checkpoints():
         _, info = resolve_checkpoint(name)
-        config = info.get("train_config", {})
-        scenario = info.get("scenarios", [None])
-        matching = architectures.get(config.get("model", {}).get("architecture", "warpgs"), [])
-        if (info.get("data", {}).get("spec") == spec and len(scenario) == 1 and scenario[0] in scenarios
-                and len(matching) == 1 and isinstance(config.get("seed"), int)):
-            found.append((name, scenario[0], matching[0], config["seed"]))
+        config, trained_on = info.get("train_config", {}), info.get("scenarios", [])
+        if info.get("data", {}).get("spec") != spec["name"] or len(trained_on) != 1 \
+                or trained_on[0] not in scenarios or config.get("seed") not in seeds:
+            continue
+        scenario = trained_on[0]
+        architecture = config.get("model", {}).get("architecture")
+        matching = [row for row, overrides in rows.items()
+                    if overrides.get("model", {}).get("architecture", "warpgs") == architecture
+                    and _holds(config, {k: v for k, v in overrides.items() if k not in SCENARIO_KEYS})
+                    and _holds(config, overrides.get(scenario, {}))]
+        if len(matching) == 1:
+            found.append((name, info, scenario, matching[0], config["seed"]))
     return found
 
 
-def adopt_bundled(benchmark: str, runs: Path, data: Path, rows: dict, scenarios: list[str],
+def adopt_bundled(benchmark: str, runs: Path, data: Path, rows: dict, scenarios: list[str], seeds: list[int],
                   device: str = "cpu") -> list[Path]:
     """Evaluate the campaign's bundled models whose run folders under ``runs`` are not finished."""
+    spec = _check_benchmark(benchmark)
+    record = Path(data) / "benchmark.json"
+    built = json.loads(record.read_text()).get("name") if record.is_file() else None
+    if built != spec["name"]:
+        raise ValueError(f"--data: {data} holds {built!r} (its benchmark.json), not {spec['name']!r}: the bundled "
+                         f"models are scored on the campaign's own test split")
     adopted = []
-    for name, scenario, row, seed in campaign_models(benchmark, rows, scenarios):
+    for name, info, scenario, row, seed in campaign_models(benchmark, rows, scenarios, seeds):
         run = run_folder(runs, scenario, row, seed)
         if (run / "eval.json").is_file():
             continue
-        if run.exists():  # begun here again: the bundled model is the finished run
-            shutil.rmtree(run)
-        run.mkdir(parents=True)
-        _, info = resolve_checkpoint(name)
-        with atomic_write(run / "config.json") as tmp:
-            tmp.write_text(json.dumps(info["train_config"], indent=1) + "\n")
-        evaluate_checkpoint(name, data, run, [scenario], progress=False, device=device, videos=False)
+        run.parent.mkdir(parents=True, exist_ok=True)
+
+        def evaluate(folder: Path, name=name, info=info, scenario=scenario) -> None:
+            folder.mkdir()
+            with atomic_write(folder / "config.json") as tmp:
+                tmp.write_text(json.dumps(info["train_config"], indent=1) + "\n")
+            evaluate_checkpoint(name, data, folder, [scenario], progress=False, device=device, videos=False)
+
+        _replace_with(run, evaluate)
         adopted.append(run)
     return adopted
 
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("action", choices=("keep", "restore"))
+    p.add_argument("action", choices=("keep", "restore", "adopt"))
     p.add_argument("--benchmark", required=True, help=f"a name of {sorted(BENCHMARKS)}")
     p.add_argument("--runs", type=Path, required=True, help="the campaign's run folders")
-    p.add_argument("--data", type=Path, help="restore: the benchmark's data root (its test split evaluates "
-                                             "the bundled models)")
-    p.add_argument("--rows", type=Path, help="restore: the rows JSON the study trains")
-    p.add_argument("--scenarios", nargs="+", default=["bowling", "cube_stacks"])
+    p.add_argument("--data", type=Path, help="adopt: the benchmark's data root (its test split scores the models)")
+    p.add_argument("--rows", type=Path, help="adopt: the rows JSON the study trains")
+    p.add_argument("--scenarios", nargs="+", default=list(SCENARIO_KEYS))
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--device", default="cpu")
     a = p.parse_args(argv)
     try:
         if a.action == "keep":
             for run in keep(a.benchmark, a.runs):
                 print(f"kept {run}")
-            return
-        if a.data is None or a.rows is None:
-            p.error("restore needs --data and --rows")
-        for run in restore(a.benchmark, a.runs):
-            print(f"restored {run} (finished on an earlier machine)")
-        for run in adopt_bundled(a.benchmark, a.runs, a.data, json.loads(a.rows.read_text()), a.scenarios, a.device):
-            print(f"adopted {run}: a bundled model, evaluated on {a.data}")
+        elif a.action == "restore":
+            for run in restore(a.benchmark, a.runs):
+                print(f"restored {run} (finished on an earlier machine)")
+        else:
+            if a.data is None or a.rows is None:
+                p.error("adopt needs --data and --rows")
+            unknown = sorted(set(a.scenarios) - set(_check_benchmark(a.benchmark)["scenes"]))
+            if unknown:
+                p.error(f"--scenarios: {unknown} are not scenarios of {a.benchmark}")
+            try:
+                rows = json.loads(a.rows.read_text())
+            except (OSError, json.JSONDecodeError) as e:
+                p.error(f"--rows: {a.rows}: not a readable JSON file of rows ({e})")
+            for run in adopt_bundled(a.benchmark, a.runs, a.data, rows, a.scenarios, a.seeds, a.device):
+                print(f"adopted {run}: a bundled model, evaluated on {a.data}")
     except ValueError as e:
         p.error(str(e))
 

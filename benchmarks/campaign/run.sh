@@ -41,15 +41,6 @@ nvidia-smi --query-gpu=name,memory.total --format=csv,noheader >> "$LOGS/gpu.txt
 monitor=$!
 trap 'kill $monitor 2>/dev/null || true; tar -czf "$PACK" "$RUNS" "$LOGS" && echo "campaign: packed $PACK"' EXIT
 
-for scenario in $SCENARIOS; do
-    if ! timeout $(( CALL_SECONDS - MARGIN_SECONDS - (SECONDS - start) )) python -m warpgs.data.generate \
-            --benchmark "$BENCHMARK" --scenario "$scenario" --out "$DATA" --workers 16 --device cuda 2>&1 \
-            | tr '\r' '\n' | tail -n 3; then
-        echo "campaign: the data is not complete yet after $(( SECONDS - start )) s; call again to go on"
-        exit 0
-    fi
-done
-echo "campaign: data ready after $(( SECONDS - start )) s ($(du -sh "$DATA" | cut -f1))"
 python - "$LOGS/rows.json" "$ROWS" <<'PY'
 import json, sys
 rows = json.load(open("benchmarks/campaign/both.json"))
@@ -59,22 +50,36 @@ if unknown:
     sys.exit(f"ROWS names {unknown}, not rows of benchmarks/campaign/both.json ({list(rows)})")
 json.dump({n: rows[n] for n in names}, open(sys.argv[1], "w"))
 PY
-# Runs finished on earlier machines (their records in the repository) and the bundled models of this
-# campaign count as finished: put back and evaluated, not trained again.
-python benchmarks/campaign/records.py restore --benchmark "$BENCHMARK" --runs "$RUNS" --data "$DATA" \
-    --rows "$LOGS/rows.json" --scenarios $SCENARIOS --device cuda 2>&1 | tee -a "$LOGS/study.log" \
-    || echo "campaign: restoring the finished runs failed (see above); training goes on"
+for scenario in $SCENARIOS; do
+    if ! timeout $(( CALL_SECONDS - MARGIN_SECONDS - (SECONDS - start) )) python -m warpgs.data.generate \
+            --benchmark "$BENCHMARK" --scenario "$scenario" --out "$DATA" --workers 16 --device cuda 2>&1 \
+            | tr '\r' '\n' | tail -n 3; then
+        echo "campaign: the data is not complete yet after $(( SECONDS - start )) s; call again to go on"
+        exit 0
+    fi
+done
+echo "campaign: data ready after $(( SECONDS - start )) s ($(du -sh "$DATA" | cut -f1))"
+# Runs finished on earlier machines (their records in the repository) count as finished, and so do
+# the bundled models of this campaign among the call's rows and seeds, evaluated here (a soft step: a
+# failure there leaves them to be trained).
+export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}"  # the records script imports warpgs from the tree
+timeout 60 python benchmarks/campaign/records.py restore --benchmark "$BENCHMARK" --runs "$RUNS" | tee -a "$LOGS/study.log"
+timeout $(( CALL_SECONDS - MARGIN_SECONDS - (SECONDS - start) )) python benchmarks/campaign/records.py adopt \
+    --benchmark "$BENCHMARK" --runs "$RUNS" --data "$DATA" --rows "$LOGS/rows.json" --scenarios $SCENARIOS \
+    --seeds $SEEDS --device cuda 2>&1 | tee -a "$LOGS/study.log" \
+    || echo "campaign: adopting the bundled models failed (see above); they will be trained"
 left=$(( CALL_SECONDS - MARGIN_SECONDS - (SECONDS - start) ))
 if (( left < 60 )); then
     echo "campaign: ${left} s left, too little to train; call again"
     exit 0
 fi
+report=$(echo "report ${ROWS:-all rows} seeds $SEEDS" | tr -c 'A-Za-z0-9\n' '_')  # a call's selection: its own report
 minutes=$(python -c "print(round($left / 60, 2))")
 common=(--scale paper --data "$DATA" --runs "$RUNS" --stop-after-minutes "$minutes" --scenarios $SCENARIOS
         --set device=cuda --set epochs=5 --set samples_per_scene=4 --set loader_workers=$WORKERS
         --set hard_example_mining=false --parallel 1)
 python -m warpgs.study --rows "$LOGS/rows.json" --seeds $SEEDS \
-    --out "$LOGS/report" "${common[@]}" >> "$LOGS/study.log" 2>&1 || echo "campaign: the study exited with an error (see $LOGS)"
+    --out "$LOGS/$report" "${common[@]}" >> "$LOGS/study.log" 2>&1 || echo "campaign: the study exited with an error (see $LOGS)"
 tail -n 20 "$LOGS/study.log"
 shopt -s nullglob  # no run folder yet: no summary line
 for metrics in "$RUNS"/*/*/*/metrics.jsonl; do  # where the steps' time went: loader wait against the step
