@@ -22,19 +22,19 @@ new machine, is replaced, but only once its finished version is complete beside 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import shutil
 from pathlib import Path
 
 from warpgs.data.generate import BENCHMARKS
 from warpgs.eval.evaluate import evaluate_checkpoint
-from warpgs.model import bundled_checkpoints, resolve_checkpoint
-from warpgs.study.runner import run_folder
+from warpgs.model import ModelConfig, bundled_checkpoints, resolve_checkpoint
+from warpgs.study.runner import row_overrides, run_folder
 from warpgs.utils.atomic import atomic_write
 
 FINISHED = Path(__file__).resolve().parent / "finished"
 RECORDS = ("config.json", "eval.json", "metrics.jsonl")
-SCENARIO_KEYS = ("bowling", "cube_stacks")  # per-scenario overrides in a row (warpgs.study's convention)
 
 
 def _check_benchmark(benchmark: str) -> dict:
@@ -66,16 +66,16 @@ def keep(benchmark: str, runs: Path, finished: Path = FINISHED) -> list[Path]:
         run = evaluation.parent
         target = finished / benchmark / run.relative_to(runs)
         target.parent.mkdir(parents=True, exist_ok=True)
-
-        def copy_records(folder: Path, run=run) -> None:
-            folder.mkdir()
-            for name in RECORDS:
-                if (run / name).is_file():
-                    shutil.copyfile(run / name, folder / name)
-
-        _replace_with(target, copy_records)
+        _replace_with(target, functools.partial(_copy_records, run))
         kept.append(target)
     return kept
+
+
+def _copy_records(run: Path, folder: Path) -> None:
+    folder.mkdir()
+    for name in RECORDS:
+        if (run / name).is_file():
+            shutil.copyfile(run / name, folder / name)
 
 
 def restore(benchmark: str, runs: Path, finished: Path = FINISHED) -> list[Path]:
@@ -112,10 +112,12 @@ def campaign_models(benchmark: str, rows: dict, scenarios: list[str], seeds: lis
             continue
         scenario = trained_on[0]
         architecture = config.get("model", {}).get("architecture")
-        matching = [row for row, overrides in rows.items()
-                    if overrides.get("model", {}).get("architecture", "warpgs") == architecture
-                    and _holds(config, {k: v for k, v in overrides.items() if k not in SCENARIO_KEYS})
-                    and _holds(config, overrides.get(scenario, {}))]
+        matching = []
+        for row, overrides in rows.items():
+            on_scenario = row_overrides(overrides, scenario)
+            row_architecture = on_scenario.get("model", {}).get("architecture", ModelConfig().architecture)
+            if row_architecture == architecture and _holds(config, on_scenario):
+                matching.append(row)
         if len(matching) == 1:
             found.append((name, info, scenario, matching[0], config["seed"]))
     return found
@@ -155,7 +157,7 @@ def main(argv=None) -> None:
     p.add_argument("--runs", type=Path, required=True, help="the campaign's run folders")
     p.add_argument("--data", type=Path, help="adopt: the benchmark's data root (its test split scores the models)")
     p.add_argument("--rows", type=Path, help="adopt: the rows JSON the study trains")
-    p.add_argument("--scenarios", nargs="+", default=list(SCENARIO_KEYS))
+    p.add_argument("--scenarios", nargs="+", default=["bowling", "cube_stacks"])
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--device", default="cpu")
     a = p.parse_args(argv)

@@ -17,8 +17,8 @@ from ..utils.checks import check_int
 from ..utils.distributed import resolve_device
 from ..utils.typed_config import build, merge
 
-__all__ = ["ABLATION_ROWS", "RESULT_ROWS", "ROW_SETS", "SCALES", "finished_runs", "run_folder", "run_study",
-           "scaling_rows"]
+__all__ = ["ABLATION_ROWS", "RESULT_ROWS", "ROW_SETS", "SCALES", "finished_runs", "row_overrides", "run_folder",
+           "run_study", "scaling_rows"]
 
 # The paper's ablation table, top to bottom (Pos. loss, Rend. loss, O-centric, Disc. ID, P. fit, HEM),
 # then GS-Dynamics*. Per-scenario overrides: {"scenario": {...}}.
@@ -53,9 +53,14 @@ SCALES = {
 }
 
 
+def row_overrides(row: dict, scenario: str) -> dict:
+    """A row's TrainConfig overrides on ``scenario``: its common ones, then its ``{scenario: {...}}`` ones."""
+    common = {k: v for k, v in row.items() if k not in ("bowling", "cube_stacks")}
+    return merge(common, row.get(scenario, {}))
+
+
 def _row_config(base: dict, row: dict, scenario: str, seed: int, data: str | None) -> TrainConfig:
-    over = {k: v for k, v in row.items() if k not in ("bowling", "cube_stacks")}
-    values = merge(merge(base, over), row.get(scenario, {}))
+    values = merge(base, row_overrides(row, scenario))
     return build(TrainConfig, {**values, "scenarios": (scenario,), "seed": seed, "data": data})
 
 
