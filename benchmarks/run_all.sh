@@ -18,3 +18,4 @@ run step_paper python benchmarks/step.py --device cuda --model paper --sizes 100
 run raster python benchmarks/raster.py --device cuda --sizes 100000 1000000 --width 640 --height 480 --repeats 5 --profile 100000
 run train python benchmarks/train.py --device cuda --profile
 run train_tf32 python benchmarks/train.py --device cuda --matmul-precision high
+run loader python benchmarks/loader.py --device cuda --workers 12

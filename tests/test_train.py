@@ -3,7 +3,12 @@
 import dataclasses
 import json
 import math
+import multiprocessing as mp
+import os
 import shutil
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -23,7 +28,7 @@ from warpgs.train import (
     position_loss,
     train,
 )
-from warpgs.train.loop import _epoch_loader, _sample_to
+from warpgs.train.loop import _loader_worker, _sample_to, _WindowReader
 from warpgs.utils.typed_config import build, merge
 
 
@@ -215,6 +220,22 @@ def test_run_folder_is_not_clobbered_and_resume_logs_no_step_twice(tiny_root, tm
     assert steps == [1, 2, 3, 4]
 
 
+def test_resume_drops_a_metrics_line_cut_short_and_refuses_a_bad_one_before_the_last(tiny_root, tmp_path):
+    # A call killed while appending a record leaves half a line at the end: the run goes on without it.
+    run = tmp_path / "r"
+    cfg = tiny_config(tiny_root, validation_scenes=0)
+    train(cfg, run, stop_after_steps=3, progress=False)
+    log = run / "metrics.jsonl"
+    good = log.read_text()
+    log.write_text(good + '{"epoch": 1, "step": 4, "lo')
+    train(cfg, run, resume=True, progress=False)
+    lines = log.read_text().splitlines()
+    assert [json.loads(line)["step"] for line in lines if "event" not in json.loads(line)] == [1, 2, 3, 4]
+    log.write_text('{"step": 1, "lo\n' + good)
+    with pytest.raises(ValueError, match=r"line 1 of .*metrics.jsonl is not JSON"):
+        train(cfg, run, resume=True, progress=False)
+
+
 def test_validation_every_epoch_and_learning_curve(tmp_path, tiny_root):
     root = tmp_path / "data"
     for number in ("00000", "00001"):
@@ -257,6 +278,24 @@ def test_training_on_cuda_matches_cpu(tmp_path, fixture_scene, architecture):
     assert all(torch.isfinite(p).all() for p in trained.parameters())
 
 
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+def test_spawned_run_long_loader_workers_on_cuda_change_nothing(tmp_path, fixture_scene):
+    # On CUDA the workers are spawned, kept over the epochs and hard-example scoring, and see no GPU.
+    import warp as wp
+
+    if not wp.is_cpu_available():
+        pytest.skip("Warp was built without its CPU compiler (warp-clang): the scene reader's kernels cannot run")
+    root = tmp_path / "data"
+    shutil.copytree(fixture_scene, root / "bowling" / "train" / "scene_00000")
+    cfg = tiny_config(root, device="cuda", epochs=2, samples_per_scene=2)
+    alone = train(cfg, tmp_path / "alone", progress=False)
+    workers = train(dataclasses.replace(cfg, loader_workers=2), tmp_path / "workers", progress=False)
+    assert mp.active_children() == []  # the run's workers stopped with it
+    for (name, a), b in zip(alone.state_dict().items(), workers.state_dict().values()):
+        torch.testing.assert_close(a, b, rtol=1e-3, atol=1e-5, msg=name)  # CUDA atomics: sums in any order
+
+
 def test_paper_preset_per_scenario_on_the_released_layout_from_the_command_line(fixture_scene, tmp_path, capsys):
     from warpgs.eval.__main__ import main as eval_main
     from warpgs.train.__main__ import main as train_main
@@ -287,16 +326,61 @@ def test_spawned_loader_workers_read_the_windows_the_loop_reads(tiny_root):
     # Training on CUDA spawns the workers (a forked one inherits Warp's CUDA context): the datasets must
     # survive pickling and give the same samples. The device only picks the start method here.
     ds = SceneDataset(tiny_root, "bowling", "train", 2)
-    batches, shards = [(0, [0, 3]), (0, [1, 2])], [[0, 1], [1]]
-    alone = list(_epoch_loader([ds], batches, shards, 0, torch.device("cpu")))
-    spawned_loader = _epoch_loader([ds], batches, shards, 2, torch.device("cuda"))
-    assert spawned_loader.multiprocessing_context.get_start_method() == "spawn"
-    spawned = list(spawned_loader)
-    assert [len(b) for b in spawned] == [2, 1]
-    for a_batch, b_batch in zip(alone, spawned):
+    keys = [(0, [0, 3]), (0, [2])]
+    alone = list(_WindowReader([ds], 0, torch.device("cpu")).read(keys))
+    spawned = _WindowReader([ds], 2, torch.device("cuda"))
+    try:
+        assert spawned.loader.multiprocessing_context.get_start_method() == "spawn"
+        batches = list(spawned.read(keys))
+    finally:
+        spawned.close()
+    assert [len(b) for b in batches] == [2, 1]
+    for a_batch, b_batch in zip(alone, batches):
         for a, b in zip(a_batch, b_batch):
             assert (a.scene, a.start) == (b.scene, b.start)
             torch.testing.assert_close(a.positions, b.positions, rtol=0, atol=0)
+
+
+def test_loader_workers_last_the_run_and_read_each_pass_they_are_given(tiny_root):
+    # One set of workers for the run: a pass left unfinished (the loop stopping at the epoch's last
+    # batch, a zip ending first) does not hold up the next, which reads its own keys; close() stops them.
+    ds = SceneDataset(tiny_root, "bowling", "train", 2)
+    reader = _WindowReader([ds], 2, torch.device("cpu"))
+    try:
+        first = next(reader.read([(0, [1]), (0, [0, 2]), (0, [3])]))
+        assert [s.start for s in first] == [ds.windows[1][1]]
+        assert len(mp.active_children()) == 2
+        second = list(reader.read([(0, [2, 0])]))
+        assert len(second) == 1 and [(s.scene, s.start) for s in second[0]] == [(ds.scenes[i].name, start)
+                                                         for i, start in (ds.windows[2], ds.windows[0])]
+        assert len(mp.active_children()) == 2  # the same two processes
+    finally:
+        reader.close()
+    assert mp.active_children() == []
+
+
+def test_the_loader_benchmark_times_every_loader():
+    bench = Path(__file__).resolve().parents[1] / "benchmarks" / "loader.py"
+    done = subprocess.run([sys.executable, str(bench), "--device", "cpu", "--workers", "1", "--scenes", "1",
+                           "--batch", "2", "--passes", "2"], capture_output=True, text=True, timeout=600,
+                          cwd=bench.parent)
+    assert done.returncode == 0, done.stderr[-3000:]
+    rows = [line for line in done.stdout.splitlines() if line.startswith("| ") and "[s]" not in line]
+    assert [r.split(" | ")[0][2:] for r in rows] == ["run-long workers (warpgs.train)",
+                                                     "workers every pass, GPUs hidden",
+                                                     "workers every pass, GPUs visible to them"]
+    assert all(float(v) >= 0 for r in rows for v in r.strip("| ").split(" | ")[1:])
+
+
+def test_a_spawned_loader_worker_hides_the_gpus(monkeypatch):
+    # It reads on the CPU; a worker holding a CUDA context aborted at its exit on an H200.
+    monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "0")
+    threads = torch.get_num_threads()
+    try:
+        _loader_worker(0, spawned=True)
+        assert os.environ["CUDA_VISIBLE_DEVICES"] == "" and torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(threads)
 
 
 def test_loader_workers_and_batched_mining_change_nothing(tiny_root, tmp_path):

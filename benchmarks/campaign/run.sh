@@ -25,11 +25,13 @@ RUNS=${RUNS:-runs/study-$BENCHMARK}
 SCENARIOS=${SCENARIOS:-bowling cube_stacks}  # a subset builds and trains only those (the rest in a later call)
 LOGS=${LOGS:-runs/campaign-logs-$BENCHMARK}
 MARGIN_SECONDS=${MARGIN_SECONDS:-75}  # the last steps, checkpoints and an evaluation after the budget
+PACK_SECONDS=${PACK_SECONDS:-20}  # kept for packing at the end of the call, whatever the runs do
 RESUME=${RESUME:-}  # a tarball a call before wrote ($PACK), or nothing for a fresh campaign
 PACK=${PACK:-runs/campaign.tgz}
 WORKERS=${WORKERS:-12}
 SEEDS=${SEEDS:-0 1 2}
 ROWS=${ROWS:-}  # names of rows in both.json to train in this call (default: all), e.g. ROWS="GS-Dynamics*"
+export PYTHONUNBUFFERED=1  # a step stopped by its timeout still shows what it printed
 start=$SECONDS
 if [ -n "$RESUME" ]; then
     tar -xzf "$RESUME"
@@ -78,8 +80,11 @@ minutes=$(python -c "print(round($left / 60, 2))")
 common=(--scale paper --data "$DATA" --runs "$RUNS" --stop-after-minutes "$minutes" --scenarios $SCENARIOS
         --set device=cuda --set epochs=5 --set samples_per_scene=4 --set loader_workers=$WORKERS
         --set hard_example_mining=false --parallel 1)
-python -m warpgs.study --rows "$LOGS/rows.json" --seeds $SEEDS \
-    --out "$LOGS/$report" "${common[@]}" >> "$LOGS/study.log" 2>&1 || echo "campaign: the study exited with an error (see $LOGS)"
+# The runs stop themselves at the budget; the hard limit keeps PACK_SECONDS for the pack however they
+# end (a call the device tool cuts off returns no tarball: seen when a run's exit took a minute).
+timeout -k 5 $(( CALL_SECONDS - PACK_SECONDS - (SECONDS - start) )) python -m warpgs.study --rows "$LOGS/rows.json" \
+    --seeds $SEEDS --out "$LOGS/$report" "${common[@]}" >> "$LOGS/study.log" 2>&1 \
+    || echo "campaign: the study exited with an error or was stopped at the call's limit (see $LOGS)"
 tail -n 20 "$LOGS/study.log"
 shopt -s nullglob  # no run folder yet: no summary line
 for metrics in "$RUNS"/*/*/*/metrics.jsonl; do  # where the steps' time went: loader wait against the step

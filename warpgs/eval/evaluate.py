@@ -115,14 +115,15 @@ def evaluate_predictor(predict, dataset: SceneDataset, progress: bool = False, v
                 diverged[scene.name] = {"step": e.step + 1, "extent_m": e.extent}
         video, per_frame = [], []
         for k in range(steps if images else 0):
-            with torch.no_grad():
-                rgb = render(g_dev.replace(means=pred_x[k], quats=pred_q[k]), cams).rgb.cpu()
-            target = scene.images(3 + k)
-            p = psnr(rgb, target)
-            psnrs.append(p)
-            per_frame.append(float(p.mean()))
-            ssims.append(ssim(rgb, target))
-            video.append(torch.cat([torch.cat(list(target), 1), torch.cat(list(rgb), 1)], 0))
+            with torch.no_grad():  # scored where it was rendered: on a GPU machine SSIM on the CPU cost more
+                rgb = render(g_dev.replace(means=pred_x[k], quats=pred_q[k]), cams).rgb
+                target = scene.images(3 + k).to(rgb.device)
+                p = psnr(rgb, target).cpu()
+                psnrs.append(p)
+                per_frame.append(float(p.mean()))
+                ssims.append(ssim(rgb, target).cpu())
+            if video_dir is not None:
+                video.append(torch.cat([torch.cat(list(target), 1), torch.cat(list(rgb), 1)], 0).cpu())
         curves.append(per_frame)
         if video_dir is not None and images:
             _video(Path(video_dir) / f"{scene.name}.mp4", video)

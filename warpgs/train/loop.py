@@ -193,10 +193,20 @@ def _claim_run_folder(run_dir: Path, resume: bool, overwrite: bool, writer: bool
 
 
 def _metrics_up_to(log: Path, step: int) -> None:
-    """Keep only the records of steps <= ``step`` (what the checkpoint holds), so a resumed run repeats none."""
+    """Keep only the records of steps <= ``step`` (what the checkpoint holds), so a resumed run repeats none.
+    A last line cut short (the process killed while appending it) is dropped; a bad line before it is an error."""
     if not log.exists():
         return
-    kept = [line for line in log.read_text().splitlines() if line.strip() and json.loads(line).get("step", 0) <= step]
+    lines = [line for line in log.read_text().splitlines() if line.strip()]
+    records = []
+    for k, line in enumerate(lines):
+        try:
+            records.append((line, json.loads(line)))
+        except json.JSONDecodeError as e:
+            if k < len(lines) - 1:
+                raise ValueError(f"--resume: line {k + 1} of {log} is not JSON ({e}); only a last line cut "
+                                 f"short is dropped") from None
+    kept = [line for line, record in records if record.get("step", 0) <= step]
     with atomic_write(log) as tmp:
         tmp.write_text("".join(line + "\n" for line in kept))
 
@@ -268,10 +278,11 @@ def _train(cfg: TrainConfig, run_dir: Path, world: World, resume: bool, overwrit
         from torch.utils.tensorboard import SummaryWriter
 
         run.board = SummaryWriter(str(run_dir / "tensorboard"))
-    for epoch in range(run.start_epoch, cfg.epochs):
-        if _train_epoch(run, datasets, epoch, max_cameras):
-            return run.model  # stopped before the epoch's end: stop_after_steps or the time budget
-        _end_epoch(run, datasets, val_sets, epoch)
+    with contextlib.closing(_WindowReader(datasets, cfg.loader_workers, world.device)) as run.reader:
+        for epoch in range(run.start_epoch, cfg.epochs):
+            if _train_epoch(run, datasets, epoch, max_cameras):
+                return run.model  # stopped before the epoch's end: stop_after_steps or the time budget
+            _end_epoch(run, datasets, val_sets, epoch)
     run.close_board()
     if world.is_main:
         run.model.save(run_dir / "model.pt")
@@ -316,6 +327,7 @@ class _Run:
     skipped: int = 0
     bad_in_a_row: int = 0
     board: object | None = None  # TensorBoard's SummaryWriter (rank 0)
+    reader: _WindowReader | None = None  # the loader workers, while the run trains
 
     @property
     def ckpt_path(self) -> Path:
@@ -430,8 +442,8 @@ def _train_epoch(run: _Run, datasets: list[SceneDataset], epoch: int, max_camera
     for b in order[:first]:  # batches done before the checkpoint: replay their draws, read nothing
         _batch_draws(epoch_rng, batches[b], cfg, max_cameras)
     shards = [world.shard(list(range(len(batches[b][1])))) for b in order]
-    loader = _epoch_loader(datasets, [batches[b] for b in order[first:]], shards[first:], cfg.loader_workers,
-                           world.device)
+    loader = run.reader.read([(batches[b][0], [batches[b][1][i] for i in mine])
+                              for b, mine in zip(order[first:], shards[first:])])
     bar = tqdm(zip(range(first, len(order)), order[first:], shards[first:], loader), total=len(order),
                initial=first, desc=f"epoch {epoch + 1}/{cfg.epochs}", disable=not run.progress)
     run.model.train()
@@ -538,7 +550,7 @@ def _end_epoch(run: _Run, datasets: list[SceneDataset], val_sets: list, epoch: i
     rank 0 the validation scores, the learning curve and the checkpoint."""
     cfg, world = run.cfg, run.world
     if cfg.hard_example_mining:
-        run.weights = _score_windows(run.model, datasets, cfg, world)
+        run.weights = _score_windows(run.model, datasets, run.reader, cfg, world)
     digests = world.gather(digest(run.model.state_dict()))
     if len(set(digests)) != 1:
         raise RuntimeError(f"ranks hold different parameters after epoch {epoch + 1}: {digests}")
@@ -560,64 +572,94 @@ def _end_epoch(run: _Run, datasets: list[SceneDataset], val_sets: list, epoch: i
         run.write_checkpoint(epoch + 1, 0)
 
 
-class _EpochWindows(torch.utils.data.Dataset):
-    """Item k: this rank's samples of the epoch's k-th batch, in the order the training loop takes them."""
+class _Windows(torch.utils.data.Dataset):
+    """Item ``(d, windows)``: the samples of windows ``windows`` of dataset ``d``, in that order."""
 
-    def __init__(self, datasets: list[SceneDataset], batches: list, shards: list):
-        self.datasets, self.batches, self.shards = datasets, batches, shards
+    def __init__(self, datasets: list[SceneDataset]):
+        self.datasets = datasets
+
+    def __getitem__(self, key: tuple[int, tuple[int, ...]]) -> list[Sample]:
+        d, windows = key
+        return [self.datasets[d][w] for w in windows]
+
+
+class _Keys(torch.utils.data.Sampler):
+    """The keys of the reader's current pass (the loader asks for them afresh at each pass)."""
+
+    def __init__(self):
+        self.keys: list = []
+
+    def __iter__(self):
+        return iter(list(self.keys))
 
     def __len__(self) -> int:
-        return len(self.batches)
-
-    def __getitem__(self, k: int) -> list[Sample]:
-        d, windows = self.batches[k]
-        return [self.datasets[d][int(windows[i])] for i in self.shards[k]]
+        return len(self.keys)
 
 
 def _as_is(samples: list[Sample]) -> list[Sample]:
     return samples
 
 
-def _one_thread_worker(_worker: int, spawned: bool) -> None:
+def _loader_worker(_worker: int, spawned: bool) -> None:
     """A loader worker computes on one thread: torch's and OpenCV's pools default to every core, so 12
     workers would each start 16 threads beside the training process. Only a spawned worker resizes
     OpenCV's pool: in a forked one the parent's pool threads are gone and may have held its lock
-    (seen: the forked workers of a CPU run hung)."""
+    (seen: the forked workers of a CPU run hung). A spawned worker also hides the GPUs before Warp
+    starts in it: it reads on the CPU, and a worker holding a CUDA context aborted at its exit on an
+    H200 ("terminate called without an active exception"), its loader then waiting out the join
+    timeout of every worker (about 60 s between epochs with 12 workers)."""
     torch.set_num_threads(1)
     if spawned:
+        import os
+
         import cv2
 
+        os.environ["CUDA_VISIBLE_DEVICES"] = ""
         cv2.setNumThreads(1)
 
 
-def _epoch_loader(datasets, batches, shards, workers: int, device: torch.device) -> torch.utils.data.DataLoader:
-    """The epoch's samples, read by ``workers`` processes ahead of the loop (0: in the loop). Reading has
-    no randomness, so the samples, and the run, are the same for any number of workers.
+class _WindowReader:
+    """Reads batches of windows in ``workers`` processes ahead of the loop (0: in the loop), the same
+    processes for the whole run: ``read(keys)`` hands them the next pass (an epoch, or hard-example
+    scoring), so no pass waits for workers to start or stop. Reading has no randomness, so the samples,
+    and the run, are the same for any number of workers. ``close()`` stops the workers.
 
     Training on CUDA, the workers are spawned, not forked: a forked child inherits Warp's CUDA context,
     and its CPU kernels (the id denoising) then fail to make it current ("Warp CUDA error 3"), seen on
     an H100 with 4 workers."""
-    context = "spawn" if workers and torch.device(device).type == "cuda" else None
-    return torch.utils.data.DataLoader(_EpochWindows(datasets, batches, shards), batch_size=None, shuffle=False,
-                                       num_workers=workers, collate_fn=_as_is,
-                                       worker_init_fn=functools.partial(_one_thread_worker, spawned=context == "spawn"),
-                                       prefetch_factor=4 if workers else None, multiprocessing_context=context)
+
+    def __init__(self, datasets: list[SceneDataset], workers: int, device: torch.device):
+        context = "spawn" if workers and torch.device(device).type == "cuda" else None
+        self._keys = _Keys()
+        self.loader = torch.utils.data.DataLoader(
+            _Windows(datasets), batch_size=None, sampler=self._keys, num_workers=workers, collate_fn=_as_is,
+            worker_init_fn=functools.partial(_loader_worker, spawned=context == "spawn"),
+            prefetch_factor=4 if workers else None, persistent_workers=workers > 0, multiprocessing_context=context)
+
+    def read(self, keys: list[tuple[int, tuple[int, ...]]]):
+        """An iterator over the samples of ``keys`` (see ``_Windows``), one list a key."""
+        self._keys.keys = [(int(d), tuple(int(w) for w in windows)) for d, windows in keys]
+        return iter(self.loader)
+
+    def close(self) -> None:
+        iterator = self.loader._iterator  # the persistent workers' iterator (None: none started)
+        self.loader._iterator = None
+        if iterator is not None:
+            iterator._shutdown_workers()
 
 
-def _score_windows(model: DynamicsModel, datasets, cfg: TrainConfig, world: World) -> list:
+def _score_windows(model: DynamicsModel, datasets, reader: _WindowReader, cfg: TrainConfig, world: World) -> list:
     """Hard-example mining: every window's loss, as sampling weights per scene (windows shared out over ranks,
     scored ``batch_size`` at a time)."""
     model.eval()
     weights = []
     with torch.no_grad():
-        for ds in datasets:
+        for d, ds in enumerate(datasets):
             sizes = ds.window_counts
             flat = torch.zeros(len(ds.windows), dtype=torch.float64)
             mine = world.shard(list(range(len(ds.windows))))
             groups = [mine[i:i + cfg.batch_size] for i in range(0, len(mine), cfg.batch_size)]
-            loader = _epoch_loader([ds], [(0, group) for group in groups], [list(range(len(g))) for g in groups],
-                                   cfg.loader_workers, world.device)
-            for group, samples in zip(groups, loader):
+            for group, samples in zip(groups, reader.read([(d, group) for group in groups])):
                 losses = batch_loss(model, [_sample_to(s, world.device) for s in samples], cfg)
                 flat[group] = losses.double().cpu()
             flat = world.all_reduce_sum(flat).numpy()
