@@ -2,6 +2,8 @@
 
 import json
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -266,6 +268,18 @@ def test_benchmark_specs_are_the_papers_splits():
 
 def _files(root):
     return {p.relative_to(root): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def test_a_scene_process_that_dies_is_an_error_not_a_hang(tmp_path):
+    # A script without the __main__ guard: each spawned process imports it, runs the build again and
+    # dies on the held data root. A Pool replaced such processes and waited for ever.
+    script = tmp_path / "unguarded.py"
+    script.write_text("from warpgs.data.generate import generate_dataset\n"
+                      f"generate_dataset({str(tmp_path / 'data')!r}, 'bowling', 'train', scenes=2, width=32, "
+                      "height=24, num_frames=2, gaussians_per_object=20, workers=2, progress=False)\n")
+    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=600)
+    assert done.returncode != 0
+    assert "a scene process died" in done.stderr and "__main__" in done.stderr, done.stderr[-2000:]
 
 
 def test_benchmark_workers_resume_and_spec_check(tmp_path):

@@ -22,12 +22,13 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import functools
 import json
 import multiprocessing as mp
 import os
 import shutil
 import zipfile
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 
 import cv2
@@ -408,10 +409,21 @@ def _run_jobs(jobs: list, settings: dict, workers: int, progress: bool, desc: st
                 cv2.setNumThreads(cv2_threads)
             return
         # spawn, not fork: a forked child would share the parent's Warp / CUDA state. On CUDA the
-        # processes share the GPU, each with its own context.
-        with mp.get_context("spawn").Pool(processes, initializer=_one_thread) as pool:
-            for _ in pool.imap_unordered(functools.partial(_generate_job, settings=settings), pending):
-                bar.update()
+        # processes share the GPU, each with its own context. An executor, not a Pool: a Pool replaces
+        # a worker that dies and waits for its scene for ever.
+        with ProcessPoolExecutor(processes, mp_context=mp.get_context("spawn"), initializer=_one_thread) as pool:
+            try:
+                for done in as_completed([pool.submit(_generate_job, job, settings) for job in pending]):
+                    done.result()
+                    bar.update()
+            except BrokenProcessPool as e:
+                raise RuntimeError(f"{desc}: a scene process died (killed, out of memory, or crashed in native "
+                                   f"code; in a script, call the generator under if __name__ == '__main__': the "
+                                   f"processes are spawned and import it); the finished scenes are kept and a "
+                                   f"rerun goes on from them") from e
+            except BaseException:
+                pool.shutdown(wait=False, cancel_futures=True)  # a scene failed: the ones not started are dropped
+                raise
 
 
 def generate_dataset(root: Path, scenario: str, split: str, scenes: int, seed: int = 0, width: int = 160,
