@@ -25,18 +25,19 @@ from warpgs.train.loop import _as_is, _Keys, _loader_worker, _WindowReader, _Win
 from warpgs.utils.bridge import warp_device
 
 
-def _worker_seeing_gpus(_worker: int) -> None:
-    """What a spawned worker did before the reader hid the GPUs from it: one thread, nothing hidden."""
-    import cv2
-
+def _worker_seeing_gpus(_worker: int, spawned: bool) -> None:
+    """What a worker did before the reader hid the GPUs from it: one thread, nothing hidden."""
     torch.set_num_threads(1)
-    cv2.setNumThreads(1)
+    if spawned:  # as _loader_worker: a forked worker leaves OpenCV's pool alone
+        import cv2
+
+        cv2.setNumThreads(1)
 
 
 def _per_pass_loader(datasets, keys, workers: int, context: str | None, hide_gpus: bool):
     sampler = _Keys()
     sampler.keys = keys
-    init = functools.partial(_loader_worker, spawned=context == "spawn") if hide_gpus else _worker_seeing_gpus
+    init = functools.partial(_loader_worker if hide_gpus else _worker_seeing_gpus, spawned=context == "spawn")
     return torch.utils.data.DataLoader(_Windows(datasets), batch_size=None, sampler=sampler, num_workers=workers,
                                        collate_fn=_as_is, worker_init_fn=init, prefetch_factor=4,
                                        multiprocessing_context=context)

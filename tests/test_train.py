@@ -28,7 +28,7 @@ from warpgs.train import (
     position_loss,
     train,
 )
-from warpgs.train.loop import _loader_worker, _sample_to, _WindowReader
+from warpgs.train.loop import _sample_to, _WindowReader
 from warpgs.utils.typed_config import build, merge
 
 
@@ -290,8 +290,9 @@ def test_spawned_run_long_loader_workers_on_cuda_change_nothing(tmp_path, fixtur
     shutil.copytree(fixture_scene, root / "bowling" / "train" / "scene_00000")
     cfg = tiny_config(root, device="cuda", epochs=2, samples_per_scene=2)
     alone = train(cfg, tmp_path / "alone", progress=False)
+    before = {p.pid for p in mp.active_children()}
     workers = train(dataclasses.replace(cfg, loader_workers=2), tmp_path / "workers", progress=False)
-    assert mp.active_children() == []  # the run's workers stopped with it
+    assert {p.pid for p in mp.active_children()} <= before  # the run's workers stopped with it
     for (name, a), b in zip(alone.state_dict().items(), workers.state_dict().values()):
         torch.testing.assert_close(a, b, rtol=1e-3, atol=1e-5, msg=name)  # CUDA atomics: sums in any order
 
@@ -345,18 +346,55 @@ def test_loader_workers_last_the_run_and_read_each_pass_they_are_given(tiny_root
     # One set of workers for the run: a pass left unfinished (the loop stopping at the epoch's last
     # batch, a zip ending first) does not hold up the next, which reads its own keys; close() stops them.
     ds = SceneDataset(tiny_root, "bowling", "train", 2)
+    before = {p.pid for p in mp.active_children()}
     reader = _WindowReader([ds], 2, torch.device("cpu"))
     try:
         first = next(reader.read([(0, [1]), (0, [0, 2]), (0, [3])]))
         assert [s.start for s in first] == [ds.windows[1][1]]
-        assert len(mp.active_children()) == 2
+        workers = {p.pid for p in mp.active_children()} - before
+        assert len(workers) == 2
         second = list(reader.read([(0, [2, 0])]))
-        assert len(second) == 1 and [(s.scene, s.start) for s in second[0]] == [(ds.scenes[i].name, start)
-                                                         for i, start in (ds.windows[2], ds.windows[0])]
-        assert len(mp.active_children()) == 2  # the same two processes
+        assert len(second) == 1 and [(s.scene, s.start) for s in second[0]] == [
+            (ds.scenes[i].name, start) for i, start in (ds.windows[2], ds.windows[0])]
+        assert {p.pid for p in mp.active_children()} - before == workers  # the same two processes
     finally:
         reader.close()
-    assert mp.active_children() == []
+    assert not {p.pid for p in mp.active_children()} & workers
+
+
+class _WorkerGpuProbe:
+    """A dataset whose items say what a loader worker sees of the GPUs."""
+
+    def __getitem__(self, _window: int) -> tuple:
+        return os.environ.get("CUDA_VISIBLE_DEVICES"), torch.cuda.is_available()
+
+
+def test_a_spawned_loader_worker_sees_no_gpu(monkeypatch):
+    # It reads on the CPU; workers holding CUDA contexts are the suspects of the H200's slow epoch ends.
+    # The device only picks the start method here.
+    monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "0")
+    reader = _WindowReader([_WorkerGpuProbe()], 1, torch.device("cuda"))
+    try:
+        assert list(reader.read([(0, [0])])) == [[("", False)]]
+    finally:
+        reader.close()
+
+
+def test_the_loader_workers_leave_the_run_s_random_numbers_alone(tiny_root, tmp_path):
+    # random_point pooling draws from torch's global RNG while training: neither the worker count nor a
+    # stop in the middle of an epoch may shift those draws (a loader iterator draws its workers' seed).
+    cfg = tiny_config(tiny_root, samples_per_scene=6, hard_example_mining=False,
+                      model={"widths": [8, 16, 16], "k": 8, "pooling": "random_point"})
+    alone = train(cfg, tmp_path / "alone", progress=False)
+    workers = train(dataclasses.replace(cfg, loader_workers=2), tmp_path / "workers", progress=False)
+    split = tmp_path / "split"
+    train(cfg, split, progress=False, stop_after_minutes=1e-9)
+    while not (split / "model.pt").exists():
+        train(cfg, split, resume=True, progress=False, stop_after_minutes=1e-9)
+    resumed = wg.DynamicsModel.load(split / "model.pt")
+    for (name, a), b, c in zip(alone.state_dict().items(), workers.state_dict().values(),
+                               resumed.state_dict().values()):
+        assert torch.equal(a, b) and torch.equal(a, c), name
 
 
 def test_the_loader_benchmark_times_every_loader():
@@ -370,17 +408,6 @@ def test_the_loader_benchmark_times_every_loader():
                                                      "workers every pass, GPUs hidden",
                                                      "workers every pass, GPUs visible to them"]
     assert all(float(v) >= 0 for r in rows for v in r.strip("| ").split(" | ")[1:])
-
-
-def test_a_spawned_loader_worker_hides_the_gpus(monkeypatch):
-    # It reads on the CPU; a worker holding a CUDA context aborted at its exit on an H200.
-    monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "0")
-    threads = torch.get_num_threads()
-    try:
-        _loader_worker(0, spawned=True)
-        assert os.environ["CUDA_VISIBLE_DEVICES"] == "" and torch.get_num_threads() == 1
-    finally:
-        torch.set_num_threads(threads)
 
 
 def test_loader_workers_and_batched_mining_change_nothing(tiny_root, tmp_path):

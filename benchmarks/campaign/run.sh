@@ -33,6 +33,10 @@ SEEDS=${SEEDS:-0 1 2}
 ROWS=${ROWS:-}  # names of rows in both.json to train in this call (default: all), e.g. ROWS="GS-Dynamics*"
 export PYTHONUNBUFFERED=1  # a step stopped by its timeout still shows what it printed
 start=$SECONDS
+if (( PACK_SECONDS >= MARGIN_SECONDS )); then  # else the study's hard limit could reach 0 (no limit) or below
+    echo "campaign: PACK_SECONDS ($PACK_SECONDS) must be below MARGIN_SECONDS ($MARGIN_SECONDS)" >&2
+    exit 2
+fi
 if [ -n "$RESUME" ]; then
     tar -xzf "$RESUME"
     echo "campaign: resumed from $RESUME"

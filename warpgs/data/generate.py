@@ -422,7 +422,7 @@ def _run_jobs(jobs: list, settings: dict, workers: int, progress: bool, desc: st
                                    f"processes are spawned and import it); the finished scenes are kept and a "
                                    f"rerun goes on from them") from e
             except BaseException:
-                pool.shutdown(wait=False, cancel_futures=True)  # a scene failed: the ones not started are dropped
+                pool.shutdown(wait=False, cancel_futures=True)  # a scene failed: drop those not yet handed to a process
                 raise
 
 

@@ -8,9 +8,11 @@ import dataclasses
 import functools
 import json
 import math
+import os
 import random
 import shutil
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -605,13 +607,11 @@ def _loader_worker(_worker: int, spawned: bool) -> None:
     workers would each start 16 threads beside the training process. Only a spawned worker resizes
     OpenCV's pool: in a forked one the parent's pool threads are gone and may have held its lock
     (seen: the forked workers of a CPU run hung). A spawned worker also hides the GPUs before Warp
-    starts in it: it reads on the CPU, and a worker holding a CUDA context aborted at its exit on an
-    H200 ("terminate called without an active exception"), its loader then waiting out the join
-    timeout of every worker (about 60 s between epochs with 12 workers)."""
+    starts in it, since it reads on the CPU: on an H200 workers aborted at their exit ("terminate
+    called without an active exception") while 60-135 s passed between epochs, and a CUDA context in
+    each worker is the suspect (not confirmed on a GPU yet)."""
     torch.set_num_threads(1)
     if spawned:
-        import os
-
         import cv2
 
         os.environ["CUDA_VISIBLE_DEVICES"] = ""
@@ -631,10 +631,13 @@ class _WindowReader:
     def __init__(self, datasets: list[SceneDataset], workers: int, device: torch.device):
         context = "spawn" if workers and torch.device(device).type == "cuda" else None
         self._keys = _Keys()
+        # Its own generator: a pass's iterator draws the workers' base seed, and from the global RNG
+        # that draw would shift the training's random numbers (random_point pooling) by worker count.
         self.loader = torch.utils.data.DataLoader(
             _Windows(datasets), batch_size=None, sampler=self._keys, num_workers=workers, collate_fn=_as_is,
             worker_init_fn=functools.partial(_loader_worker, spawned=context == "spawn"),
-            prefetch_factor=4 if workers else None, persistent_workers=workers > 0, multiprocessing_context=context)
+            prefetch_factor=4 if workers else None, persistent_workers=workers > 0, multiprocessing_context=context,
+            generator=torch.Generator().manual_seed(0))
 
     def read(self, keys: list[tuple[int, tuple[int, ...]]]):
         """An iterator over the samples of ``keys`` (see ``_Windows``), one list a key."""
@@ -642,10 +645,14 @@ class _WindowReader:
         return iter(self.loader)
 
     def close(self) -> None:
-        iterator = self.loader._iterator  # the persistent workers' iterator (None: none started)
+        # torch has no public way to stop persistent workers: its iterator's own shutdown.
+        iterator = getattr(self.loader, "_iterator", None)  # None: no worker started
         self.loader._iterator = None
         if iterator is not None:
-            iterator._shutdown_workers()
+            try:
+                iterator._shutdown_workers()
+            except RuntimeError as e:  # a worker that died on its way out ("killed by signal"): nothing was lost
+                warnings.warn(f"a loader worker ended badly while stopping: {e}", RuntimeWarning, stacklevel=2)
 
 
 def _score_windows(model: DynamicsModel, datasets, reader: _WindowReader, cfg: TrainConfig, world: World) -> list:
