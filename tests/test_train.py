@@ -246,6 +246,10 @@ def test_validation_every_epoch_and_learning_curve(tmp_path, tiny_root):
     validation = [r for r in records if r.get("event") == "validation"]
     assert [r["epoch"] for r in validation] == [0, 1]
     assert {"CD", "delta_avg", "diverged"} == set(validation[0]["scenarios"]["bowling"])
+    # Every record says when it was written, and an epoch's end how long its scoring and validation took.
+    times = [r["time"] for r in records]
+    assert times == sorted(times) and all(r["validation_s"] >= 0 for r in validation)
+    assert all(r["scoring_s"] >= 0 for r in records if r.get("event") == "epoch_end")
     refs = next(r for r in records if r.get("event") == "reference_validation")["references"]["bowling"]
     assert {"stay still", "constant velocity"} <= set(refs)
     assert (tmp_path / "run" / "learning_curve.png").stat().st_size > 0

@@ -92,8 +92,21 @@ timeout -k 5 $(( CALL_SECONDS - PACK_SECONDS - (SECONDS - start) )) python -m wa
 tail -n 20 "$LOGS/study.log"
 shopt -s nullglob  # no run folder yet: no summary line
 for metrics in "$RUNS"/*/*/*/metrics.jsonl; do  # where the steps' time went: loader wait against the step
-    python -c "import json, statistics as st, sys; r = [json.loads(l) for l in open(sys.argv[1])]; r = [x for x in r if 'step_s' in x]
-if r: print(sys.argv[1], len(r), 'steps: median wait', round(st.median(x['wait_s'] for x in r), 3), 's, median copy + augmentation', round(st.median(x.get('prep_s', float('nan')) for x in r), 3), 's, median step', round(st.median(x['step_s'] for x in r), 3), 's')" "$metrics" \
-        || echo "campaign: $metrics could not be summarised"
+    python - "$metrics" <<'PY' || echo "campaign: $metrics could not be summarised"
+import json, statistics as st, sys
+lines = open(sys.argv[1]).read().splitlines()
+r = [json.loads(line) for line in lines[:-1] if line.strip()]
+try:
+    r.append(json.loads(lines[-1]))
+except (IndexError, json.JSONDecodeError):
+    pass  # a last line cut short: the run was stopped while writing it
+r = [x for x in r if 'step_s' in x]
+gaps = [round(b['time'] - a['time']) for a, b in zip(r, r[1:]) if b['epoch'] != a['epoch']]
+if r:
+    print(sys.argv[1], len(r), 'steps: median wait', round(st.median(x['wait_s'] for x in r), 3),
+          's, median copy + augmentation', round(st.median(x.get('prep_s', float('nan')) for x in r), 3),
+          's, median step', round(st.median(x['step_s'] for x in r), 3), 's; from an epoch\'s last step to the',
+          'next\'s first (a call between them counts too):', gaps, 's')
+PY
 done
 echo "campaign: call done after $(( SECONDS - start )) s"

@@ -344,9 +344,11 @@ class _Run:
                                          "skipped_steps": self.skipped, "rng": _rng_state()}, self.config_digest)
 
     def write_log(self, record: dict) -> None:
+        """Append ``record`` to metrics.jsonl (rank 0), stamped with the wall-clock ``time`` it was written
+        (a step's own stamp kept): where a run's time went between its records, on any machine."""
         if self.world.is_main:
             with open(self.run_dir / "metrics.jsonl", "a") as f:
-                f.write(json.dumps(record) + "\n")
+                f.write(json.dumps({"time": time.time(), **record}) + "\n")
 
     def close_board(self) -> None:
         if self.board is not None:
@@ -551,17 +553,20 @@ def _end_epoch(run: _Run, datasets: list[SceneDataset], val_sets: list, epoch: i
     """After an epoch: the windows' hard-example weights for the next, the ranks' parameters compared, and on
     rank 0 the validation scores, the learning curve and the checkpoint."""
     cfg, world = run.cfg, run.world
+    start = time.perf_counter()
     if cfg.hard_example_mining:
         run.weights = _score_windows(run.model, datasets, run.reader, cfg, world)
     digests = world.gather(digest(run.model.state_dict()))
     if len(set(digests)) != 1:
         raise RuntimeError(f"ranks hold different parameters after epoch {epoch + 1}: {digests}")
     run.write_log({"epoch": epoch, "step": run.step, "event": "epoch_end", "rank_parameter_digests": digests,
-                   "skipped_steps": run.skipped})
+                   "skipped_steps": run.skipped, "scoring_s": round(time.perf_counter() - start, 3)})
     if world.is_main:
         if any(v is not None for v in val_sets):
+            start = time.perf_counter()
             scores = _validate(run.model, val_sets, cfg, world.device)
-            run.write_log({"epoch": epoch, "step": run.step, "event": "validation", "scenarios": scores})
+            run.write_log({"epoch": epoch, "step": run.step, "event": "validation", "scenarios": scores,
+                           "validation_s": round(time.perf_counter() - start, 3)})
             if run.progress:
                 print("validation: " + "; ".join(
                     f"{s} CD {m['CD']:.2f} cm, δ_avg {m['delta_avg']:.1f} %"
