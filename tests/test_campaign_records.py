@@ -79,18 +79,28 @@ def campaign_data(root: Path, name: str = "paper-320-varied-v1", test_split: boo
     return root
 
 
-def test_an_adopted_bundled_model_is_a_finished_run_of_the_study(tmp_path):
+def test_an_adopted_bundled_model_is_a_finished_run_of_the_study(tmp_path, capsys):
     data = campaign_data(tmp_path / "data")
     runs = tmp_path / "runs"
     begun = run_folder(runs, "bowling", "warpgs", 0)
     begun.mkdir(parents=True)
     (begun / "checkpoint.pt").write_bytes(b"seed 0 begun again")
+    rows = tmp_path / "rows.json"
+    rows.write_text(json.dumps(ROWS))
+    listing = ["adopt", "--benchmark", "paper-320-varied", "--runs", str(runs), "--data", str(data),
+               "--rows", str(rows), "--scenarios", "bowling", "--seeds", "0", "1", "--list"]
+    records.main(listing)  # what run.sh asks before it gives adoption its time
+    assert capsys.readouterr().out.splitlines() == [f"{begun} <- paper320_varied_bowling"]
+    assert (begun / "checkpoint.pt").exists()  # only listed
     assert records.adopt_bundled("paper-320-varied", runs, data, ROWS, ["bowling"], [0]) == [begun]
     assert not (begun / "checkpoint.pt").exists() and not begun.with_name("seed0.staging").exists()
     assert json.loads((begun / "config.json").read_text())["seed"] == 0
     evaluation = finished_runs(ROWS, ["bowling"], [0], runs)["bowling"]["warpgs"][0]
     assert evaluation["warpgs (trained)"]["CD"] < evaluation["stay still"]["CD"]  # the model, rolled out
     assert records.adopt_bundled("paper-320-varied", runs, data, ROWS, ["bowling"], [0]) == []
+    assert "evaluated in" in capsys.readouterr().out  # how long the adoption took, for the call's budget
+    records.main(listing)
+    assert capsys.readouterr().out == ""
 
 
 def test_a_failed_adoption_leaves_the_run_as_it_was(tmp_path):

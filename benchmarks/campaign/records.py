@@ -12,8 +12,9 @@ RUNS where a run is not finished there. ``adopt`` evaluates every bundled model 
 is not finished: one that trained on the benchmark's data spec, on one of the scenarios, at one of the
 seeds, with the architecture and overrides of exactly one row. Its run folder gets the model's training
 config and, evaluated on DATA's test split with the reference predictors, eval.json, which
-``warpgs.study`` reads as a finished run: a fresh machine evaluates it in a minute instead of training
-it again (an adopted run has no metrics.jsonl, so no learning curve).
+``warpgs.study`` reads as a finished run: a fresh machine evaluates it instead of training it again
+(more than 154 s for the bundled warpgs bowling model on an H200; an adopted run has no metrics.jsonl, so
+no learning curve). ``adopt --list`` only prints the run folders it would adopt into.
 
 A run folder that holds an unfinished run of the same (scenario, row, seed), e.g. one begun again on a
 new machine, is replaced, but only once its finished version is complete beside it.
@@ -25,6 +26,7 @@ import argparse
 import functools
 import json
 import shutil
+import time
 from pathlib import Path
 
 from warpgs.data.generate import BENCHMARKS
@@ -123,20 +125,29 @@ def campaign_models(benchmark: str, rows: dict, scenarios: list[str], seeds: lis
     return found
 
 
-def adopt_bundled(benchmark: str, runs: Path, data: Path, rows: dict, scenarios: list[str], seeds: list[int],
-                  device: str = "cpu") -> list[Path]:
-    """Evaluate the campaign's bundled models whose run folders under ``runs`` are not finished."""
+def pending_adoptions(benchmark: str, runs: Path, data: Path, rows: dict, scenarios: list[str],
+                      seeds: list[int]) -> list[tuple[str, dict, str, Path]]:
+    """(bundled name, its info, scenario, run folder) of the campaign's bundled models whose run folders
+    under ``runs`` are not finished."""
     spec = _check_benchmark(benchmark)
     record = Path(data) / "benchmark.json"
     built = json.loads(record.read_text()).get("name") if record.is_file() else None
     if built != spec["name"]:
         raise ValueError(f"--data: {data} holds {built!r} (its benchmark.json), not {spec['name']!r}: the bundled "
                          f"models are scored on the campaign's own test split")
-    adopted = []
+    pending = []
     for name, info, scenario, row, seed in campaign_models(benchmark, rows, scenarios, seeds):
         run = run_folder(runs, scenario, row, seed)
-        if (run / "eval.json").is_file():
-            continue
+        if not (run / "eval.json").is_file():
+            pending.append((name, info, scenario, run))
+    return pending
+
+
+def adopt_bundled(benchmark: str, runs: Path, data: Path, rows: dict, scenarios: list[str], seeds: list[int],
+                  device: str = "cpu") -> list[Path]:
+    """Evaluate the campaign's bundled models whose run folders under ``runs`` are not finished."""
+    adopted = []
+    for name, info, scenario, run in pending_adoptions(benchmark, runs, data, rows, scenarios, seeds):
         run.parent.mkdir(parents=True, exist_ok=True)
 
         def evaluate(folder: Path, name=name, info=info, scenario=scenario) -> None:
@@ -145,7 +156,10 @@ def adopt_bundled(benchmark: str, runs: Path, data: Path, rows: dict, scenarios:
                 tmp.write_text(json.dumps(info["train_config"], indent=1) + "\n")
             evaluate_checkpoint(name, data, folder, [scenario], progress=False, device=device, videos=False)
 
+        print(f"adopting the bundled {name!r} as {run}: evaluating it on {data}", flush=True)
+        start = time.perf_counter()
         _replace_with(run, evaluate)
+        print(f"adopted {run}: a bundled model, evaluated in {time.perf_counter() - start:.0f} s", flush=True)
         adopted.append(run)
     return adopted
 
@@ -160,6 +174,7 @@ def main(argv=None) -> None:
     p.add_argument("--scenarios", nargs="+", default=["bowling", "cube_stacks"])
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--device", default="cpu")
+    p.add_argument("--list", action="store_true", help="adopt: only print the run folders it would adopt into")
     a = p.parse_args(argv)
     try:
         if a.action == "keep":
@@ -178,8 +193,11 @@ def main(argv=None) -> None:
                 rows = json.loads(a.rows.read_text())
             except (OSError, json.JSONDecodeError) as e:
                 p.error(f"--rows: {a.rows}: not a readable JSON file of rows ({e})")
-            for run in adopt_bundled(a.benchmark, a.runs, a.data, rows, a.scenarios, a.seeds, a.device):
-                print(f"adopted {run}: a bundled model, evaluated on {a.data}")
+            if a.list:
+                for name, _, _, run in pending_adoptions(a.benchmark, a.runs, a.data, rows, a.scenarios, a.seeds):
+                    print(f"{run} <- {name}")
+            else:
+                adopt_bundled(a.benchmark, a.runs, a.data, rows, a.scenarios, a.seeds, a.device)
     except ValueError as e:
         p.error(str(e))
 

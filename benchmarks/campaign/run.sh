@@ -26,6 +26,7 @@ SCENARIOS=${SCENARIOS:-bowling cube_stacks}  # a subset builds and trains only t
 LOGS=${LOGS:-runs/campaign-logs-$BENCHMARK}
 MARGIN_SECONDS=${MARGIN_SECONDS:-75}  # the last steps, checkpoints and an evaluation after the budget
 PACK_SECONDS=${PACK_SECONDS:-20}  # kept for packing at the end of the call, whatever the runs do
+ADOPT_SECONDS=${ADOPT_SECONDS:-300}  # left at least, or bundled models wait for the next call (> 154 s seen)
 RESUME=${RESUME:-}  # a tarball a call before wrote ($PACK), or nothing for a fresh campaign
 PACK=${PACK:-runs/campaign.tgz}
 WORKERS=${WORKERS:-12}
@@ -70,9 +71,16 @@ echo "campaign: data ready after $(( SECONDS - start )) s ($(du -sh "$DATA" | cu
 # failure there leaves them to be trained).
 export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}"  # the records script imports warpgs from the tree
 timeout 60 python benchmarks/campaign/records.py restore --benchmark "$BENCHMARK" --runs "$RUNS" | tee -a "$LOGS/study.log"
-timeout $(( CALL_SECONDS - MARGIN_SECONDS - (SECONDS - start) )) python benchmarks/campaign/records.py adopt \
-    --benchmark "$BENCHMARK" --runs "$RUNS" --data "$DATA" --rows "$LOGS/rows.json" --scenarios $SCENARIOS \
-    --seeds $SEEDS --device cuda 2>&1 | tee -a "$LOGS/study.log" \
+adopt=(--benchmark "$BENCHMARK" --runs "$RUNS" --data "$DATA" --rows "$LOGS/rows.json" --scenarios $SCENARIOS
+       --seeds $SEEDS)
+to_adopt=$(timeout 60 python benchmarks/campaign/records.py adopt "${adopt[@]}" --list || echo "unknown")
+left=$(( CALL_SECONDS - MARGIN_SECONDS - (SECONDS - start) ))
+if [ -n "$to_adopt" ] && (( left < ADOPT_SECONDS )); then
+    # An evaluation cut off by its timeout is lost, and the study would train the runs again instead.
+    echo "campaign: ${left} s left, under ADOPT_SECONDS ($ADOPT_SECONDS) for adopting $to_adopt; call again"
+    exit 0
+fi
+timeout "$left" python benchmarks/campaign/records.py adopt "${adopt[@]}" --device cuda 2>&1 | tee -a "$LOGS/study.log" \
     || echo "campaign: adopting the bundled models failed (see above); they will be trained"
 left=$(( CALL_SECONDS - MARGIN_SECONDS - (SECONDS - start) ))
 if (( left < 60 )); then

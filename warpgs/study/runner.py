@@ -78,7 +78,10 @@ def _train_and_evaluate(values: dict, run: str, references: bool, minutes: float
         train(cfg, run, resume=(run / "config.json").is_file(), progress=progress, stop_after_minutes=minutes)
         if (run / "model.pt").is_file():  # the last epoch is done (a stopped run has none yet)
             # The reference predictors are deterministic: evaluated by one run a scenario.
+            start = time.perf_counter()
             evaluate_run(run, progress=False, device=resolve_device(cfg.device), videos=False, references=references)
+            print(f"evaluated {run} in {time.perf_counter() - start:.0f} s"
+                  f"{' (with the reference predictors)' if references else ''}", flush=True)
 
 
 def run_study(rows: dict[str, dict], base: dict, scenarios: list[str], seeds: list[int], runs: Path,
