@@ -87,9 +87,12 @@ def test_a_parallel_study_matches_one_run_after_another_and_a_budget_stops_and_r
     assert "stay still" in results["bowling"]["a"][0] and "stay still" not in results["bowling"]["b"][0]
     # The same runs in one process give the same models; so does the stopped and resumed one.
     alone = run_study(rows, base, ["bowling"], [0], tmp_path / "alone", data=str(tiny_root), progress=False)
-    trained = results["bowling"]["b"][0]["warpgs (trained)"]
-    assert alone["bowling"]["b"][0]["warpgs (trained)"] == trained
-    assert json.loads((run / "eval.json").read_text())["bowling"]["warpgs (trained)"] == trained
+    def scores(evaluation: dict) -> dict:  # all but the evaluation's own timing
+        return {k: v for k, v in evaluation["warpgs (trained)"].items() if k != "seconds"}
+
+    trained = scores(results["bowling"]["b"][0])
+    assert scores(alone["bowling"]["b"][0]) == trained
+    assert scores(json.loads((run / "eval.json").read_text())["bowling"]) == trained
     with pytest.raises(ValueError, match="parallel: expected an int >= 1"):
         run_study(rows, base, ["bowling"], [0], runs, data=str(tiny_root), parallel=0)
     # --report: the finished runs' tables and learning curves, a row with fewer seeds labelled so.

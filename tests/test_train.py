@@ -111,6 +111,8 @@ def test_training_reduces_the_loss_and_evaluates(tiny_root, tmp_path):
     results = json.loads((tmp_path / "run" / "eval.json").read_text())["bowling"]
     assert {"PSNR", "SSIM", "LPIPS", "CD", "delta_avg", "outcome_accuracy"} <= set(results["stay still"])
     assert results["stay still"]["LPIPS"] is None  # reported as unavailable, never a made-up value
+    seconds = results["warpgs (trained)"]["seconds"]  # where the evaluation's time went
+    assert set(seconds) == {"reading", "rollout", "images", "scoring"} and seconds["images"] > 0
     assert (tmp_path / "run" / "videos" / "bowling" / "scene_00000.mp4").stat().st_size > 0
     assert (tmp_path / "run" / "plots" / "bowling_position_error_cm_per_frame.png").exists()
     assert any((tmp_path / "run" / "tensorboard").iterdir())

@@ -19,6 +19,7 @@ as mean +- std over the runs.
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 
 import torch
@@ -97,22 +98,35 @@ def evaluate_predictor(predict, dataset: SceneDataset, progress: bool = False, v
     scenes, object-level errors; with ``video_dir`` an mp4 per scene of ground truth (top row)
     above the prediction (bottom row), one column per view. ``images=False`` renders nothing
     (CD, delta_avg and the object metrics only; PSNR and SSIM are None). ``desc`` labels the progress bar.
+    ``seconds`` in the result: where the evaluation's wall time went (reading the scenes, the rollouts,
+    rendering and scoring the images, the other metrics).
     """
     psnrs, ssims, chamfers, curves, objects, scene_deltas = [], [], [], [], [], []
     diverged: dict[str, dict] = {}
     counts, total = torch.zeros(3, dtype=torch.int64), 0
+    seconds = dict.fromkeys(("reading", "rollout", "images", "scoring"), 0.0)
+    clock = time.perf_counter()
+
+    def lap(phase: str) -> None:  # wall time: each phase ends in host reads, which wait for the device
+        nonlocal clock
+        now = time.perf_counter()
+        seconds[phase] += now - clock
+        clock = now
+
     for scene in tqdm(dataset.scenes, desc=desc, disable=not progress):
         g = scene.gaussians(0, dataset.id_mode)
         last_gs = scene.num_gs_frames - 1  # the rollout ends on the scene's last gs/ frame
         x, q = scene.moved(g, 0, range(last_gs + 1))
         steps = last_gs - 2
         g_dev, cams = g.to(device), scene.cameras.to(device)
+        lap("reading")
         with torch.no_grad():
             try:
                 pred_x, pred_q = predict(x[:3].to(device), q[2].to(device), g_dev.object_ids, steps)
             except RolloutDiverged as e:  # scored as the model left it, and named in the report
                 pred_x, pred_q = e.padded()
                 diverged[scene.name] = {"step": e.step + 1, "extent_m": e.extent}
+        lap("rollout")
         video, per_frame = [], []
         for k in range(steps if images else 0):
             with torch.no_grad():  # scored where it was rendered: on a GPU machine SSIM on the CPU cost more
@@ -127,6 +141,7 @@ def evaluate_predictor(predict, dataset: SceneDataset, progress: bool = False, v
         curves.append(per_frame)
         if video_dir is not None and images:
             _video(Path(video_dir) / f"{scene.name}.mp4", video)
+        lap("images")
         last = Gaussians.load(scene.files.gaussians(scene.video_frame(last_gs))).means.float()
         chamfers.append(chamfer_cm(pred_x[-1], last.to(pred_x.device)))
         pred_dev, pred_x = pred_x, pred_x.cpu()
@@ -137,10 +152,12 @@ def evaluate_predictor(predict, dataset: SceneDataset, progress: bool = False, v
         gt = scene.ground_truth()
         if gt is not None:
             objects.append(_object_outcomes(scene, gt, g_dev, pred_dev, x[0].to(device)))  # fit_rigid on device
+        lap("scoring")
     result = {"PSNR": float(torch.cat(psnrs).mean()) if images else None,
               "SSIM": float(torch.cat(ssims).mean()) if images else None, "LPIPS": None,
               "CD": float(torch.tensor(chamfers).mean()), "delta_avg": delta_avg(counts, total),
               "psnr_per_frame": curves, "diverged": diverged,
+              "seconds": {phase: round(t, 3) for phase, t in seconds.items()},
               "per_scene": {"CD": [float(c) for c in chamfers], "delta_avg": scene_deltas,
                             "PSNR": [sum(c) / len(c) for c in curves] if images else None}}
     if objects:
