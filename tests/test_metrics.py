@@ -56,6 +56,16 @@ def test_ssim_matches_an_independent_implementation_and_psnr_by_hand():
     assert torch.allclose(psnr(x, y), 10 * torch.log10(1 / mse))
 
 
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+def test_ssim_on_cuda_matches_the_cpu():
+    # cuDNN may run float32 convolutions in TF32; SSIM's E[x^2] - mu^2 would not survive it.
+    gen = torch.Generator().manual_seed(0)
+    x = torch.rand(4, 240, 320, 3, generator=gen)
+    y = (x + 0.05 * torch.randn(4, 240, 320, 3, generator=gen)).clamp(0, 1)
+    torch.testing.assert_close(ssim(x.cuda(), y.cuda()).cpu(), ssim(x, y), rtol=0, atol=1e-5)
+
+
 def test_reference_predictors():
     x0 = torch.tensor([[0.0, 0, 0.05], [0.1, 0, 0.05], [0.0, 0.2, 0.3]])
     v = torch.tensor([[0.01, 0, 0], [0.01, 0, 0], [0.0, 0, -0.02]])

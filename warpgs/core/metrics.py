@@ -81,7 +81,9 @@ def ssim(image, reference) -> torch.Tensor:
 
     image = check_tensor("image", image, (None, None, None, 3))
     reference = check_tensor("reference", reference, tuple(image.shape), dtypes=(image.dtype,))
-    # In float64: its variances are E[x^2] - mu^2 of filtered images, and on CUDA float32 convolutions
-    # may run in TF32 (cuDNN's default), which that difference does not survive.
-    image, reference = image.double().permute(0, 3, 1, 2), reference.double().permute(0, 3, 1, 2)
+    # On CUDA in float64: its variances are E[x^2] - mu^2 of filtered images, and there float32
+    # convolutions may run in TF32 (cuDNN's default), which that difference does not survive. The CPU's
+    # float32 convolutions are exact float32 (and float64 cost the default run ~25 s).
+    dtype = torch.float64 if image.is_cuda else image.dtype
+    image, reference = image.to(dtype).permute(0, 3, 1, 2), reference.to(dtype).permute(0, 3, 1, 2)
     return _ssim(image, reference, data_range=1.0, size_average=False).to(torch.float32)
