@@ -230,6 +230,7 @@ def test_resume_drops_a_metrics_line_cut_short_and_refuses_a_bad_one_before_the_
     log = run / "metrics.jsonl"
     good = log.read_text()
     log.write_text(good + '{"epoch": 1, "step": 4, "lo')
+    assert plot_learning_curve(run) is not None  # every reader of the log takes it as it is
     train(cfg, run, resume=True, progress=False)
     lines = log.read_text().splitlines()
     assert [json.loads(line)["step"] for line in lines if "event" not in json.loads(line)] == [1, 2, 3, 4]

@@ -101,14 +101,9 @@ tail -n 20 "$LOGS/study.log"
 shopt -s nullglob  # no run folder yet: no summary line
 for metrics in "$RUNS"/*/*/*/metrics.jsonl; do  # where the steps' time went: loader wait against the step
     python - "$metrics" <<'PY' || echo "campaign: $metrics could not be summarised"
-import json, statistics as st, sys
-lines = open(sys.argv[1]).read().splitlines()
-r = [json.loads(line) for line in lines[:-1] if line.strip()]
-try:
-    r.append(json.loads(lines[-1]))
-except (IndexError, json.JSONDecodeError):
-    pass  # a last line cut short: the run was stopped while writing it
-r = [x for x in r if 'step_s' in x]
+import statistics as st, sys
+from warpgs.formats.metrics_log import read_records
+r = [x for x in read_records(sys.argv[1]) if 'step_s' in x]
 gaps = [round(b['time'] - a['time']) for a, b in zip(r, r[1:]) if b['epoch'] != a['epoch']]
 if r:
     print(sys.argv[1], len(r), 'steps: median wait', round(st.median(x['wait_s'] for x in r), 3),

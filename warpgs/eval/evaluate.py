@@ -31,6 +31,7 @@ from ..core.gaussians import Gaussians
 from ..core.metrics import chamfer_cm, delta_avg, delta_counts, psnr, ssim
 from ..core.raster import render
 from ..data import SceneDataset
+from ..formats.metrics_log import read_records
 from ..model import ROLLOUT_BOUND_M, DynamicsModel, RolloutDiverged, resolve_checkpoint, rollout
 from ..utils.atomic import atomic_write
 
@@ -222,7 +223,7 @@ def _model_description(run_dir: Path) -> str:
     text = f"{run_dir / 'model.pt'}"
     log = run_dir / "metrics.jsonl"
     if log.is_file():
-        steps = [json.loads(line).get("step", 0) for line in log.read_text().splitlines() if line.strip()]
+        steps = [r.get("step", 0) for r in read_records(log)]
         text += f", trained for {max(steps, default=0)} optimizer steps"
     return text
 

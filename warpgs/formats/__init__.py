@@ -1,2 +1,2 @@
-"""File formats: bounded .npz (restricted unpickler), .ply, .png readers and writers, and training
-checkpoints that refuse to be resumed wrongly."""
+"""File formats: bounded .npz (restricted unpickler), .ply, .png readers and writers, training
+checkpoints that refuse to be resumed wrongly, and a run's metrics log."""

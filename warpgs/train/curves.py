@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 
+from ..formats.metrics_log import read_records
 from ..utils.atomic import atomic_write
 
 __all__ = ["plot_learning_curve", "read_learning_curve"]
@@ -15,8 +15,7 @@ __all__ = ["plot_learning_curve", "read_learning_curve"]
 def read_learning_curve(run_dir: Path) -> tuple[dict[int, float], list[dict], dict]:
     """From a run folder's metrics.jsonl: the mean train loss of each epoch (0-based), the validation records
     and the reference predictors' validation scores ({scenario: {predictor: metrics}}, {} if none)."""
-    records = [json.loads(line) for line in (Path(run_dir) / "metrics.jsonl").read_text().splitlines()
-               if line.strip()]
+    records = read_records(Path(run_dir) / "metrics.jsonl")
     losses: dict[int, list] = {}
     for r in records:
         if r.get("loss") is not None and "event" not in r:

@@ -23,6 +23,7 @@ from ..baselines import REFERENCE_PREDICTORS
 from ..data import Sample, SceneDataset, cross_dataset_root, default_dataset_root
 from ..eval import EVAL_MIN_GS_FRAMES, evaluate_predictor, evaluate_run
 from ..formats.checkpoint import config_hash, digest, load_checkpoint, save_checkpoint
+from ..formats.metrics_log import read_records
 from ..model import DynamicsModel, rollout
 from ..utils.atomic import atomic_write
 from ..utils.distributed import World, init_world
@@ -195,20 +196,11 @@ def _claim_run_folder(run_dir: Path, resume: bool, overwrite: bool, writer: bool
 
 
 def _metrics_up_to(log: Path, step: int) -> None:
-    """Keep only the records of steps <= ``step`` (what the checkpoint holds), so a resumed run repeats none.
-    A last line cut short (the process killed while appending it) is dropped; a bad line before it is an error."""
+    """Keep only the records of steps <= ``step`` (what the checkpoint holds), so a resumed run repeats none
+    (``read_records``: a last line cut short is dropped)."""
     if not log.exists():
         return
-    lines = [line for line in log.read_text().splitlines() if line.strip()]
-    records = []
-    for k, line in enumerate(lines):
-        try:
-            records.append((line, json.loads(line)))
-        except json.JSONDecodeError as e:
-            if k < len(lines) - 1:
-                raise ValueError(f"--resume: line {k + 1} of {log} is not JSON ({e}); only a last line cut "
-                                 f"short is dropped") from None
-    kept = [line for line, record in records if record.get("step", 0) <= step]
+    kept = [json.dumps(r) for r in read_records(log) if r.get("step", 0) <= step]
     with atomic_write(log) as tmp:
         tmp.write_text("".join(line + "\n" for line in kept))
 
