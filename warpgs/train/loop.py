@@ -589,7 +589,7 @@ class _Keys(torch.utils.data.Sampler):
         self.keys: list = []
 
     def __iter__(self):
-        return iter(list(self.keys))
+        return iter(self.keys)
 
     def __len__(self) -> int:
         return len(self.keys)
