@@ -319,6 +319,22 @@ def test_benchmark_workers_resume_and_spec_check(tmp_path):
         generate.generate_benchmark(tmp_path / "one", tiny, progress=False)  # generate_dataset's scenes
 
 
+def test_a_build_says_where_its_time_went(tmp_path, capsys):
+    """Each scene's phases are timed in its process and summed into one line after the bar."""
+    from warpgs.data.generate import SCENE_PHASES, generate_scene
+
+    seconds = {}
+    generate_scene(tmp_path / "scene", "bowling", 5, wg.Cameras.from_rig("table4", width=32, height=24),
+                   num_frames=2, gaussians_per_object=20, seconds=seconds)
+    assert set(seconds) == set(SCENE_PHASES) and all(value > 0 for value in seconds.values())
+    generate_dataset(tmp_path / "data", "bowling", "train", scenes=2, width=32, height=24, num_frames=2,
+                     gaussians_per_object=20, workers=2)
+    line = capsys.readouterr().out.strip().splitlines()[-1]
+    assert line.startswith("bowling/train: 2 scenes in ") and "over 2 process(es)" in line
+    shares = [int(part.rsplit(" ", 2)[-2]) for part in line.split(": ", 2)[-1].split(", ")]
+    assert len(shares) == len(SCENE_PHASES) and 97 <= sum(shares) <= 103, line
+
+
 def test_generator_arguments_are_checked(tmp_path):
     from warpgs.data import generate
 

@@ -26,6 +26,7 @@ import json
 import multiprocessing as mp
 import os
 import shutil
+import time
 import zipfile
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
@@ -62,6 +63,9 @@ FIRST_FRAME_RANGE = (10, 61)  # a scene's first video frame is drawn from [10, 6
 VISIBLE_DEPTH_TOLERANCE = 0.002  # [m]
 VISIBLE_DEPTH_PIXELS = 1.0
 MIN_UNSEEN_KEPT = 8  # Gaussians an object seen by no camera keeps (its least hidden surface points)
+# generate_scene's phases: newton's simulation and rendering (with the image files), surface sampling (and
+# the visibility test), Gamma, the pose estimates, and writing the rest (gs/, gt/, deflating, the rename).
+SCENE_PHASES = ("simulate_render", "gaussians", "gamma", "poses", "write")
 
 
 def scene_numbers(scenario: str, count: int) -> list[int]:
@@ -204,7 +208,8 @@ def first_video_frame(seed: int) -> int:
 
 def generate_scene(out_dir: Path, scenario: str, seed: int, cams: Cameras, num_frames: int = 20,
                    gaussians_per_object: int = 400, clean: bool = False, device: str = "cpu",
-                   compress: bool = False, variation: SceneVariation | None = None) -> dict:
+                   compress: bool = False, variation: SceneVariation | None = None,
+                   seconds: dict | None = None) -> dict:
     """Simulate, render and write one scene folder (``num_frames`` gs/ frames, 3 more rgb frames),
     its files numbered by video frame from ``first_video_frame(seed)``.
 
@@ -216,6 +221,9 @@ def generate_scene(out_dir: Path, scenario: str, seed: int, cams: Cameras, num_f
     CPU scenes repeat byte for byte, CUDA scenes are meant to match on every GPU; the two differ in
     rounding, which the collisions amplify. ``compress``: deflate the .npz files (about 14x smaller: the
     unused SH bands and most of Gamma are zeros).
+
+    ``seconds``: a dict that gets the wall seconds of each phase added to it (``SCENE_PHASES``), to see
+    where a build's time goes.
     """
     from newton.sensors import SensorCamera
 
@@ -236,6 +244,14 @@ def generate_scene(out_dir: Path, scenario: str, seed: int, cams: Cameras, num_f
     meshes = [object_mesh(o) for o in scene.objects]
     tmp = out_dir.with_name(out_dir.name + f".tmp-{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
+    seconds = {} if seconds is None else seconds
+    clock = [time.perf_counter()]
+
+    def phase_done(name: str) -> None:
+        now = time.perf_counter()
+        seconds[name] = seconds.get(name, 0.0) + now - clock[0]
+        clock[0] = now
+
     try:  # a failed or interrupted scene leaves no temp folder behind
         files = SceneFiles(tmp)
         poses = np.zeros((total, m, 4, 4))
@@ -273,14 +289,18 @@ def generate_scene(out_dir: Path, scenario: str, seed: int, cams: Cameras, num_f
             for v, name in enumerate(cams.names):
                 files.write_images(name, first + frame, rgb[v], label[v], depth_m[v])
         files.write_cameras(cams)
+        phase_done("simulate_render")
         # Per-frame independent Gaussians, with Gamma from their rendering contributions to the masks.
         cams_on_device = cams.to(device)
         for frame in range(num_frames):
             seen = depth_visibility(cams, depth_all[frame]) if visible_only else None
             g = surface_gaussians(meshes, observed, poses[frame], gaussians_per_object, rng, seen)
+            phase_done("gaussians")
             labels = torch.from_numpy(labels_all[frame]).to(device)
             gamma = rendering_contributions(g.to(device), cams_on_device, labels, m).cpu()
+            phase_done("gamma")
             files.write_gaussians(first + frame, g, gamma.numpy(), cams.names)
+            phase_done("write")
         # Per-camera pose estimates: a few mm and a degree or two of error, differing per camera.
         noise = {}
         for v, name in enumerate(cams.names):
@@ -296,6 +316,7 @@ def generate_scene(out_dir: Path, scenario: str, seed: int, cams: Cameras, num_f
                         table[i][first + f] = noisy
                         errors[i][first + f] = float(np.linalg.norm(noisy[:3, 3] - poses[f, i, :3, 3]))
             files.write_object_poses(name, table, errors)
+        phase_done("poses")
         # Ground truth, read only by evaluation.
         objects = scene.objects
         arrays = dict(poses=poses, velocities=velocities, kinds=np.array([o.kind for o in objects]),
@@ -322,6 +343,7 @@ def generate_scene(out_dir: Path, scenario: str, seed: int, cams: Cameras, num_f
                 _deflate_npz(path)
         shutil.rmtree(out_dir, ignore_errors=True)
         os.replace(tmp, out_dir)
+        phase_done("write")
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
@@ -359,13 +381,23 @@ def _is_finished(scene: Path) -> bool:
     return SceneFiles(scene).sim_params.exists()  # written last, before the rename
 
 
-def _generate_job(job: tuple[Path, str, int], settings: dict) -> Path:
+def _generate_job(job: tuple[Path, str, int], settings: dict) -> dict:
+    """Write one scene; returns its phase seconds."""
     path, scenario, seed = job
     variation = variation_from_spec(settings)
     cams = scene_rig(settings["rig"], settings["width"], settings["height"], variation.rig_jitter, seed)
+    seconds = {}
     generate_scene(path, scenario, seed, cams, settings["num_frames"], settings["gaussians_per_object"],
-                   settings["clean"], settings["device"], settings["compress"], variation)
-    return path
+                   settings["clean"], settings["device"], settings["compress"], variation, seconds)
+    return seconds
+
+
+def _phase_summary(totals: dict, scenes: int, wall: float, processes: int) -> str:
+    """One line: the build's wall time and each phase's share of the processes' summed time."""
+    busy = sum(totals.values()) or 1.0
+    shares = ", ".join(f"{name} {100 * totals.get(name, 0.0) / busy:.0f} %" for name in SCENE_PHASES)
+    return (f"{scenes} scenes in {wall:.0f} s over {processes} process(es), {busy / scenes:.1f} s a scene in a "
+            f"process: {shares}")
 
 
 def _one_thread() -> tuple[int, int]:
@@ -396,34 +428,46 @@ def _run_jobs(jobs: list, settings: dict, workers: int, progress: bool, desc: st
     _remove_temp_folders({job[0].parent for job in jobs})
     pending = [job for job in jobs if not _is_finished(job[0])]
     processes = min(workers, len(pending))
+    totals, start = {}, time.perf_counter()
+
+    def add(seconds: dict) -> None:
+        for name, value in seconds.items():
+            totals[name] = totals.get(name, 0.0) + value
+        bar.update()
+
     with tqdm(total=len(jobs), initial=len(jobs) - len(pending), desc=desc, unit="scene",
               disable=not progress) as bar:
         if processes <= 1:
             torch_threads, cv2_threads = _one_thread()
             try:
                 for job in pending:
-                    _generate_job(job, settings)
-                    bar.update()
+                    add(_generate_job(job, settings))
             finally:
                 torch.set_num_threads(torch_threads)
                 cv2.setNumThreads(cv2_threads)
-            return
-        # spawn, not fork: a forked child would share the parent's Warp / CUDA state. On CUDA the
-        # processes share the GPU, each with its own context. An executor, not a Pool: a Pool replaces
-        # a worker that dies and waits for its scene for ever.
-        with ProcessPoolExecutor(processes, mp_context=mp.get_context("spawn"), initializer=_one_thread) as pool:
-            try:
-                for done in as_completed([pool.submit(_generate_job, job, settings) for job in pending]):
-                    done.result()
-                    bar.update()
-            except BrokenProcessPool as e:
-                raise RuntimeError(f"{desc}: a scene process died (killed, out of memory, or crashed in native "
-                                   f"code; in a script, call the generator under if __name__ == '__main__': the "
-                                   f"processes are spawned and import it); the finished scenes are kept and a "
-                                   f"rerun goes on from them") from e
-            except BaseException:
-                pool.shutdown(wait=False, cancel_futures=True)  # a scene failed: drop those not yet handed to a process
-                raise
+        else:
+            _run_in_processes(pending, settings, processes, desc, add)
+    if progress and pending:
+        print(f"{desc}: {_phase_summary(totals, len(pending), time.perf_counter() - start, max(processes, 1))}")
+
+
+def _run_in_processes(pending: list, settings: dict, processes: int, desc: str, add) -> None:
+    """Generate ``pending`` over ``processes`` spawned processes, handing each scene's seconds to ``add``."""
+    # spawn, not fork: a forked child would share the parent's Warp / CUDA state. On CUDA the
+    # processes share the GPU, each with its own context. An executor, not a Pool: a Pool replaces
+    # a worker that dies and waits for its scene for ever.
+    with ProcessPoolExecutor(processes, mp_context=mp.get_context("spawn"), initializer=_one_thread) as pool:
+        try:
+            for done in as_completed([pool.submit(_generate_job, job, settings) for job in pending]):
+                add(done.result())
+        except BrokenProcessPool as e:
+            raise RuntimeError(f"{desc}: a scene process died (killed, out of memory, or crashed in native "
+                               f"code; in a script, call the generator under if __name__ == '__main__': the "
+                               f"processes are spawned and import it); the finished scenes are kept and a "
+                               f"rerun goes on from them") from e
+        except BaseException:
+            pool.shutdown(wait=False, cancel_futures=True)  # a scene failed: drop those not yet handed to a process
+            raise
 
 
 def generate_dataset(root: Path, scenario: str, split: str, scenes: int, seed: int = 0, width: int = 160,
