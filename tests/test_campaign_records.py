@@ -69,6 +69,23 @@ def test_the_bundled_gpu_model_is_a_run_of_its_campaign():
     assert records.campaign_models("paper-320-varied", hem, ["bowling"], [0]) == []
 
 
+def test_a_row_of_no_overrides_does_not_claim_a_model_of_a_row_that_adds_one(monkeypatch):
+    """Beside a rigid-prior row, the bundled model (no prior) is the plain row's, and a prior-trained model
+    the prior row's only: it also holds every value of the plain row's (no) overrides."""
+    with_prior = {**ROWS, "warpgs + rigid prior": {"model": {"prior": "rigid", "prior_friction": 0.48}}}
+    found = records.campaign_models("paper-320-varied", with_prior, ["bowling"], [0])
+    assert [(name, row) for name, _, _, row, _ in found] == [("paper320_varied_bowling", "warpgs")]
+    _, info = records.resolve_checkpoint("paper320_varied_bowling")
+    config = json.loads(json.dumps(info["train_config"]))
+    config["model"].update(prior="rigid", prior_friction=0.48)
+    monkeypatch.setattr(records, "bundled_checkpoints", lambda: ["prior_model"])
+    monkeypatch.setattr(records, "resolve_checkpoint", lambda name: (None, {**info, "train_config": config}))
+    found = records.campaign_models("paper-320-varied", with_prior, ["bowling"], [0])
+    assert [(name, row) for name, _, _, row, _ in found] == [("prior_model", "warpgs + rigid prior")]
+    config["model"]["prior_friction"] = 0.25  # neither row's
+    assert records.campaign_models("paper-320-varied", with_prior, ["bowling"], [0]) == []
+
+
 def campaign_data(root: Path, name: str = "paper-320-varied-v1", test_split: bool = True) -> Path:
     """The vendored bowling scene as a benchmark's test split."""
     if test_split:

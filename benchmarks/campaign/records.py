@@ -23,6 +23,7 @@ new machine, is replaced, but only once its finished version is complete beside 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import json
 import shutil
@@ -32,11 +33,14 @@ from pathlib import Path
 from warpgs.data.generate import BENCHMARKS
 from warpgs.eval.evaluate import evaluate_checkpoint
 from warpgs.model import ModelConfig, bundled_checkpoints, resolve_checkpoint
-from warpgs.study.runner import row_overrides, run_folder
+from warpgs.study.runner import SCALES, row_overrides, run_folder
+from warpgs.train import TrainConfig
+from warpgs.utils.typed_config import build
 from warpgs.utils.atomic import atomic_write
 
 FINISHED = Path(__file__).resolve().parent / "finished"
 RECORDS = ("config.json", "eval.json", "metrics.jsonl")
+_UNSET = object()
 
 
 def _check_benchmark(benchmark: str) -> dict:
@@ -101,6 +105,34 @@ def _holds(config: dict, overrides: dict) -> bool:
                else config.get(k) == v for k, v in overrides.items())
 
 
+def _leaf_paths(values: dict, prefix: tuple = ()) -> set[tuple]:
+    return {path for k, v in values.items()
+            for path in (_leaf_paths(v, prefix + (k,)) if isinstance(v, dict) and v else {prefix + (k,)})}
+
+
+def _row_signatures(rows: dict, scenario: str) -> dict[str, dict]:
+    """Each row's values, on ``scenario``, of every field some row sets: its own where it sets one, the
+    campaign's base (the study's paper scale) elsewhere. A model holds at most one row's signature, so a
+    row of no overrides does not also claim the models of the rows that add one."""
+    base = dataclasses.asdict(build(TrainConfig, dict(SCALES["paper"])))
+    on_scenario = {row: row_overrides(overrides, scenario) for row, overrides in rows.items()}
+    paths = set().union(*(_leaf_paths(overrides) for overrides in on_scenario.values()))
+    signatures = {}
+    for row, overrides in on_scenario.items():
+        signature = {}
+        for path in paths:
+            value, default = overrides, base
+            for key in path:
+                value = value.get(key, _UNSET) if isinstance(value, dict) else _UNSET
+                default = default.get(key) if isinstance(default, dict) else None
+            node = signature
+            for key in path[:-1]:
+                node = node.setdefault(key, {})
+            node[path[-1]] = default if value is _UNSET else value
+        signatures[row] = signature
+    return signatures
+
+
 def campaign_models(benchmark: str, rows: dict, scenarios: list[str], seeds: list[int]) -> list[tuple]:
     """(bundled name, its description, scenario, row, seed) of every bundled model that is a run of this
     campaign among ``scenarios`` and ``seeds``."""
@@ -115,10 +147,10 @@ def campaign_models(benchmark: str, rows: dict, scenarios: list[str], seeds: lis
         scenario = trained_on[0]
         architecture = config.get("model", {}).get("architecture")
         matching = []
-        for row, overrides in rows.items():
-            on_scenario = row_overrides(overrides, scenario)
-            row_architecture = on_scenario.get("model", {}).get("architecture", ModelConfig().architecture)
-            if row_architecture == architecture and _holds(config, on_scenario):
+        for row, signature in _row_signatures(rows, scenario).items():
+            row_architecture = row_overrides(rows[row], scenario).get("model", {}).get(
+                "architecture", ModelConfig().architecture)
+            if row_architecture == architecture and _holds(config, signature):
                 matching.append(row)
         if len(matching) == 1:
             found.append((name, info, scenario, matching[0], config["seed"]))
