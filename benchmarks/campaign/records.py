@@ -35,8 +35,8 @@ from warpgs.eval.evaluate import evaluate_checkpoint
 from warpgs.model import ModelConfig, bundled_checkpoints, resolve_checkpoint
 from warpgs.study.runner import SCALES, row_overrides, run_folder
 from warpgs.train import TrainConfig
-from warpgs.utils.typed_config import build
 from warpgs.utils.atomic import atomic_write
+from warpgs.utils.typed_config import build
 
 FINISHED = Path(__file__).resolve().parent / "finished"
 RECORDS = ("config.json", "eval.json", "metrics.jsonl")
