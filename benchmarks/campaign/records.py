@@ -11,8 +11,9 @@ benchmarks/campaign/finished/<benchmark>/, the same relative folders. ``restore`
 RUNS where a run is not finished there. ``adopt`` evaluates every bundled model of the campaign whose run
 is not finished: one that trained on the benchmark's data spec, on one of the scenarios, at one of the
 seeds, as exactly one row: its architecture and overrides, and the study's paper-scale base on the fields
-that only other rows set (a row of no overrides does not claim a rigid-prior row's model). Its run folder gets the model's training
-config and, evaluated on DATA's test split with the reference predictors, eval.json, which
+that only other rows set (a row of no overrides does not claim a rigid-prior row's model). Its run
+folder gets the model's training config and, evaluated on DATA's test split with the reference
+predictors, eval.json, which
 ``warpgs.study`` reads as a finished run: a fresh machine evaluates it instead of training it again
 (more than 154 s for the bundled warpgs bowling model on an H200; an adopted run has no metrics.jsonl, so
 no learning curve). ``adopt --list`` only prints the run folders it would adopt into.
