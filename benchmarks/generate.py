@@ -9,6 +9,7 @@ the spec's whole benchmark (502 scenes) at the measured rate, without the warm-u
 
     python benchmarks/generate.py --device cpu --workers 1 --scenes 2 --sizes 160x120 320x240 640x480
     python benchmarks/generate.py --device cuda --workers 16 --scenes 64 --sizes 320x240 640x480
+    python benchmarks/generate.py --device cpu --gamma-device cuda --workers 16 --scenes 64 --sizes 320x240
     python benchmarks/generate.py --scenes 2 --sizes 160x120 --gaussians-per-object 400 1000 2000 5000
 """
 
@@ -45,7 +46,8 @@ def _spec(base: dict, scenes: int, width: int, height: int, gaussians: int) -> d
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--benchmark", default="paper", choices=sorted(BENCHMARKS), help="the settings timed")
-    p.add_argument("--device", default="cpu")
+    p.add_argument("--device", default="cpu", help="newton's simulation and rendering (and Gamma by default)")
+    p.add_argument("--gamma-device", help="Gamma alone there (default: --device)")
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--scenes", type=int, default=2, help="per row; several per worker, or start-up dominates")
     p.add_argument("--sizes", type=_size, nargs="+", default=[(640, 480)], help="WIDTHxHEIGHT ...")
@@ -57,9 +59,11 @@ def main() -> None:
     total = sum(n for splits in base["scenes"].values() for n in splits.values())
     with tempfile.TemporaryDirectory() as tmp:
         start = time.perf_counter()
-        generate_benchmark(Path(tmp) / "warm-up", _spec(base, 2, 32, 24, 10), device=a.device, progress=False)
+        generate_benchmark(Path(tmp) / "warm-up", _spec(base, 2, 32, 24, 10), device=a.device, progress=False,
+                           gamma_device=a.gamma_device)
         warm_up = time.perf_counter() - start
-    print(f"{a.benchmark} settings ({base['num_frames']} gs/ frames a scene), device {a.device}, {a.workers} "
+    print(f"{a.benchmark} settings ({base['num_frames']} gs/ frames a scene), device {a.device}, Gamma on "
+          f"{a.gamma_device or a.device}, {a.workers} "
           f"worker(s); kernel compile / warm-up {warm_up:.1f} s\n")
     print(f"| size | Gaussians / object | scenes | wall [s] | scenes/s | s / scene | MB / scene "
           f"| {total} scenes [min] | {total} scenes [GB] |")
@@ -70,7 +74,7 @@ def main() -> None:
                 root = Path(tmp) / "timing"
                 start = time.perf_counter()
                 generate_benchmark(root, _spec(base, a.scenes, width, height, gaussians), a.workers, a.device,
-                                   progress=False)
+                                   progress=False, gamma_device=a.gamma_device)
                 wall = time.perf_counter() - start
                 mb = _megabytes(root) / a.scenes
             print(f"| {width}x{height} | {gaussians} | {a.scenes} | {wall:.1f} | {a.scenes / wall:.3f} "

@@ -335,6 +335,42 @@ def test_a_build_says_where_its_time_went(tmp_path, capsys):
     assert len(shares) == len(SCENE_PHASES) and 97 <= sum(shares) <= 103, line
 
 
+_TINY = {"name": "tiny-v1", "seed": 7, "rig": "table4", "width": 32, "height": 24, "num_frames": 2,
+         "gaussians_per_object": 20, "clean": False, "compress": False, "scenes": {"bowling": {"train": 1}}}
+
+
+def test_gamma_on_the_simulations_device_kind_keeps_a_builds_record(tmp_path):
+    """A build's record names gamma_device only where it is another kind than device, so roots built before
+    the option (or with it set to the same kind) are resumed, not refused."""
+    from warpgs.data import generate
+
+    generate.generate_benchmark(tmp_path, _TINY, progress=False)
+    record = (tmp_path / "benchmark.json").read_text()
+    assert "gamma_device" not in json.loads(record)
+    generate.generate_benchmark(tmp_path, _TINY, progress=False, gamma_device="cpu")
+    assert (tmp_path / "benchmark.json").read_text() == record
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+def test_gamma_on_the_gpu_beside_a_cpu_simulation(tmp_path):
+    """device='cpu' with gamma_device='cuda': the CPU scene's simulation, images and Gaussians, and its
+    Gamma up to the rasterisers' float32 rounding; the record names both kinds."""
+    from warpgs.data import generate
+
+    cpu = generate.generate_benchmark(tmp_path / "cpu", _TINY, progress=False)[0]
+    split = generate.generate_benchmark(tmp_path / "split", _TINY, progress=False, gamma_device="cuda")[0]
+    assert json.loads((tmp_path / "split" / "benchmark.json").read_text())["gamma_device"] == "cuda"
+    a, b = _files(cpu), _files(split)
+    gamma_files = sorted(p for p in a if p.name == "gs_soft_ids_coarse.npz")
+    assert set(a) == set(b) and len(gamma_files) == _TINY["num_frames"]
+    assert all(a[p] == b[p] for p in a if p not in gamma_files)
+    for p in gamma_files:
+        ga, gb = (load_npz(root / p)["gaussian_ids_to_object_ids"] for root in (cpu, split))
+        assert ga.shape == gb.shape and ga.max() > 0.1
+        np.testing.assert_allclose(gb, ga, atol=1e-4)
+
+
 def test_generator_arguments_are_checked(tmp_path):
     from warpgs.data import generate
 
@@ -342,6 +378,10 @@ def test_generator_arguments_are_checked(tmp_path):
         generate_dataset(tmp_path, "bowling", "train", scenes=1, workers=0)
     with pytest.raises(ValueError, match="device"):
         generate_dataset(tmp_path, "bowling", "train", scenes=1, device="gpu")
+    with pytest.raises(ValueError, match="gamma_device: expected 'cpu', 'cuda' or 'cuda:N', got 'gpu'"):
+        generate_dataset(tmp_path, "bowling", "train", scenes=1, gamma_device="gpu")
+    with pytest.raises(ValueError, match="gamma_device: expected"):
+        generate.generate_benchmark(tmp_path, "paper", gamma_device="gpu")
     with pytest.raises(ValueError, match="benchmark"):
         generate.generate_benchmark(tmp_path, "paper-1080")
     with pytest.raises(SystemExit):

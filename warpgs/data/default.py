@@ -11,7 +11,6 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from .generate import generate_benchmark
 from .variation import CROSS, VARIED
 
 __all__ = ["DEFAULT_SPEC", "CROSS_SPEC", "default_dataset_root", "cross_dataset_root"]
@@ -34,6 +33,8 @@ def _cache(cache: str | os.PathLike | None) -> Path:
 
 
 def _built(spec: dict, cache, progress: bool) -> Path:
+    from .generate import generate_benchmark  # here: the generator loads newton, which only a build needs
+
     root = _cache(cache) / spec["name"]
     # Several processes may ask at once (a study's runs, torchrun's ranks): they wait for the one building.
     generate_benchmark(root, spec, workers=max(1, min(4, os.cpu_count() or 1)), progress=progress, wait=True)

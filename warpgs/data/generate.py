@@ -191,14 +191,14 @@ def _deflate_npz(path: Path) -> None:
     os.replace(packed, path)
 
 
-def _check_device(device: str) -> None:
+def _check_device(device: str, name: str = "device") -> None:
     if not isinstance(device, str) or not (device == "cpu" or device == "cuda" or device.startswith("cuda:")):
-        raise ValueError(f"device: expected 'cpu', 'cuda' or 'cuda:N', got {device!r}")
+        raise ValueError(f"{name}: expected 'cpu', 'cuda' or 'cuda:N', got {device!r}")
     if device != "cpu" and not wp.is_cuda_available():
-        raise ValueError(f"device: {device!r} requested, but Warp finds no CUDA device here")
+        raise ValueError(f"{name}: {device!r} requested, but Warp finds no CUDA device here")
     index = device.partition(":")[2]
     if index and not (index.isdigit() and int(index) < wp.get_cuda_device_count()):
-        raise ValueError(f"device: {device!r} requested, but Warp finds {wp.get_cuda_device_count()} CUDA device(s)")
+        raise ValueError(f"{name}: {device!r} requested, but Warp finds {wp.get_cuda_device_count()} CUDA device(s)")
 
 
 def first_video_frame(seed: int) -> int:
@@ -209,7 +209,7 @@ def first_video_frame(seed: int) -> int:
 def generate_scene(out_dir: Path, scenario: str, seed: int, cams: Cameras, num_frames: int = 20,
                    gaussians_per_object: int = 400, clean: bool = False, device: str = "cpu",
                    compress: bool = False, variation: SceneVariation | None = None,
-                   seconds: dict | None = None) -> dict:
+                   seconds: dict | None = None, gamma_device: str | None = None) -> dict:
     """Simulate, render and write one scene folder (``num_frames`` gs/ frames, 3 more rgb frames),
     its files numbered by video frame from ``first_video_frame(seed)``.
 
@@ -219,8 +219,12 @@ def generate_scene(out_dir: Path, scenario: str, seed: int, cams: Cameras, num_f
 
     ``device``: where newton simulates and renders and Gamma is computed ("cpu", "cuda", "cuda:N").
     CPU scenes repeat byte for byte, CUDA scenes are meant to match on every GPU; the two differ in
-    rounding, which the collisions amplify. ``compress``: deflate the .npz files (about 14x smaller: the
-    unused SH bands and most of Gamma are zeros).
+    rounding, which the collisions amplify. ``gamma_device``: where Gamma alone is computed (None:
+    ``device``). Many processes sharing one GPU each launch newton's many small kernels into their own
+    context; simulating on their CPU cores and computing only Gamma (70 % of a CPU scene) on the GPU is
+    the other way to split a build (``benchmarks/generate.py`` times both). Gamma's rounding differs
+    between devices as the simulation's does, so a scene depends on both. ``compress``: deflate the
+    .npz files (about 14x smaller: the unused SH bands and most of Gamma are zeros).
 
     ``seconds``: a dict that gets the wall seconds of each phase added to it (``SCENE_PHASES``), to see
     where a build's time goes.
@@ -228,6 +232,8 @@ def generate_scene(out_dir: Path, scenario: str, seed: int, cams: Cameras, num_f
     from newton.sensors import SensorCamera
 
     _check_device(device)
+    gamma_device = device if gamma_device is None else gamma_device
+    _check_device(gamma_device, "gamma_device")
     variation = SceneVariation() if variation is None else variation
     scene: SimScene = sample_scene(scenario, seed, variation.scene_ranges)
     rng = np.random.default_rng(seed + 1)
@@ -291,13 +297,13 @@ def generate_scene(out_dir: Path, scenario: str, seed: int, cams: Cameras, num_f
         files.write_cameras(cams)
         phase_done("simulate_render")
         # Per-frame independent Gaussians, with Gamma from their rendering contributions to the masks.
-        cams_on_device = cams.to(device)
+        cams_on_device = cams.to(gamma_device)
         for frame in range(num_frames):
             seen = depth_visibility(cams, depth_all[frame]) if visible_only else None
             g = surface_gaussians(meshes, observed, poses[frame], gaussians_per_object, rng, seen)
             phase_done("gaussians")
-            labels = torch.from_numpy(labels_all[frame]).to(device)
-            gamma = rendering_contributions(g.to(device), cams_on_device, labels, m).cpu()
+            labels = torch.from_numpy(labels_all[frame]).to(gamma_device)
+            gamma = rendering_contributions(g.to(gamma_device), cams_on_device, labels, m).cpu()
             phase_done("gamma")
             files.write_gaussians(first + frame, g, gamma.numpy(), cams.names)
             phase_done("write")
@@ -388,7 +394,8 @@ def _generate_job(job: tuple[Path, str, int], settings: dict) -> dict:
     cams = scene_rig(settings["rig"], settings["width"], settings["height"], variation.rig_jitter, seed)
     seconds = {}
     generate_scene(path, scenario, seed, cams, settings["num_frames"], settings["gaussians_per_object"],
-                   settings["clean"], settings["device"], settings["compress"], variation, seconds)
+                   settings["clean"], settings["device"], settings["compress"], variation, seconds,
+                   settings["gamma_device"])
     return seconds
 
 
@@ -425,6 +432,8 @@ def _run_jobs(jobs: list, settings: dict, workers: int, progress: bool, desc: st
     """Generate the unfinished scenes of ``jobs``, over ``workers`` processes, with one progress bar."""
     workers = check_int("workers", workers)
     _check_device(settings["device"])
+    if settings["gamma_device"] is not None:
+        _check_device(settings["gamma_device"], "gamma_device")
     _remove_temp_folders({job[0].parent for job in jobs})
     pending = [job for job in jobs if not _is_finished(job[0])]
     processes = min(workers, len(pending))
@@ -473,35 +482,42 @@ def _run_in_processes(pending: list, settings: dict, processes: int, desc: str, 
 def generate_dataset(root: Path, scenario: str, split: str, scenes: int, seed: int = 0, width: int = 160,
                      height: int = 120, num_frames: int = 20, gaussians_per_object: int = 400, clean: bool = False,
                      rig: str = "table4", progress: bool = True, workers: int = 1, device: str = "cpu",
-                     compress: bool = False) -> list[Path]:
+                     compress: bool = False, gamma_device: str | None = None) -> list[Path]:
     """Write ``scenes`` scenes to ``root/scenario/split/scene_XXXXX`` (finished scenes are kept).
 
     Scenes are numbered as the release numbers them, skipping the numbers the paper excluded
     (``RELEASE_EXCLUDED_SCENES``), so the reader's default skip list keeps every simulated scene.
     A scene depends only on its seed and the settings, not on ``workers`` (processes, one scene each).
+    ``device`` and ``gamma_device``: as :func:`generate_scene` takes them.
     """
     if scenes < 1:
         raise ValueError(f"scenes: expected >= 1, got {scenes}")
     Cameras.from_rig(rig, width=width, height=height)  # checks the rig and size before any scene starts
     check_int("workers", workers)
     _check_device(device)
+    if gamma_device is not None:
+        _check_device(gamma_device, "gamma_device")
     jobs = _scene_jobs(root, scenario, split, scenes, seed)
     settings = {"rig": rig, "width": width, "height": height, "num_frames": num_frames,
-                "gaussians_per_object": gaussians_per_object, "clean": clean, "device": device, "compress": compress}
+                "gaussians_per_object": gaussians_per_object, "clean": clean, "device": device, "compress": compress,
+                "gamma_device": gamma_device}
     with hold_folder(root, "data root"):
         _run_jobs(jobs, settings, workers, progress, f"{scenario}/{split}")
     return [job[0] for job in jobs]
 
 
 def generate_benchmark(root: Path, benchmark: str | dict, workers: int = 1, device: str = "cpu",
-                       progress: bool = True, scenarios: list[str] | None = None, wait: bool = False) -> list[Path]:
+                       progress: bool = True, scenarios: list[str] | None = None, wait: bool = False,
+                       gamma_device: str | None = None) -> list[Path]:
     """Write every scenario and split of a benchmark under ``root`` (finished scenes are kept).
 
     ``scenarios``: only these of the benchmark's scenarios (None: all); the same scenes as a full build,
     which a later call for the others completes.
 
     ``benchmark``: a name of ``BENCHMARKS``, or a spec with the same keys (timings, tests).
-    ``root/benchmark.json`` records the spec and the device kind; a root that holds another benchmark,
+    ``device`` and ``gamma_device``: as :func:`generate_scene` takes them.
+    ``root/benchmark.json`` records the spec and the device kinds (``gamma_device`` only where it is
+    another kind than ``device``); a root that holds another benchmark,
     version or device kind, or files but no record, is refused, since resuming into it would mix two datasets.
     A build holds the root's lock (another build into it is refused, or with ``wait`` waited for); a root
     already complete is only read.
@@ -516,9 +532,14 @@ def generate_benchmark(root: Path, benchmark: str | dict, workers: int = 1, devi
     else:
         raise ValueError(f"benchmark: expected one of {sorted(BENCHMARKS)} or a spec dict, got {benchmark!r}")
     _check_device(device)
+    if gamma_device is not None:
+        _check_device(gamma_device, "gamma_device")
     check_int("workers", workers)
     variation = variation_from_spec(spec)  # a bad "variation" is refused before anything is written
-    manifest = json.loads(json.dumps({**spec, "device": device.split(":")[0]}))
+    kinds = {"device": device.split(":")[0]}
+    if gamma_device is not None and gamma_device.split(":")[0] != kinds["device"]:
+        kinds["gamma_device"] = gamma_device.split(":")[0]
+    manifest = json.loads(json.dumps({**spec, **kinds}))
     root = Path(root)
     unknown = sorted(set(scenarios or ()) - set(spec["scenes"]))
     if unknown:
@@ -543,7 +564,7 @@ def generate_benchmark(root: Path, benchmark: str | dict, workers: int = 1, devi
         else:
             with atomic_write(record) as tmp:
                 tmp.write_text(json.dumps(manifest, indent=1))
-        settings = {**{key: spec[key] for key in _SCENE_SETTINGS}, "device": device,
+        settings = {**{key: spec[key] for key in _SCENE_SETTINGS}, "device": device, "gamma_device": gamma_device,
                     "variation": variation.to_dict()}
         _run_jobs(jobs, settings, workers, progress, spec["name"])
     return [job[0] for job in jobs]
@@ -558,6 +579,7 @@ def main(argv=None) -> None:
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--workers", type=int, default=1, help="processes, one scene at a time each")
     p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N (newton, its renderer and Gamma)")
+    p.add_argument("--gamma-device", help="cpu, cuda or cuda:N: Gamma alone there (default: --device)")
     # Scene settings: a benchmark fixes them; for --scenario, unset means generate_dataset's default.
     p.add_argument("--split")
     p.add_argument("--seed", type=int)
@@ -571,19 +593,19 @@ def main(argv=None) -> None:
     add_debug_flag(p)
     a = p.parse_args(argv)
     settings = {key: value for key, value in vars(a).items()
-                if key not in ("benchmark", "scenario", "scenes", "out", "workers", "device", "debug")
+                if key not in ("benchmark", "scenario", "scenes", "out", "workers", "device", "gamma_device", "debug")
                 and value is not None}
     if a.benchmark:
         if a.scenes is not None or settings:
-            p.error("--benchmark fixes the scenes and their settings: pass only --out, --workers, --device and "
-                    "--scenario (one of its scenarios) with it")
+            p.error("--benchmark fixes the scenes and their settings: pass only --out, --workers, --device, "
+                    "--gamma-device and --scenario (one of its scenarios) with it")
         with one_line_errors(p, a.debug):
             generate_benchmark(a.out, a.benchmark, a.workers, a.device,
-                               scenarios=[a.scenario] if a.scenario else None)
+                               scenarios=[a.scenario] if a.scenario else None, gamma_device=a.gamma_device)
     elif a.scenario and a.scenes is not None:
         with one_line_errors(p, a.debug):
             generate_dataset(a.out, a.scenario, scenes=a.scenes, workers=a.workers, device=a.device,
-                             **{"split": "train", **settings})
+                             gamma_device=a.gamma_device, **{"split": "train", **settings})
     else:
         p.error("expected --benchmark NAME, or --scenario and --scenes")
 
