@@ -2,6 +2,7 @@
 
 import json
 import shutil
+import subprocess
 import sys
 from pathlib import Path
 
@@ -82,6 +83,9 @@ def test_a_row_of_no_overrides_does_not_claim_a_model_of_a_row_that_adds_one(mon
     monkeypatch.setattr(records, "resolve_checkpoint", lambda name: (None, {**info, "train_config": config}))
     found = records.campaign_models("paper-320-varied", with_prior, ["bowling"], [0])
     assert [(name, row) for name, _, _, row, _ in found] == [("prior_model", "warpgs + rigid prior")]
+    # A call that trains only the plain row still tells the prior row's model from its own.
+    plain = {"warpgs": with_prior["warpgs"]}
+    assert "warpgs + rigid prior" in ROWS and records.campaign_models("paper-320-varied", plain, ["bowling"], [0]) == []
     config["model"]["prior_friction"] = 0.25  # neither row's
     assert records.campaign_models("paper-320-varied", with_prior, ["bowling"], [0]) == []
 
@@ -147,3 +151,23 @@ def test_the_command_line_names_a_bad_argument(tmp_path, capsys):
         with pytest.raises(SystemExit):
             records.main(argv)
         assert message in capsys.readouterr().err
+
+
+def _run_sh_row_selection(tmp_path: Path, rows: str) -> subprocess.CompletedProcess:
+    """run.sh's selection of the call's rows (its inline Python), run as run.sh runs it."""
+    script = (CAMPAIGN / "run.sh").read_text()
+    start = script.index("python - \"$LOGS/rows.json\" \"$ROWS\" <<'PY'\n")
+    code = script[script.index("\n", start) + 1:script.index("\nPY\n", start)]
+    return subprocess.run([sys.executable, "-", str(tmp_path / "rows.json"), rows], input=code, text=True,
+                          capture_output=True, cwd=CAMPAIGN.parents[1], timeout=60)
+
+
+def test_run_sh_takes_rows_comma_separated_since_their_names_hold_spaces(tmp_path):
+    done = _run_sh_row_selection(tmp_path, "GS-Dynamics*, warpgs + rigid prior")
+    assert done.returncode == 0, done.stderr
+    assert json.loads((tmp_path / "rows.json").read_text()) == {n: ROWS[n] for n in ("GS-Dynamics*",
+                                                                                      "warpgs + rigid prior")}
+    assert _run_sh_row_selection(tmp_path, "").returncode == 0
+    assert list(json.loads((tmp_path / "rows.json").read_text())) == list(ROWS)
+    done = _run_sh_row_selection(tmp_path, "warpgs + rigid")
+    assert done.returncode != 0 and "ROWS names ['warpgs + rigid']" in done.stderr

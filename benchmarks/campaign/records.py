@@ -41,6 +41,7 @@ from warpgs.utils.atomic import atomic_write
 from warpgs.utils.typed_config import build
 
 FINISHED = Path(__file__).resolve().parent / "finished"
+CAMPAIGN_ROWS = Path(__file__).resolve().parent / "both.json"
 RECORDS = ("config.json", "eval.json", "metrics.jsonl")
 _UNSET = object()
 
@@ -137,8 +138,11 @@ def _row_signatures(rows: dict, scenario: str) -> dict[str, dict]:
 
 def campaign_models(benchmark: str, rows: dict, scenarios: list[str], seeds: list[int]) -> list[tuple]:
     """(bundled name, its description, scenario, row, seed) of every bundled model that is a run of this
-    campaign among ``scenarios`` and ``seeds``."""
+    campaign among ``scenarios`` and ``seeds`` and of one of ``rows``. A model is matched against every
+    row of the campaign (``CAMPAIGN_ROWS``, then ``rows``), so a call that trains only some rows does not
+    take another row's model for one of its own."""
     spec = _check_benchmark(benchmark)
+    every = {**json.loads(CAMPAIGN_ROWS.read_text()), **rows}
     found = []
     for name in bundled_checkpoints():
         _, info = resolve_checkpoint(name)
@@ -149,12 +153,12 @@ def campaign_models(benchmark: str, rows: dict, scenarios: list[str], seeds: lis
         scenario = trained_on[0]
         architecture = config.get("model", {}).get("architecture")
         matching = []
-        for row, signature in _row_signatures(rows, scenario).items():
-            row_architecture = row_overrides(rows[row], scenario).get("model", {}).get(
+        for row, signature in _row_signatures(every, scenario).items():
+            row_architecture = row_overrides(every[row], scenario).get("model", {}).get(
                 "architecture", ModelConfig().architecture)
             if row_architecture == architecture and _holds(config, signature):
                 matching.append(row)
-        if len(matching) == 1:
+        if len(matching) == 1 and matching[0] in rows:
             found.append((name, info, scenario, matching[0], config["seed"]))
     return found
 

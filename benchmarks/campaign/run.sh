@@ -31,7 +31,9 @@ RESUME=${RESUME:-}  # a tarball a call before wrote ($PACK), or nothing for a fr
 PACK=${PACK:-runs/campaign.tgz}
 WORKERS=${WORKERS:-12}
 SEEDS=${SEEDS:-0 1 2}
-ROWS=${ROWS:-}  # names of rows in both.json to train in this call (default: all), e.g. ROWS="GS-Dynamics*"
+# Rows of both.json to train in this call, comma-separated (their names hold spaces; default: all),
+# e.g. ROWS="GS-Dynamics*,warpgs + rigid prior".
+ROWS=${ROWS:-}
 export PYTHONUNBUFFERED=1  # a step stopped by its timeout still shows what it printed
 start=$SECONDS
 if (( PACK_SECONDS >= MARGIN_SECONDS )); then  # else the study's hard limit could reach 0 (no limit) or below
@@ -51,7 +53,7 @@ trap 'kill $monitor 2>/dev/null || true; tar -czf "$PACK" "$RUNS" "$LOGS" && ech
 python - "$LOGS/rows.json" "$ROWS" <<'PY'
 import json, sys
 rows = json.load(open("benchmarks/campaign/both.json"))
-names = sys.argv[2].split() or list(rows)
+names = [name.strip() for name in sys.argv[2].split(",") if name.strip()] or list(rows)
 unknown = [n for n in names if n not in rows]
 if unknown:
     sys.exit(f"ROWS names {unknown}, not rows of benchmarks/campaign/both.json ({list(rows)})")
