@@ -17,8 +17,9 @@ rm -rf .device/c .device/c2 && mkdir -p .device/c .device/c2
 xz -T2 -9 -c "$clang" > "$tmp/warp-clang.so.xz"
 # 12 MB beside a/'s 41.9 MB and the tree keeps the first call under the 64 MiB it may carry.
 (cd "$tmp" && split -b 12000000 warp-clang.so.xz clang.part.)
+[ -e "$tmp/clang.part.ab" ] && [ ! -e "$tmp/clang.part.ac" ] \
+    || { echo "device_pack: warp-clang.so.xz is not two parts of 12 MB (device_unpack.sh joins two)" >&2; exit 1; }
 mv "$tmp/clang.part.aa" .device/c/ && mv "$tmp/clang.part.ab" .device/c2/
-[ ! -e "$tmp/clang.part.ac" ] || { echo "device_pack: warp-clang.so needs more than two parts" >&2; exit 1; }
 rm -rf .device/deps
 python3 -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
     --platform manylinux_2_28_x86_64 --platform manylinux_2_17_x86_64 -d .device/deps \
