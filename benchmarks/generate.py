@@ -20,7 +20,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from warpgs.data.generate import BENCHMARKS, generate_benchmark
+from warpgs.data.generate import BENCHMARKS, SCENE_PHASES, generate_benchmark
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -66,20 +66,21 @@ def main() -> None:
           f"{a.gamma_device or a.device}, {a.workers} "
           f"worker(s); kernel compile / warm-up {warm_up:.1f} s\n")
     print(f"| size | Gaussians / object | scenes | wall [s] | scenes/s | s / scene | MB / scene "
-          f"| {total} scenes [min] | {total} scenes [GB] |")
-    print("|---|---|---|---|---|---|---|---|---|")
+          f"| {total} scenes [min] | {total} scenes [GB] | s a scene in a process: {', '.join(SCENE_PHASES)} |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for width, height in a.sizes:
         for gaussians in a.gaussians_per_object or [base["gaussians_per_object"]]:
             with tempfile.TemporaryDirectory() as tmp:
                 root = Path(tmp) / "timing"
-                start = time.perf_counter()
+                start, seconds = time.perf_counter(), {}
                 generate_benchmark(root, _spec(base, a.scenes, width, height, gaussians), a.workers, a.device,
-                                   progress=False, gamma_device=a.gamma_device)
+                                   progress=False, gamma_device=a.gamma_device, seconds=seconds)
                 wall = time.perf_counter() - start
                 mb = _megabytes(root) / a.scenes
+            phases = " / ".join(f"{seconds.get(name, 0.0) / a.scenes:.2f}" for name in SCENE_PHASES)
             print(f"| {width}x{height} | {gaussians} | {a.scenes} | {wall:.1f} | {a.scenes / wall:.3f} "
-                  f"| {wall / a.scenes:.2f} | {mb:.1f} | {total * wall / a.scenes / 60:.1f} | {total * mb / 1e3:.1f} |",
-                  flush=True)
+                  f"| {wall / a.scenes:.2f} | {mb:.1f} | {total * wall / a.scenes / 60:.1f} | {total * mb / 1e3:.1f} "
+                  f"| {phases} |", flush=True)
 
 
 if __name__ == "__main__":

@@ -339,16 +339,21 @@ _TINY = {"name": "tiny-v1", "seed": 7, "rig": "table4", "width": 32, "height": 2
          "gaussians_per_object": 20, "clean": False, "compress": False, "scenes": {"bowling": {"train": 1}}}
 
 
-def test_gamma_on_the_simulations_device_kind_keeps_a_builds_record(tmp_path):
+def test_gamma_on_the_simulations_device_kind_keeps_a_builds_record(tmp_path, monkeypatch):
     """A build's record names gamma_device only where it is another kind than device, so roots built before
-    the option (or with it set to the same kind) are resumed, not refused."""
+    the option (or with it set to the same kind) are resumed, not refused; Gamma of another kind is."""
     from warpgs.data import generate
 
-    generate.generate_benchmark(tmp_path, _TINY, progress=False)
+    seconds = {}
+    generate.generate_benchmark(tmp_path, _TINY, progress=False, seconds=seconds)
+    assert set(seconds) == set(generate.SCENE_PHASES) and seconds["gamma"] > 0
     record = (tmp_path / "benchmark.json").read_text()
     assert "gamma_device" not in json.loads(record)
     generate.generate_benchmark(tmp_path, _TINY, progress=False, gamma_device="cpu")
     assert (tmp_path / "benchmark.json").read_text() == record
+    monkeypatch.setattr(generate, "_check_device", lambda device, name="device": None)  # no GPU asked for here
+    with pytest.raises(ValueError, match="built on 'cpu', not 'tiny-v1' on 'cpu', Gamma on 'cuda'"):
+        generate.generate_benchmark(tmp_path, _TINY, progress=False, gamma_device="cuda")
 
 
 @pytest.mark.gpu

@@ -399,6 +399,12 @@ def _generate_job(job: tuple[Path, str, int], settings: dict) -> dict:
     return seconds
 
 
+def _built_on(record: dict) -> str:
+    """A benchmark record's device kinds, as a refusal names them."""
+    gamma = f", Gamma on {record['gamma_device']!r}" if "gamma_device" in record else ""
+    return f"{record.get('device')!r}{gamma}"
+
+
 def _phase_summary(totals: dict, scenes: int, wall: float, processes: int) -> str:
     """One line: the build's wall time and each phase's share of the processes' summed time."""
     busy = sum(totals.values()) or 1.0
@@ -428,8 +434,9 @@ def _remove_temp_folders(split_folders: set[Path]) -> None:
             shutil.rmtree(tmp, ignore_errors=True)
 
 
-def _run_jobs(jobs: list, settings: dict, workers: int, progress: bool, desc: str) -> None:
-    """Generate the unfinished scenes of ``jobs``, over ``workers`` processes, with one progress bar."""
+def _run_jobs(jobs: list, settings: dict, workers: int, progress: bool, desc: str, seconds: dict | None = None) -> None:
+    """Generate the unfinished scenes of ``jobs``, over ``workers`` processes, with one progress bar;
+    ``seconds`` gets the scenes' phase seconds added (``SCENE_PHASES``)."""
     workers = check_int("workers", workers)
     _check_device(settings["device"])
     if settings["gamma_device"] is not None:
@@ -458,6 +465,9 @@ def _run_jobs(jobs: list, settings: dict, workers: int, progress: bool, desc: st
             _run_in_processes(pending, settings, processes, desc, add)
     if progress and pending:
         print(f"{desc}: {_phase_summary(totals, len(pending), time.perf_counter() - start, max(processes, 1))}")
+    if seconds is not None:
+        for name, value in totals.items():
+            seconds[name] = seconds.get(name, 0.0) + value
 
 
 def _run_in_processes(pending: list, settings: dict, processes: int, desc: str, add) -> None:
@@ -508,14 +518,15 @@ def generate_dataset(root: Path, scenario: str, split: str, scenes: int, seed: i
 
 def generate_benchmark(root: Path, benchmark: str | dict, workers: int = 1, device: str = "cpu",
                        progress: bool = True, scenarios: list[str] | None = None, wait: bool = False,
-                       gamma_device: str | None = None) -> list[Path]:
+                       gamma_device: str | None = None, seconds: dict | None = None) -> list[Path]:
     """Write every scenario and split of a benchmark under ``root`` (finished scenes are kept).
 
     ``scenarios``: only these of the benchmark's scenarios (None: all); the same scenes as a full build,
     which a later call for the others completes.
 
     ``benchmark``: a name of ``BENCHMARKS``, or a spec with the same keys (timings, tests).
-    ``device`` and ``gamma_device``: as :func:`generate_scene` takes them.
+    ``device`` and ``gamma_device``: as :func:`generate_scene` takes them; ``seconds``: a dict that gets
+    the built scenes' phase seconds added (summed over scenes, as the line after the bar gives them).
     ``root/benchmark.json`` records the spec and the device kinds (``gamma_device`` only where it is
     another kind than ``device``); a root that holds another benchmark,
     version or device kind, or files but no record, is refused, since resuming into it would mix two datasets.
@@ -555,8 +566,8 @@ def generate_benchmark(root: Path, benchmark: str | dict, workers: int = 1, devi
             found = json.loads(record.read_text())
             if found != manifest:
                 differing = sorted(k for k in set(found) | set(manifest) if found.get(k) != manifest.get(k))
-                raise ValueError(f"{root}: holds {found.get('name')!r} built on {found.get('device')!r}, not "
-                                 f"{spec['name']!r} on {manifest['device']!r} (the specs differ in {differing}); "
+                raise ValueError(f"{root}: holds {found.get('name')!r} built on {_built_on(found)}, not "
+                                 f"{spec['name']!r} on {_built_on(manifest)} (the specs differ in {differing}); "
                                  f"pass another output folder")
         elif existed:  # scenes of an unknown spec: resuming would keep them
             raise ValueError(f"{root}: not empty and without benchmark.json (not written by generate_benchmark); "
@@ -566,7 +577,7 @@ def generate_benchmark(root: Path, benchmark: str | dict, workers: int = 1, devi
                 tmp.write_text(json.dumps(manifest, indent=1))
         settings = {**{key: spec[key] for key in _SCENE_SETTINGS}, "device": device, "gamma_device": gamma_device,
                     "variation": variation.to_dict()}
-        _run_jobs(jobs, settings, workers, progress, spec["name"])
+        _run_jobs(jobs, settings, workers, progress, spec["name"], seconds)
     return [job[0] for job in jobs]
 
 
