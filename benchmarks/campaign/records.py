@@ -115,8 +115,10 @@ def _leaf_paths(values: dict, prefix: tuple = ()) -> set[tuple]:
 
 def _row_signatures(rows: dict, scenario: str) -> dict[str, dict]:
     """Each row's values, on ``scenario``, of every field some row sets: its own where it sets one, the
-    campaign's base (the study's paper scale) elsewhere. A model holds at most one row's signature, so a
-    row of no overrides does not also claim the models of the rows that add one."""
+    study's paper scale (``SCALES["paper"]``) elsewhere. A model holds at most one row's signature, so a
+    row of no overrides does not also claim the models of the rows that add one. The base does not hold
+    run.sh's ``--set`` values (epochs, windows a scene, sampling, workers): a row that set one of those
+    would make the other rows ask for the paper scale's value there, which no campaign model has."""
     base = dataclasses.asdict(build(TrainConfig, dict(SCALES["paper"])))
     on_scenario = {row: row_overrides(overrides, scenario) for row, overrides in rows.items()}
     paths = set().union(*(_leaf_paths(overrides) for overrides in on_scenario.values()))
