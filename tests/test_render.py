@@ -203,6 +203,29 @@ def test_block_batches_match_the_reference_with_cpu_blocks(cpu_blocks, kind):
         assert (a - b).norm() / b.norm().clamp_min(1e-12) <= 1e-3, name
 
 
+def test_the_cpu_compositing_is_the_block_compositing_bit_for_bit(monkeypatch):
+    """On the CPU (a block of one thread) each pixel walks its tile's list alone: the same images, Gamma
+    included, over packed scenes, as the block-batched kernel there."""
+    from warpgs.kernels import raster
+
+    g, _ = _object_scene()
+    packed = wg.Gaussians.pack([g, scene("opacity_extremes", n=800, sh_degree=0, seed=5)])
+    cams = wg.Cameras.ring(num_cameras=4, width=64, height=48, radius=0.5, elevation=0.35, target=(0, 0, 0.05))
+    labels = torch.randint(0, 4, (4, 48, 64), generator=torch.Generator().manual_seed(3))
+
+    def composite():
+        out = wg.render(packed, cams)
+        return [out.rgb, out.alpha, out.depth, wg.rendering_contributions(packed, cams, labels, 3)]
+
+    assert not wp.config.enable_cpu_blocks
+    per_pixel = composite()
+    monkeypatch.setattr(raster, "rasterize_forward_cpu_kernel", raster.rasterize_forward_kernel)
+    batched = composite()
+    assert per_pixel[3].max() > 0.5 and per_pixel[1].max() > 0.9
+    for ours, theirs in zip(per_pixel, batched):
+        assert torch.equal(ours, theirs)
+
+
 def test_gradients_match_float64_finite_differences():
     g = scene("plain", n=4, sh_degree=1, seed=11)
     g = g.replace(log_scales=torch.tensor([[-2.2, -3.0, -3.6]]).repeat(4, 1), logit_opacities=torch.full((4,), -0.5))

@@ -180,7 +180,10 @@ def _composite(setup: _Setup, proj: _Projection, ranges, values, wd, labels=None
     last = torch.empty(c, h, w, dtype=torch.int32, device=dev)
     list_args = {"ranges": kernel_arg(ranges, wp.vec2i), "values": kernel_arg(values), **proj.pair_args}
     final_t_arg, last_arg = kernel_arg(final_t), kernel_arg(last)
-    launch(raster.rasterize_forward_kernel, dim=(c * setup.tiles_per_image, raster.TILE_PIXELS),
+    # A CPU block is one thread unless Warp runs CPU blocks (its fibers, as some tests do).
+    blocks = dev.type == "cuda" or wp.config.enable_cpu_blocks
+    kernel = raster.rasterize_forward_kernel if blocks else raster.rasterize_forward_cpu_kernel
+    launch(kernel, dim=(c * setup.tiles_per_image, raster.TILE_PIXELS),
            inputs={**list_args, **_tile_args(setup), "labels": _optional_arg(labels),
                    "pairs_per_camera": setup.pairs_per_camera, "scene_start": _optional_arg(setup.scene_start)},
            outputs={"rgb": kernel_arg(rgb, wp.vec3), "alpha": kernel_arg(alpha), "depth_out": kernel_arg(depth),
