@@ -244,6 +244,23 @@ def gaussian_alpha(m2: wp.vec2, cn: wp.vec3, o: float, px: float, py: float):
     return wp.vec4(alpha, dx, dy, G)
 
 
+@wp.func
+def write_pixel(rgb: wp.array3d(dtype=wp.vec3), alpha: wp.array3d(dtype=float), depth_out: wp.array3d(dtype=float),
+                final_t: wp.array3d(dtype=float), last: wp.array3d(dtype=wp.int32), c: int, v: int, u: int,
+                colour: wp.vec3, T: float, dsum: float, end: int):
+    """A composited pixel's outputs: colour, alpha 1 - T, expected depth (0 where alpha <=
+    ``DEPTH_MIN_ALPHA``), the final transmittance and one past its last contributor."""
+    rgb[c, v, u] = colour
+    a_total = 1.0 - T
+    alpha[c, v, u] = a_total
+    z = float(0.0)
+    if a_total > DEPTH_MIN_ALPHA:
+        z = dsum / a_total
+    depth_out[c, v, u] = z
+    final_t[c, v, u] = T
+    last[c, v, u] = end
+
+
 TILE_PIXELS = wp.constant(TILE_SIZE * TILE_SIZE)  # a tile's pixels: the threads of its block
 _batch_gaussian = wp.types.vector(length=6, dtype=float)  # mean x, y, conic a, b, c, opacity
 
@@ -342,15 +359,7 @@ def rasterize_forward_kernel(
                 end = start + b + 1
         start += lanes
     if inside:
-        rgb[c, v, u] = acc + T * background
-        a_total = 1.0 - T
-        alpha[c, v, u] = a_total
-        z = float(0.0)
-        if a_total > DEPTH_MIN_ALPHA:
-            z = dsum / a_total
-        depth_out[c, v, u] = z
-        final_t[c, v, u] = T
-        last[c, v, u] = end
+        write_pixel(rgb, alpha, depth_out, final_t, last, c, v, u, acc + T * background, T, dsum, end)
 
 
 @wp.kernel(enable_backward=False)
@@ -413,15 +422,7 @@ def rasterize_forward_cpu_kernel(
             wp.atomic_max(gamma, first + (g - c * pairs_per_camera), c, label - 1, wgt)
         T = next_t
         end = i + 1
-    rgb[c, v, u] = acc + T * background
-    a_total = 1.0 - T
-    alpha[c, v, u] = a_total
-    z = float(0.0)
-    if a_total > DEPTH_MIN_ALPHA:
-        z = dsum / a_total
-    depth_out[c, v, u] = z
-    final_t[c, v, u] = T
-    last[c, v, u] = end
+    write_pixel(rgb, alpha, depth_out, final_t, last, c, v, u, acc + T * background, T, dsum, end)
 
 
 @wp.kernel(enable_backward=False)
