@@ -201,6 +201,13 @@ def _check_device(device: str, name: str = "device") -> None:
         raise ValueError(f"{name}: {device!r} requested, but Warp finds {wp.get_cuda_device_count()} CUDA device(s)")
 
 
+def _check_devices(device: str, gamma_device: str | None) -> None:
+    """``device``, and ``gamma_device`` where one is given (None: Gamma on ``device``)."""
+    _check_device(device)
+    if gamma_device is not None:
+        _check_device(gamma_device, "gamma_device")
+
+
 def first_video_frame(seed: int) -> int:
     """The video frame index a simulated scene starts at (files are numbered from it, as in the release)."""
     return int(np.random.default_rng([seed, 35]).integers(*FIRST_FRAME_RANGE))
@@ -231,9 +238,8 @@ def generate_scene(out_dir: Path, scenario: str, seed: int, cams: Cameras, num_f
     """
     from newton.sensors import SensorCamera
 
-    _check_device(device)
+    _check_devices(device, gamma_device)
     gamma_device = device if gamma_device is None else gamma_device
-    _check_device(gamma_device, "gamma_device")
     variation = SceneVariation() if variation is None else variation
     scene: SimScene = sample_scene(scenario, seed, variation.scene_ranges)
     rng = np.random.default_rng(seed + 1)
@@ -438,9 +444,7 @@ def _run_jobs(jobs: list, settings: dict, workers: int, progress: bool, desc: st
     """Generate the unfinished scenes of ``jobs``, over ``workers`` processes, with one progress bar;
     ``seconds`` gets the scenes' phase seconds added (``SCENE_PHASES``)."""
     workers = check_int("workers", workers)
-    _check_device(settings["device"])
-    if settings["gamma_device"] is not None:
-        _check_device(settings["gamma_device"], "gamma_device")
+    _check_devices(settings["device"], settings["gamma_device"])
     _remove_temp_folders({job[0].parent for job in jobs})
     pending = [job for job in jobs if not _is_finished(job[0])]
     processes = min(workers, len(pending))
@@ -504,9 +508,7 @@ def generate_dataset(root: Path, scenario: str, split: str, scenes: int, seed: i
         raise ValueError(f"scenes: expected >= 1, got {scenes}")
     Cameras.from_rig(rig, width=width, height=height)  # checks the rig and size before any scene starts
     check_int("workers", workers)
-    _check_device(device)
-    if gamma_device is not None:
-        _check_device(gamma_device, "gamma_device")
+    _check_devices(device, gamma_device)
     jobs = _scene_jobs(root, scenario, split, scenes, seed)
     settings = {"rig": rig, "width": width, "height": height, "num_frames": num_frames,
                 "gaussians_per_object": gaussians_per_object, "clean": clean, "device": device, "compress": compress,
@@ -542,9 +544,7 @@ def generate_benchmark(root: Path, benchmark: str | dict, workers: int = 1, devi
         spec = BENCHMARKS[benchmark]
     else:
         raise ValueError(f"benchmark: expected one of {sorted(BENCHMARKS)} or a spec dict, got {benchmark!r}")
-    _check_device(device)
-    if gamma_device is not None:
-        _check_device(gamma_device, "gamma_device")
+    _check_devices(device, gamma_device)
     check_int("workers", workers)
     variation = variation_from_spec(spec)  # a bad "variation" is refused before anything is written
     kinds = {"device": device.split(":")[0]}
